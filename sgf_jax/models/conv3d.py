@@ -1,0 +1,181 @@
+"""3D convolutions for the voxel CNNs, channel-last (B, X, Y, Z, C), with a per-backend lowering.
+
+XLA's native 3D convolution is very slow on CPU; the lowerings here compute the same function
+through faster primitives. ``impl``:
+  'xla'        lax.conv_general_dilated in 3D (the reference; cuDNN on GPU).
+  'stacked2d'  kernel depth folded into channels: kx shifted copies of the input stacked as channels,
+               X folded into the batch, one 2D (ky, kz) convolution.
+  'auto'       'xla' on GPU/TPU, 'stacked2d' on CPU.
+Parameters are named like flax.linen.Conv: 'kernel' (kx, ky, kz, Cin, Cout) and 'bias' (Cout,).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+IMPLS = ("auto", "xla", "stacked2d")
+
+Array = jax.Array
+Padding = str | int | Sequence[tuple[int, int]]
+
+
+def _triple(v: int | Sequence[int], name: str) -> tuple[int, int, int]:
+    if isinstance(v, int):
+        return (v, v, v)
+    v = tuple(int(a) for a in v)
+    if len(v) != 3:
+        raise ValueError(f"{name} must be an int or 3 ints, got {v}")
+    return v  # type: ignore[return-value]
+
+
+def resolve_impl(impl: str) -> str:
+    """'auto' -> the fastest lowering for jax.default_backend(); other names are checked."""
+    if impl not in IMPLS:
+        raise ValueError(f"conv3d impl must be one of {IMPLS}, got {impl!r}")
+    if impl == "auto":
+        return "stacked2d" if jax.default_backend() == "cpu" else "xla"
+    return impl
+
+
+def _pads(padding: Padding, kernel: tuple[int, int, int]) -> tuple[tuple[int, int], ...]:
+    """Explicit (lo, hi) pads per spatial axis for stride-1-style 'SAME' / 'VALID' / int / pairs."""
+    if isinstance(padding, str):
+        p = padding.upper()
+        if p == "VALID":
+            return ((0, 0),) * 3
+        if p == "SAME":
+            return tuple(((k - 1) // 2, k - 1 - (k - 1) // 2) for k in kernel)
+        raise ValueError(f"padding must be 'SAME', 'VALID', an int or 3 (lo, hi) pairs, got {padding!r}")
+    if isinstance(padding, int):
+        return ((padding, padding),) * 3
+    pads = tuple((int(lo), int(hi)) for lo, hi in padding)
+    if len(pads) != 3:
+        raise ValueError(f"padding needs 3 (lo, hi) pairs, got {padding!r}")
+    return pads
+
+
+def _same_pads_strided(size: int, k: int, s: int) -> tuple[int, int]:
+    """TF/XLA 'SAME' pads for a strided conv: output ceil(size / s)."""
+    out = -(-size // s)
+    total = max((out - 1) * s + k - size, 0)
+    return (total // 2, total - total // 2)
+
+
+def conv3d_xla(x: Array, kernel: Array, strides, pads) -> Array:
+    """x (B,X,Y,Z,Cin), kernel (kx,ky,kz,Cin,Cout) -> (B,X',Y',Z',Cout) via XLA's 3D conv."""
+    return lax.conv_general_dilated(
+        x, kernel, window_strides=strides, padding=pads,
+        dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
+
+
+def conv3d_stacked2d(x: Array, kernel: Array, strides, pads) -> Array:
+    """Same as conv3d_xla: kx depth-shifted copies stacked as channels, one 2D conv over (Y, Z)."""
+    kx, ky, kz, cin, cout = kernel.shape
+    sx, sy, sz = strides
+    b = x.shape[0]
+    x = jnp.pad(x, ((0, 0), pads[0], (0, 0), (0, 0), (0, 0)))
+    xo = (x.shape[1] - kx) // sx + 1
+    # (B, X', Y, Z, kx*Cin): channel index dx*Cin + c
+    cols = [lax.slice_in_dim(x, dx, dx + (xo - 1) * sx + 1, sx, axis=1) for dx in range(kx)]
+    xs = jnp.concatenate(cols, axis=-1) if kx > 1 else cols[0]
+    xs = xs.reshape((b * xo,) + xs.shape[2:])                      # (B*X', Y, Z, kx*Cin)
+    k2 = jnp.transpose(kernel, (1, 2, 0, 3, 4)).reshape(ky, kz, kx * cin, cout)
+    y = lax.conv_general_dilated(
+        xs, k2, window_strides=(sy, sz), padding=pads[1:],
+        dimension_numbers=("NHWC", "HWIO", "NHWC"))              # (B*X', Y', Z', Cout)
+    return y.reshape((b, xo) + y.shape[1:])
+
+
+_CONV = {"xla": conv3d_xla, "stacked2d": conv3d_stacked2d}
+
+
+def conv3d(x: Array, kernel: Array, strides=1, padding: Padding = "SAME", impl: str = "auto") -> Array:
+    """3D cross-correlation like nn.Conv: x (B,X,Y,Z,Cin), kernel (kx,ky,kz,Cin,Cout)."""
+    if x.ndim != 5:
+        raise ValueError(f"conv3d expects (B,X,Y,Z,C) input, got shape {x.shape}")
+    if x.shape[-1] != kernel.shape[3]:
+        raise ValueError(f"conv3d: input has {x.shape[-1]} channels, kernel expects {kernel.shape[3]}")
+    strides = _triple(strides, "strides")
+    ks = tuple(kernel.shape[:3])
+    if isinstance(padding, str) and padding.upper() == "SAME" and strides != (1, 1, 1):
+        pads = tuple(_same_pads_strided(n, k, s) for n, k, s in zip(x.shape[1:4], ks, strides))
+    else:
+        pads = _pads(padding, ks)
+    return _CONV[resolve_impl(impl)](x, kernel, strides, pads)
+
+
+def conv_transpose3d(x: Array, kernel: Array, strides=2, impl: str = "auto") -> Array:
+    """Transposed conv with kernel == stride (no overlap), like nn.ConvTranspose(padding='VALID').
+
+    x (B,X,Y,Z,Cin), kernel (k,k,k,Cin,Cout) with k == stride -> (B,kX,kY,kZ,Cout). Every output
+    cell gets exactly one kernel tap: out[b, k*i+a, ...] = x[b, i, ...] @ kernel[k-1-a, ...] (the
+    tap order of flax's nn.ConvTranspose / lax.conv_transpose; PyTorch's ConvTranspose3d uses
+    kernel[a], so PyTorch weights are flipped on all three spatial axes when ported).
+    """
+    strides = _triple(strides, "strides")
+    ks = tuple(kernel.shape[:3])
+    if ks != strides:
+        raise ValueError(f"conv_transpose3d supports kernel_size == strides only, got {ks} vs {strides}")
+    if resolve_impl(impl) == "xla":
+        return lax.conv_transpose(x, kernel, strides, "VALID",
+                                  dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
+    b, nx, ny, nz, _ = x.shape
+    kx, ky, kz, _, cout = kernel.shape
+    y = jnp.einsum("nxyzc,aefco->nxayezfo", x, kernel[::-1, ::-1, ::-1])  # (B,X,kx,Y,ky,Z,kz,Cout)
+    return y.reshape(b, nx * kx, ny * ky, nz * kz, cout)
+
+
+class Conv3D(nn.Module):
+    """nn.Conv-like 3D convolution: (B,X,Y,Z,Cin) -> (B,X',Y',Z',features)."""
+
+    features: int
+    kernel_size: int | Sequence[int]
+    strides: int | Sequence[int] = 1
+    padding: Padding = "SAME"
+    use_bias: bool = True
+    kernel_init: Callable = nn.initializers.lecun_normal()
+    bias_init: Callable = nn.initializers.zeros_init()
+    dtype: Any = None
+    param_dtype: Any = jnp.float32
+    impl: str = "auto"
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        ks = _triple(self.kernel_size, "kernel_size")
+        kernel = self.param("kernel", self.kernel_init, ks + (x.shape[-1], self.features),
+                            self.param_dtype)
+        bias = (self.param("bias", self.bias_init, (self.features,), self.param_dtype)
+                if self.use_bias else None)
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        y = conv3d(x, kernel, self.strides, self.padding, self.impl)
+        return y if bias is None else y + bias
+
+
+class ConvTranspose3D(nn.Module):
+    """nn.ConvTranspose-like 3D upsampling with kernel == stride: (B,X,Y,Z,Cin) -> (B,sX,sY,sZ,features)."""
+
+    features: int
+    kernel_size: int | Sequence[int] = 2
+    strides: int | Sequence[int] = 2
+    use_bias: bool = True
+    kernel_init: Callable = nn.initializers.lecun_normal()
+    bias_init: Callable = nn.initializers.zeros_init()
+    dtype: Any = None
+    param_dtype: Any = jnp.float32
+    impl: str = "auto"
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        ks = _triple(self.kernel_size, "kernel_size")
+        kernel = self.param("kernel", self.kernel_init, ks + (x.shape[-1], self.features),
+                            self.param_dtype)
+        bias = (self.param("bias", self.bias_init, (self.features,), self.param_dtype)
+                if self.use_bias else None)
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        y = conv_transpose3d(x, kernel, self.strides, self.impl)
+        return y if bias is None else y + bias
