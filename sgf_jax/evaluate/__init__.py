@@ -1,0 +1,1 @@
+"""Evaluation: paper metrics, official HO-3D / DexYCB scores, submissions, pictures."""
