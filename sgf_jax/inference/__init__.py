@@ -1,0 +1,1 @@
+"""Inference: the exported artifact (loader + exporter), depth frames -> meshes."""

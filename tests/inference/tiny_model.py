@@ -1,0 +1,33 @@
+"""A tiny stand-in network with the HandObjectNet inference signature, for artifact tests."""
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+class TinyNet(nn.Module):
+    """(vd_pose (B,G,G,G,1), vd_shape (B,g,g,g,1)) -> cube-frame hand/object verts and keypoints."""
+
+    num_hand: int = 6
+    num_obj: int = 4
+
+    @nn.compact
+    def __call__(self, vd_pose, vd_shape):
+        x = nn.Conv(4, (3, 3, 3))(vd_pose)
+        x = nn.BatchNorm(use_running_average=True)(x)
+        x = jnp.mean(nn.relu(x), axis=(1, 2, 3))  # (B, 4)
+        y = jnp.mean(vd_shape, axis=(1, 2, 3))     # (B, 1)
+        h = jnp.concatenate([x, y], axis=-1)
+        hand = nn.tanh(nn.Dense(self.num_hand * 3)(h)).reshape(-1, self.num_hand, 3)
+        obj = nn.tanh(nn.Dense(self.num_obj * 3)(h)).reshape(-1, self.num_obj, 3)
+        return {"hand_verts": hand, "obj_verts": obj, "hand_joints": hand[:, :3], "occupancy": jax.nn.sigmoid(h)}
+
+
+def make(grid=8, seed=0):
+    """-> (infer_fn(variables, vd_pose, vd_shape), variables, hand_faces, obj_faces)."""
+    net = TinyNet()
+    g = grid // 2
+    variables = net.init(jax.random.key(seed), jnp.zeros((1, grid, grid, grid, 1)), jnp.zeros((1, g, g, g, 1)))
+    variables = jax.tree.map(np.asarray, variables)
+    infer = lambda v, a, b: net.apply(v, a, b)
+    return infer, variables, np.array([[0, 1, 2], [2, 3, 4], [3, 4, 5]]), np.array([[0, 1, 2], [1, 2, 3]])

@@ -1,0 +1,123 @@
+"""Exported artifact: equal to the in-process function, any batch size, standalone loader, refusals."""
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from sgf_jax.inference import artifact, exporter
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "inference"))
+import tiny_model  # noqa: E402
+
+G = 8
+
+
+def _inputs(b, seed=0):
+    rng = np.random.default_rng(seed)
+    return {"vd_pose": (rng.random((b, G, G, G)) < 0.2).astype(np.uint8),
+            "vd_shape": (rng.random((b, G // 2, G // 2, G // 2)) < 0.3).astype(np.uint8),
+            "center": rng.normal(size=(b, 3)).astype(np.float32) * 50 + [0, 0, 500],
+            "cube": np.full((b,), 200.0, np.float32)}
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("artifact"))
+    infer, variables, hf, of = tiny_model.make(G)
+    spec = exporter.ArtifactSpec(pose_grid=G, shape_grid=G // 2, cube_mm=200.0, hand_faces=hf, obj_faces=of,
+                                 config={"model": {"grid": G}, "name": "tiny"})
+    manifest = exporter.export_artifact(out, infer, variables, spec)
+    return out, infer, variables, manifest
+
+
+def test_manifest_contents(exported):
+    out, _, _, m = exported
+    assert m["platforms"] == ["cpu", "cuda"]
+    assert m["inputs"]["vd_pose"] == {"shape": ["b", G, G, G], "dtype": "uint8"}
+    assert m["outputs"]["hand_verts"] == {"shape": ["b", 6, 3], "dtype": "float32"}
+    assert m["output_units"]["hand_verts"].startswith("mm")
+    assert len(m["hand_faces"]) == 3 and m["versions"]["jax"] == jax.__version__
+    assert sorted(os.listdir(out)) == ["function.jax", "manifest.json", "params.npz", "sgf_artifact.py"]
+
+
+def test_exported_equals_in_process_for_unseen_batch_sizes(exported):
+    out, infer, variables, _ = exported
+    art = artifact.load(out)
+    reference = jax.jit(exporter.camera_function(infer))
+    flat = exporter.flatten_variables(variables)
+    for b in (1, 3):  # export used a symbolic batch: neither size was traced at export time
+        x = _inputs(b, seed=b)
+        got = art(x["vd_pose"], x["vd_shape"], x["center"], x["cube"])
+        want = reference(flat, x)
+        assert set(got) == set(want)
+        for k in want:
+            np.testing.assert_allclose(got[k], np.asarray(want[k]), rtol=1e-6, atol=1e-4)
+        assert got["hand_verts"].shape == (b, 6, 3)
+    # outputs are in mm around the given center: cube-frame tanh outputs lie within +-100 mm
+    assert np.all(np.abs(got["hand_verts"] - x["center"][:, None]) <= 100.0 + 1e-3)
+    with pytest.raises(artifact.ArtifactError, match="vd_pose"):
+        art(x["vd_pose"][:, :4], x["vd_shape"], x["center"])
+
+
+def test_loader_needs_no_sgf_jax(exported, tmp_path):
+    out = exported[0]
+    script = f"""
+import sys
+class Block:
+    def find_spec(self, name, path=None, target=None):
+        if name == 'sgf_jax' or name.startswith('sgf_jax.'):
+            raise ImportError('sgf_jax blocked for this test')
+sys.meta_path.insert(0, Block())
+sys.path.insert(0, {out!r})
+import numpy as np, sgf_artifact
+a = sgf_artifact.load({out!r})
+r = a(np.zeros((2, {G}, {G}, {G}), np.uint8), np.zeros((2, {G // 2}, {G // 2}, {G // 2}), np.uint8), np.zeros((2, 3)))
+assert not [m for m in sys.modules if m.startswith('sgf_jax')]
+print('OK', r['hand_verts'].shape)
+"""
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=str(tmp_path), env=env)
+    assert res.returncode == 0, res.stderr
+    assert "OK (2, 6, 3)" in res.stdout
+
+
+def _copy(src, dst):
+    import shutil
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _edit_manifest(d, fn):
+    path = os.path.join(d, "manifest.json")
+    m = json.load(open(path))
+    fn(m)
+    json.dump(m, open(path, "w"))
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda m: m.update(format_version=2), "format version 2"),
+    (lambda m: m.pop("outputs"), "missing fields \\['outputs'\\]"),
+    (lambda m: m.update(pose_grid=16), "pose_grid 16"),
+    (lambda m: m["outputs"].pop("obj_verts"), "outputs"),
+    (lambda m: m.update(format="something-else"), "expected 'sgf_jax-inference'"),
+])
+def test_mismatched_manifest_is_refused(exported, tmp_path, edit, message):
+    d = _copy(exported[0], str(tmp_path / "a"))
+    _edit_manifest(d, edit)
+    with pytest.raises(artifact.ArtifactError, match=message):
+        artifact.load(d)
+
+
+def test_foreign_params_file_is_refused(exported, tmp_path):
+    d = _copy(exported[0], str(tmp_path / "a"))
+    np.savez(os.path.join(d, "params.npz"), x=np.zeros(3))
+    with pytest.raises(artifact.ArtifactError, match="sha256"):
+        artifact.load(d)
+    with pytest.raises(artifact.ArtifactError, match="do not match manifest 'params'"):
+        artifact.load(d, check_hashes=False)
+    with pytest.raises(artifact.ArtifactError, match="no manifest.json"):
+        artifact.load(str(tmp_path))
