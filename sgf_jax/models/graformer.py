@@ -1,0 +1,244 @@
+"""GraFormer (Zhao et al., CVPR 2022) over a static mesh graph, as SPEC 4 describes it.
+
+    x (B, N, Cin) -> ChebConv(Cin -> d) -> num_layers x [GraAttention, ResChebGC] -> ChebConv(d -> Cout)
+
+The graph is any MeshGraph-like object: `senders`, `receivers` (E,) int32, `weights` (E,) float32
+entries of A_hat = D^-1/2 (A + I) D^-1/2, and `num_nodes`. The Laplacian L = I - A_hat is applied
+by sparse propagation (graph_ops.propagate), never as a dense N x N matrix.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sgf_jax.models import graph_ops
+from sgf_jax.models.common import compute_dtype, torch_cheb_xavier_normal
+
+ADJACENCIES = ("identity", "learned")
+
+dense_init = nn.initializers.xavier_uniform()
+
+
+@dataclasses.dataclass(frozen=True)
+class GraFormerConfig:
+    """Settings of one GraFormer (defaults: the paper's d=128, 5 layers, 4 heads, K=2).
+
+    in_features / out_features: per-node input / output sizes (1715 / 3 in the paper).
+    dropout: after each attention / GraphNet sub-layer (0.25 in the reference training scripts).
+    attn_dropout: on the attention probabilities; gconv_dropout: inside ResChebGC.
+    graphnet_adjacency: 'identity' (GraphNet is a plain FFN) or 'learned' (a weight per mesh edge,
+      initialised to the identity, normalised D^-1/2 |W| D^-1/2 like the official LAM_Gconv).
+    use_gcn: False turns every ChebConv into a per-node Linear (the paper's "w/o GCN").
+    use_transformer: False drops the GraAttention blocks (the paper's "w/o Transformer").
+    graph_impl: graph_ops form ('auto', 'gather', 'segment_sum', 'sorted_segment', 'dense').
+    """
+    in_features: int = 1715
+    out_features: int = 3
+    hidden: int = 128
+    num_layers: int = 5
+    num_heads: int = 4
+    cheb_k: int = 2
+    dropout: float = 0.25
+    attn_dropout: float = 0.1
+    gconv_dropout: float = 0.1
+    graphnet_adjacency: str = "identity"
+    use_gcn: bool = True
+    use_transformer: bool = True
+    graph_impl: str = "auto"
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        if self.graphnet_adjacency not in ADJACENCIES:
+            raise ValueError(f"GraFormerConfig.graphnet_adjacency must be one of {ADJACENCIES}, "
+                             f"got {self.graphnet_adjacency!r}")
+        if self.hidden % self.num_heads:
+            raise ValueError(f"GraFormerConfig.hidden={self.hidden} must be divisible by "
+                             f"num_heads={self.num_heads}")
+        if self.cheb_k < 0:
+            raise ValueError(f"GraFormerConfig.cheb_k must be >= 0, got {self.cheb_k}")
+        compute_dtype(self.dtype)
+
+
+def _edges(graph):
+    """(senders, receivers, weights, tables) of a MeshGraph-like object, as numpy / EdgeTables."""
+    w = np.asarray(graph.weights, np.float32)
+    return graph_ops.tables_of(graph), w
+
+
+class ChebConv(nn.Module):
+    """out = sum_{k=0..K} T_k(L) X W_k + b with L = I - A_hat;  (B, N, Cin) -> (B, N, Cout).
+
+    T0 = I, T1 = L, T_k = 2 L T_{k-1} - T_{k-2}. When Cin > Cout the projections X W_k come first
+    and the sum is evaluated by Clenshaw's recurrence on Cout features; otherwise the basis
+    T_k X is built on Cin features and projected in one matmul. Both use K propagations.
+    Params: 'kernel' (K+1, Cin, Cout) (official GraFormer Xavier-normal), 'bias' (Cout,).
+    """
+    features: int
+    graph: Any
+    k: int = 2
+    impl: str = "auto"
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        cin = x.shape[-1]
+        kernel = self.param("kernel", torch_cheb_xavier_normal, (self.k + 1, cin, self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        tables, w = _edges(self.graph)
+        x = x.astype(self.dtype)
+        kernel = kernel.astype(self.dtype)
+
+        def lap(v):  # L v = v - A_hat v, v (B, N, F)
+            return v - graph_ops.propagate(v, w, tables, self.impl)
+
+        if cin > self.features:
+            y = jnp.einsum("bnc,kcf->kbnf", x, kernel)  # (K+1, B, N, Cout)
+            b1 = b2 = jnp.zeros_like(y[0])
+            for k in range(self.k, 0, -1):  # Clenshaw: b_k = y_k + 2 L b_{k+1} - b_{k+2}
+                b1, b2 = y[k] + 2.0 * lap(b1) - b2, b1
+            out = y[0] + lap(b1) - b2 if self.k else y[0]
+        else:
+            terms = [x]
+            if self.k >= 1:
+                terms.append(lap(x))
+            for _ in range(2, self.k + 1):
+                terms.append(2.0 * lap(terms[-1]) - terms[-2])
+            out = jnp.einsum("kbnc,kcf->bnf", jnp.stack(terms), kernel)
+        return out + bias.astype(self.dtype)
+
+
+class NodeLinear(nn.Module):
+    """Per-node Linear standing in for a ChebConv when use_gcn is off;  (B, N, Cin) -> (B, N, Cout)."""
+    features: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        return nn.Dense(self.features, kernel_init=dense_init, dtype=self.dtype)(x)
+
+
+class LayerNorm(nn.Module):
+    """The official GraFormer LayerNorm: gamma (x - mean) / (std + eps) + beta, unbiased std."""
+    eps: float = 1e-6
+
+    @nn.compact
+    def __call__(self, x):
+        f = x.shape[-1]
+        gamma = self.param("scale", nn.initializers.ones, (f,))
+        beta = self.param("bias", nn.initializers.zeros, (f,))
+        x32 = x.astype(jnp.float32)
+        mean = x32.mean(-1, keepdims=True)
+        std = jnp.sqrt(jnp.sum((x32 - mean) ** 2, -1, keepdims=True) / max(f - 1, 1))
+        return (gamma * (x32 - mean) / (std + self.eps) + beta).astype(x.dtype)
+
+
+class MultiHeadAttention(nn.Module):
+    """Full self-attention over the nodes: Q/K/V/out Linear with bias;  (B, N, d) -> (B, N, d)."""
+    num_heads: int
+    attn_dropout: float = 0.1
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, deterministic: bool):
+        b, n, d = x.shape
+        h = self.num_heads
+        dense = lambda name: nn.Dense(d, kernel_init=dense_init, dtype=self.dtype, name=name)
+        q, k, v = (dense(nm)(x).reshape(b, n, h, d // h) for nm in ("query", "key", "value"))
+        logits = jnp.einsum("bqhc,bkhc->bhqk", q, k) / np.sqrt(d // h).astype(np.float32)
+        probs = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(self.dtype)  # (B,h,N,N)
+        probs = nn.Dropout(self.attn_dropout)(probs, deterministic=deterministic)
+        out = jnp.einsum("bhqk,bkhc->bqhc", probs, v).reshape(b, n, d)
+        return dense("out")(out)
+
+
+class GraphNet(nn.Module):
+    """GraFormer's GraphNet (the FFN slot): Linear(d->2d)(A x), ReLU, Linear(2d->d)(A h).
+
+    adjacency 'identity': A = I (a plain FFN). 'learned': A has one learned weight per graph edge
+    ('adjacency', (E,), init 1 on self-loops and 0 elsewhere = identity), normalised
+    D^-1/2 |W| D^-1/2 style: w_e / sqrt(d_r d_s), d_i = sum_{e into i} |w_e| + 1e-5.
+    """
+    graph: Any
+    adjacency: str = "identity"
+    impl: str = "auto"
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        d = x.shape[-1]
+        if self.adjacency == "identity":
+            mix = lambda v: v
+        else:
+            tables = graph_ops.tables_of(self.graph)
+            snd, rcv = tables.senders, tables.receivers
+            a = self.param("adjacency", lambda key, s: jnp.asarray((snd == rcv).astype(np.float32)),
+                           snd.shape)
+            deg = jax.ops.segment_sum(jnp.abs(a), rcv, num_segments=tables.num_nodes) + 1e-5
+            inv = jax.lax.rsqrt(deg)
+            a_norm = a * inv[rcv] * inv[snd]
+            mix = lambda v: graph_ops.propagate(v, a_norm, tables, self.impl)
+        h = nn.relu(nn.Dense(2 * d, kernel_init=dense_init, dtype=self.dtype, name="fc1")(mix(x)))
+        return nn.Dense(d, kernel_init=dense_init, dtype=self.dtype, name="fc2")(mix(h))
+
+
+class GraAttention(nn.Module):
+    """Pre-LN block: x += Drop(MHA(LN x)); x += Drop(GraphNet(LN x));  (B, N, d) -> (B, N, d)."""
+    cfg: GraFormerConfig
+    graph: Any
+
+    @nn.compact
+    def __call__(self, x, deterministic: bool):
+        cfg, dt = self.cfg, compute_dtype(self.cfg.dtype)
+        h = MultiHeadAttention(cfg.num_heads, cfg.attn_dropout, dt, name="attention")(
+            LayerNorm(name="norm1")(x), deterministic)
+        x = x + nn.Dropout(cfg.dropout)(h, deterministic=deterministic)
+        h = GraphNet(self.graph, cfg.graphnet_adjacency, cfg.graph_impl, dt, name="graphnet")(
+            LayerNorm(name="norm2")(x))
+        return x + nn.Dropout(cfg.dropout)(h, deterministic=deterministic)
+
+
+def graph_conv(cfg: GraFormerConfig, graph, features: int, name: str) -> nn.Module:
+    """A ChebConv, or a per-node Linear when cfg.use_gcn is off."""
+    dt = compute_dtype(cfg.dtype)
+    if cfg.use_gcn:
+        return ChebConv(features, graph, cfg.cheb_k, cfg.graph_impl, dt, name=name)
+    return NodeLinear(features, dt, name=name)
+
+
+class ResChebGC(nn.Module):
+    """x + G2(G1(x)), G = ChebConv -> ReLU -> Dropout;  (B, N, d) -> (B, N, d)."""
+    cfg: GraFormerConfig
+    graph: Any
+
+    @nn.compact
+    def __call__(self, x, deterministic: bool):
+        h = x
+        for i in range(2):
+            h = nn.relu(graph_conv(self.cfg, self.graph, self.cfg.hidden, f"gconv{i + 1}")(h))
+            h = nn.Dropout(self.cfg.gconv_dropout)(h, deterministic=deterministic)
+        return x + h
+
+
+class GraFormer(nn.Module):
+    """(x (B, N, Cin), train) -> (B, N, Cout) over the static `graph` (N nodes)."""
+    cfg: GraFormerConfig
+    graph: Any
+
+    @nn.compact
+    def __call__(self, x, train: bool = False):
+        cfg = self.cfg
+        n = int(self.graph.num_nodes)
+        if x.ndim != 3 or x.shape[1:] != (n, cfg.in_features):
+            raise ValueError(f"GraFormer expects (B, {n}, {cfg.in_features}), got {x.shape}")
+        det = not train
+        h = graph_conv(cfg, self.graph, cfg.hidden, "input")(x)
+        for i in range(cfg.num_layers):
+            if cfg.use_transformer:
+                h = GraAttention(cfg, self.graph, name=f"attention{i}")(h, det)
+            h = ResChebGC(cfg, self.graph, name=f"gconv{i}")(h, det)
+        return graph_conv(cfg, self.graph, cfg.out_features, "output")(h).astype(jnp.float32)
