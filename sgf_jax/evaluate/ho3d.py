@@ -14,10 +14,8 @@ from typing import Sequence
 import numpy as np
 
 from sgf_jax.evaluate import metrics
+from sgf_jax.hands.joints import CANONICAL_TO_HO3D, HO3D_TO_CANONICAL
 
-# HO-3D native -> canonical joint order (SPEC 7): canonical = native[NATIVE_TO_CANONICAL].
-NATIVE_TO_CANONICAL = np.array([0, 13, 14, 15, 16, 1, 2, 3, 17, 4, 5, 6, 18, 10, 11, 12, 19, 7, 8, 9, 20])
-CANONICAL_TO_NATIVE = np.argsort(NATIVE_TO_CANONICAL)
 OPENGL_FROM_OPENCV = np.diag([1.0, -1.0, -1.0])
 
 F_THRESHOLDS_M = (0.005, 0.015)
@@ -110,7 +108,7 @@ def to_submission_frame(joints_mm: np.ndarray, verts_mm: np.ndarray) -> tuple[np
     Returns (xyz (..., 21, 3), verts (..., 778, 3)) in HO-3D joint order, OpenGL frame, metres.
     """
     joints_mm, verts_mm = np.asarray(joints_mm, np.float64), np.asarray(verts_mm, np.float64)
-    xyz = joints_mm[..., CANONICAL_TO_NATIVE, :] @ OPENGL_FROM_OPENCV / 1000.0
+    xyz = joints_mm[..., CANONICAL_TO_HO3D, :] @ OPENGL_FROM_OPENCV / 1000.0
     return xyz, verts_mm @ OPENGL_FROM_OPENCV / 1000.0
 
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from sgf_jax.evaluate import ho3d, ho3d_score
+from sgf_jax.hands.joints import HO3D_TO_CANONICAL
 
 
 def _fixture(n=3, seed=0):
@@ -64,8 +65,7 @@ def test_to_submission_frame_order_units_opengl():
     np.testing.assert_allclose(xyz[16], joints[4] * [1, -1, -1] / 1000)  # thumb tip
     np.testing.assert_allclose(xyz[20], joints[20] * [1, -1, -1] / 1000)  # little tip
     np.testing.assert_allclose(v[0], [0.5, -0.5, -0.5])
-    np.testing.assert_array_equal(xyz[ho3d.NATIVE_TO_CANONICAL], xyz[ho3d.NATIVE_TO_CANONICAL])
-    np.testing.assert_allclose(xyz[ho3d.NATIVE_TO_CANONICAL] * [1, -1, -1] * 1000, joints)
+    np.testing.assert_allclose(xyz[HO3D_TO_CANONICAL] * [1, -1, -1] * 1000, joints)
 
 
 def test_submission_then_score_command(tmp_path):

@@ -20,7 +20,8 @@ class TinyNet(nn.Module):
         h = jnp.concatenate([x, y], axis=-1)
         hand = nn.tanh(nn.Dense(self.num_hand * 3)(h)).reshape(-1, self.num_hand, 3)
         obj = nn.tanh(nn.Dense(self.num_obj * 3)(h)).reshape(-1, self.num_obj, 3)
-        return {"hand_verts": hand, "obj_verts": obj, "hand_joints": hand[:, :3], "occupancy": jax.nn.sigmoid(h)}
+        joints = nn.tanh(nn.Dense(21 * 3)(h)).reshape(-1, 21, 3)
+        return {"hand_verts": hand, "obj_verts": obj, "hand_joints": joints, "occupancy": jax.nn.sigmoid(h)}
 
 
 def make(grid=8, seed=0):

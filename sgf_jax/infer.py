@@ -1,0 +1,52 @@
+"""Meshes from depth frames with an exported model (python -m sgf_jax.infer).
+
+    python -m sgf_jax.infer --model ARTIFACT_DIR --depth FRAME|DIR|'GLOB' \
+        --intrinsics fx,fy,cx,cy [--depth-format auto|ho3d|mm16|npy] [--center x,y,z] --out OUTDIR
+
+Writes OUTDIR/<frame>/hand.ply, object.ply, joints.json (mm, OpenCV camera frame) and preview.png,
+plus OUTDIR/summary.json. Without --center the crop center is estimated from the depth (the
+method is written to joints.json). Exit status: 0 all frames ok, 1 some failed, 2 nothing ran.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sgf_jax.infer", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", required=True, help="artifact directory written by python -m sgf_jax.export")
+    p.add_argument("--depth", required=True, help="a depth frame, a folder of frames, or a quoted glob")
+    p.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels")
+    p.add_argument("--depth-format", default="auto", help="auto (default), ho3d, mm16 or npy (mm)")
+    p.add_argument("--center", help="x,y,z crop center in mm, camera frame (default: estimated from depth)")
+    p.add_argument("--size", help="WxH every frame must have (default: the first frame's size)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--no-preview", action="store_true", help="skip preview.png")
+    a = p.parse_args(argv)
+
+    from sgf_jax.inference import artifact, frames, predict  # after parsing: --help stays fast
+
+    try:
+        center = tuple(frames.parse_floats(a.center, 3, "--center x,y,z")) if a.center else None
+        size = None
+        if a.size:
+            w, _, h = a.size.lower().partition("x")
+            if not (w.isdigit() and h.isdigit()):
+                raise ValueError(f"--size: expected WxH such as 640x480, got {a.size!r}")
+            size = (int(h), int(w))
+        settings = predict.InferSettings(depth_format=a.depth_format, center=center, size=size,
+                                         preview=not a.no_preview)
+        summary = predict.run(a.model, a.depth, a.intrinsics, a.out, settings)
+    except (artifact.ArtifactError, ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    for path, reason in summary["failed"].items():
+        print(f"failed: {reason}", file=sys.stderr)
+    print(f"{len(summary['ok'])} frame(s) written to {a.out}, {len(summary['failed'])} failed")
+    return 1 if summary["failed"] else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,166 @@
+"""Raw depth frames for inference: reading, intrinsics, the reference point, voxel grids (numpy).
+
+Depth is returned in millimetres (0 = missing). Formats: 'ho3d' (3-channel PNG, SPEC 7), 'mm16'
+(uint16 PNG in mm, DexYCB / RealSense style), 'npy' ((H, W) float array in mm), 'auto' (by file:
+.npy -> npy, 8-bit 3-channel PNG -> ho3d, 16-bit PNG -> mm16).
+"""
+from __future__ import annotations
+
+import glob
+import os
+from typing import NamedTuple
+
+import numpy as np
+from scipy import ndimage
+
+from sgf_jax.geometry import camera, voxels
+from sgf_jax.io import images
+
+FORMATS = ("auto", "ho3d", "mm16", "npy")
+IMAGE_EXTS = (".png", ".npy")
+
+
+class FrameInputError(ValueError):
+    """A frame that cannot be used for inference (the message names the file and the reason)."""
+
+
+def parse_floats(text: str, n: int, flag: str) -> np.ndarray:
+    """'a,b,c' -> (n,) float64, with an error naming the flag."""
+    try:
+        vals = [float(x) for x in str(text).replace(" ", "").split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != n or not np.all(np.isfinite(vals)):
+        raise ValueError(f"{flag}: expected {n} comma-separated numbers, got {text!r}")
+    return np.asarray(vals, np.float64)
+
+
+def intrinsics_matrix(text: str | None) -> np.ndarray:
+    """'fx,fy,cx,cy' (pixels) -> K (3, 3) float32."""
+    if not text:
+        raise ValueError("--intrinsics fx,fy,cx,cy (pixels) is required: depth cannot be back-projected without it")
+    fx, fy, cx, cy = parse_floats(text, 4, "--intrinsics fx,fy,cx,cy")
+    if fx <= 0 or fy <= 0:
+        raise ValueError(f"--intrinsics: focal lengths must be > 0, got fx={fx}, fy={fy}")
+    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float32)
+
+
+def expand_inputs(spec: str) -> list[str]:
+    """A file, a folder (its .png / .npy files) or a glob -> sorted list of paths."""
+    if os.path.isdir(spec):
+        paths = [os.path.join(spec, f) for f in sorted(os.listdir(spec)) if f.lower().endswith(IMAGE_EXTS)]
+    elif any(ch in spec for ch in "*?["):
+        paths = sorted(p for p in glob.glob(spec) if os.path.isfile(p))
+    else:
+        paths = [spec]
+    if not paths:
+        raise ValueError(f"--depth {spec!r}: no depth frames found (expected a file, a folder of .png/.npy, or a glob)")
+    return paths
+
+
+def read_depth(path: str, fmt: str = "auto", expected_hw: tuple[int, int] | None = None) -> np.ndarray:
+    """Read one depth frame -> (H, W) float32 mm. Raises FrameInputError naming the file."""
+    if fmt not in FORMATS:
+        raise ValueError(f"--depth-format: expected one of {FORMATS}, got {fmt!r}")
+    if not os.path.isfile(path):
+        raise FrameInputError(f"{path}: file not found")
+    if fmt == "auto":
+        fmt = "npy" if path.lower().endswith(".npy") else None
+    try:
+        if fmt == "npy":
+            try:
+                depth = np.load(path, allow_pickle=False)
+            except (OSError, ValueError) as e:
+                raise FrameInputError(f"{path}: not a readable .npy array ({e})") from None
+            if depth.ndim != 2 or not np.issubdtype(depth.dtype, np.number):
+                raise FrameInputError(f"{path}: expected an (H, W) numeric depth array in mm, got {depth.shape} {depth.dtype}")
+            depth = depth.astype(np.float32)
+            if expected_hw is not None and depth.shape != tuple(expected_hw):
+                raise FrameInputError(f"{path}: depth is {depth.shape[1]}x{depth.shape[0]} (WxH), expected "
+                                      f"{expected_hw[1]}x{expected_hw[0]}")
+        elif fmt == "ho3d":
+            depth = images.read_ho3d_depth(path, expected_hw)
+        elif fmt == "mm16":
+            depth = images.read_uint16_depth(path, expected_hw)
+        else:  # auto, PNG: decide by mode
+            arr = images.read_png(path, expected_hw)
+            if arr.ndim == 3 and arr.dtype == np.uint8:
+                depth = images.decode_ho3d_depth(arr)
+            elif arr.ndim == 2 and arr.dtype in (np.uint16, np.int32):
+                depth = arr.astype(np.float32)
+            else:
+                raise FrameInputError(f"{path}: cannot tell the depth format of a {arr.dtype} image of shape "
+                                      f"{arr.shape}; pass --depth-format ho3d|mm16|npy")
+    except images.ImageFormatError as e:
+        raise FrameInputError(str(e)) from None
+    if not np.any(np.isfinite(depth) & (depth > 0)):
+        raise FrameInputError(f"{path}: no valid depth (every pixel is 0 or not finite)")
+    return depth
+
+
+def check_intrinsics_fit(K: np.ndarray, hw: tuple[int, int], path: str) -> None:
+    """The principal point must lie inside the image, else K belongs to another resolution."""
+    h, w = hw
+    if not (0 <= K[0, 2] <= w and 0 <= K[1, 2] <= h):
+        raise FrameInputError(f"{path}: principal point ({K[0, 2]:g}, {K[1, 2]:g}) lies outside the "
+                              f"{w}x{h} image; the intrinsics belong to another resolution")
+
+
+class Center(NamedTuple):
+    """The reference point (mm, camera frame) and how it was obtained."""
+
+    xyz: np.ndarray
+    how: str
+
+
+def estimate_center(depth_mm: np.ndarray, K: np.ndarray, cube_mm: float, near_percentile: float = 1.0,
+                    min_blob: int = 50, push_back_mm: float = 20.0, iterations: int = 2) -> Center:
+    """Estimate the crop center from depth alone: the nearest depth blob's robust centroid.
+
+    1. z_near = the near_percentile-th percentile of valid depth (robust to a few flying pixels);
+    2. the slab z_near .. z_near + cube_mm, split into 8-connected pixel blobs; keep the largest;
+    3. center = per-axis median of its back-projected points, z pushed back by push_back_mm (depth
+       sees only the front surfaces of hand and object);
+    4. `iterations` times: the same median over all points inside the cube around the center.
+    """
+    valid = np.isfinite(depth_mm) & (depth_mm > 0)
+    if not valid.any():
+        raise FrameInputError("no valid depth pixels to estimate the reference point from")
+    z_near = float(np.percentile(depth_mm[valid], near_percentile))
+    slab = valid & (depth_mm <= z_near + cube_mm)
+    labels, n = ndimage.label(slab, structure=np.ones((3, 3), bool))
+    sizes = np.bincount(labels.ravel(), minlength=n + 1)[1:]
+    if n == 0 or sizes.max() < min_blob:
+        raise FrameInputError(f"no depth blob of at least {min_blob} pixels within {cube_mm:g} mm of the "
+                              f"nearest depth {z_near:.0f} mm; pass --center x,y,z")
+    blob = labels == (np.argmax(sizes) + 1)
+    pts = camera.depth_to_points(np.where(blob, depth_mm, 0.0), K)  # (N, 3) mm
+    c = np.median(pts, axis=0) + [0.0, 0.0, push_back_mm]
+    all_pts = camera.depth_to_points(depth_mm, K)
+    for _ in range(iterations):
+        inside = np.all(np.abs(all_pts - c) < cube_mm / 2, axis=1)
+        if inside.sum() < min_blob:
+            break
+        c = np.median(all_pts[inside], axis=0) + [0.0, 0.0, push_back_mm]
+    how = (f"estimated from depth: median of the largest 8-connected blob within {cube_mm:g} mm behind "
+           f"the {near_percentile:g}th-percentile depth ({z_near:.0f} mm), {iterations} refinement(s) "
+           f"over the points inside the cube, z pushed back {push_back_mm:g} mm")
+    return Center(np.asarray(c, np.float32), how)
+
+
+class Grids(NamedTuple):
+    """Occupancy grids of one frame: vd_pose (G, G, G) uint8, vd_shape (g, g, g) uint8, points."""
+
+    vd_pose: np.ndarray
+    vd_shape: np.ndarray
+    num_points: int
+
+
+def voxel_grids(depth_mm: np.ndarray, K: np.ndarray, center: np.ndarray, cube_mm: float,
+                pose_grid: int, shape_grid: int, min_points: int = 1) -> Grids:
+    """Depth -> points -> cube crop -> binary grids (the transform chain without augmentation)."""
+    pts = voxels.crop(camera.depth_to_points(depth_mm, K), center, cube_mm)  # (N, 3) cube frame
+    if len(pts) < min_points:
+        raise FrameInputError(f"the {cube_mm:g} mm cube around {np.round(center, 1).tolist()} mm holds "
+                              f"{len(pts)} depth points (need {min_points}); check --center / --intrinsics")
+    return Grids(voxels.voxelize(pts, pose_grid), voxels.voxelize(pts, shape_grid), len(pts))

@@ -1,0 +1,106 @@
+"""python -m sgf_jax.infer on synthetic depth frames: the 4 files, and bad inputs reported per frame."""
+import json
+import os
+import sys
+
+import numpy as np
+import pytest
+
+from sgf_jax.inference import exporter, frames, predict
+from sgf_jax.io import images
+from sgf_jax import infer
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "inference"))
+import tiny_model  # noqa: E402
+
+H, W, F = 48, 64, 60.0
+INTRINSICS = f"{F},{F},{W / 2},{H / 2}"
+
+
+def synthetic_depth(z0=500.0, radius=60.0):
+    """A sphere of `radius` mm at depth z0 in front of a wall at 1500 mm, (H, W) mm."""
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    x, y = (u - W / 2) / F, (v - H / 2) / F  # ray directions (x, y, 1)
+    a = x * x + y * y + 1
+    b = -2 * z0
+    disc = b * b - 4 * a * (z0 * z0 - radius * radius)
+    t = np.where(disc >= 0, (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a), np.inf)
+    return np.where(np.isfinite(t), t, 1500.0).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("model"))
+    infer_fn, variables, hf, of = tiny_model.make(8)
+    exporter.export_artifact(out, infer_fn, variables, exporter.ArtifactSpec(8, 4, 200.0, hf, of))
+    return out
+
+
+def test_estimate_center_finds_the_near_blob():
+    depth = synthetic_depth()
+    K = frames.intrinsics_matrix(INTRINSICS)
+    c = frames.estimate_center(depth, K, 200.0)
+    assert np.allclose(c.xyz[:2], 0.0, atol=3.0)
+    assert 440.0 < c.xyz[2] < 560.0  # near the sphere (centre 500 mm), not the wall
+    assert "estimated from depth" in c.how
+
+
+def test_folder_of_frames_good_and_bad(model_dir, tmp_path):
+    src = tmp_path / "frames"
+    src.mkdir()
+    depth = synthetic_depth()
+    np.save(src / "a_npy.npy", depth)
+    images.write_ho3d_depth(src / "b_ho3d.png", depth)
+    images.write_uint16_depth(src / "c_mm16.png", depth)
+    (src / "d_corrupt.png").write_bytes(b"\x89PNG\r\n\x1a\n not really")
+    images.write_uint16_depth(src / "e_small.png", depth[:20, :30])
+    np.save(src / "f_empty.npy", np.zeros((H, W), np.float32))
+    out = tmp_path / "out"
+    summary = predict.run(model_dir, str(src), INTRINSICS, str(out), progress=False)
+    assert [os.path.basename(p) for p in summary["ok"]] == ["a_npy.npy", "b_ho3d.png", "c_mm16.png"]
+    failed = {os.path.basename(k): v for k, v in summary["failed"].items()}
+    assert "corrupt or truncated" in failed["d_corrupt.png"]
+    assert "expected 64x48" in failed["e_small.png"]
+    assert "no valid depth" in failed["f_empty.npy"]
+    for name in ("a_npy", "b_ho3d", "c_mm16"):
+        assert sorted(os.listdir(out / name)) == ["hand.ply", "joints.json", "object.ply", "preview.png"]
+    rec = json.load(open(out / "a_npy" / "joints.json"))
+    assert rec["center_source"].startswith("estimated from depth")
+    assert len(rec["hand_joints_mm"]) == 21 and rec["units"].startswith("mm")
+    import trimesh
+    mesh = trimesh.load(out / "b_ho3d" / "hand.ply", process=False)
+    assert mesh.vertices.shape == (6, 3) and mesh.faces.shape == (3, 3)
+
+
+def test_command_line_center_and_errors(model_dir, tmp_path, capsys):
+    frame = tmp_path / "f.npy"
+    np.save(frame, synthetic_depth())
+    out = tmp_path / "o"
+    assert infer.main(["--model", model_dir, "--depth", str(frame), "--intrinsics", INTRINSICS,
+                       "--center", "0,0,520", "--out", str(out)]) == 0
+    assert json.load(open(out / "f" / "joints.json"))["center_source"] == "given (--center)"
+    # a crop with no points: the center is far from every depth point
+    assert infer.main(["--model", model_dir, "--depth", str(frame), "--intrinsics", INTRINSICS,
+                       "--center", "0,0,3000", "--out", str(out), "--no-preview"]) == 1
+    assert "holds 0 depth points" in capsys.readouterr().err
+    # missing intrinsics
+    assert infer.main(["--model", model_dir, "--depth", str(frame), "--out", str(out)]) == 2
+    assert "--intrinsics fx,fy,cx,cy (pixels) is required" in capsys.readouterr().err
+    # principal point outside the image: intrinsics of another resolution
+    assert infer.main(["--model", model_dir, "--depth", str(frame), "--intrinsics", "60,60,320,240",
+                       "--out", str(out)]) == 1
+    assert "principal point" in capsys.readouterr().err
+
+
+def test_artifact_of_another_version_is_refused(model_dir, tmp_path, capsys):
+    import shutil
+    d = tmp_path / "old"
+    shutil.copytree(model_dir, d)
+    m = json.load(open(d / "manifest.json"))
+    m["format_version"] = 0
+    json.dump(m, open(d / "manifest.json", "w"))
+    frame = tmp_path / "f.npy"
+    np.save(frame, synthetic_depth())
+    assert infer.main(["--model", str(d), "--depth", str(frame), "--intrinsics", INTRINSICS, "--out",
+                       str(tmp_path / "o")]) == 2
+    assert "artifact format version 0" in capsys.readouterr().err
