@@ -1,0 +1,203 @@
+"""The grain pipeline: source -> (shuffle, shard by JAX process) -> transform in workers -> batches.
+
+    loader = make_loader(DataConfig(source="synth", split="train", batch_size=32, num_workers=2),
+                         TransformConfig(pose_grid=32, augment=True))
+    it = iter(loader)            # a BatchIterator; next(it) -> dict of (B_host, ...) numpy arrays
+    state = it.get_state()       # bytes; it.set_state(state) on a fresh iterator resumes exactly
+
+grain's DataLoader (IndexSampler + a RandomMapTransform) reads and transforms single examples in
+`num_workers` processes (0 = in the calling process). Each record's rng is derived by grain from
+(seed, epoch, record index), so an example does not depend on the worker count or on which host
+reads it. Batching happens here, in the consuming process, so that frames the transform skipped
+(too few points in the crop, `on_empty='skip'`) are dropped and *counted* (`it.stats`); batches
+always have `batch_size // process_count` examples, and the saved state is the grain state at a
+batch boundary plus the counters, so a restored iterator yields the same next batch.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from typing import Any, Mapping
+
+import grain.python as grain
+import numpy as np
+
+from sgf_jax.data import sources as sources_lib
+from sgf_jax.data.transforms import Transform, TransformConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Loader settings.
+
+    source / split / source_kwargs: `sources.make_source(source, split, **source_kwargs)`.
+    batch_size: the GLOBAL batch; each of the jax.process_count() hosts yields batch_size / count.
+    shuffle, seed: a fresh permutation per epoch from the seed; the seed also drives augmentation.
+    num_epochs: None = repeat forever (training); 1 for one pass (evaluation, prepare).
+    num_workers: grain worker processes (0 = in-process); worker_buffer_size: per worker.
+    drop_remainder: drop a last partial batch (training); False keeps it (evaluation).
+    shard_by_process: each JAX process reads its own slice of the records (multi-host).
+    """
+    source: str = "synth"
+    split: str = "train"
+    source_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    batch_size: int = 8
+    shuffle: bool = True
+    seed: int = 0
+    num_epochs: int | None = None
+    num_workers: int = 0
+    worker_buffer_size: int = 4
+    drop_remainder: bool = True
+    shard_by_process: bool = True
+
+    def __post_init__(self):
+        if self.batch_size <= 0:
+            raise ValueError(f"DataConfig.batch_size: expected > 0, got {self.batch_size}")
+        if self.num_workers < 0:
+            raise ValueError(f"DataConfig.num_workers: expected >= 0, got {self.num_workers}")
+        if self.num_epochs is not None and self.num_epochs <= 0:
+            raise ValueError(f"DataConfig.num_epochs: expected None or > 0, got {self.num_epochs}")
+
+
+def process_shard() -> tuple[int, int]:
+    """(process_index, process_count) of this JAX process (jax imported lazily)."""
+    import jax
+    return jax.process_index(), jax.process_count()
+
+
+class TransformOp(grain.RandomMapTransform):
+    """The transform chain as a grain random map (module level, so worker processes can unpickle it)."""
+
+    def __init__(self, transform: Transform):
+        self.transform = transform
+
+    def random_map(self, element, rng: np.random.Generator):
+        return self.transform(element, rng)
+
+
+class Loader:
+    """An iterable over batches; `iter(loader)` starts a fresh `BatchIterator` at the beginning."""
+
+    def __init__(self, cfg: DataConfig, tcfg: TransformConfig, source=None,
+                 shard: tuple[int, int] | None = None):
+        self.cfg, self.tcfg = cfg, tcfg
+        self.source = source if source is not None else sources_lib.make_source(
+            cfg.source, cfg.split, **dict(cfg.source_kwargs))
+        if getattr(self.source, "kind", None) == "crop" and hasattr(self.source, "cube_mm") \
+                and abs(self.source.cube_mm - tcfg.cube_mm) > 1e-6:
+            raise ValueError(f"shards were cropped with cube_mm={self.source.cube_mm}, but "
+                             f"TransformConfig.cube_mm={tcfg.cube_mm}; re-run prepare or match the config")
+        index, count = shard if shard is not None else (process_shard() if cfg.shard_by_process else (0, 1))
+        if cfg.batch_size % count:
+            raise ValueError(f"DataConfig.batch_size={cfg.batch_size} is not divisible by the "
+                             f"{count} JAX processes")
+        self.host_batch = cfg.batch_size // count
+        self.shard_options = grain.ShardOptions(shard_index=index, shard_count=count, drop_remainder=True)
+        if len(self.source) < count:
+            raise ValueError(f"source {cfg.source!r} has {len(self.source)} records, fewer than {count} hosts")
+        self.transform = Transform(tcfg, self.source.hand_faces, self.source.obj_faces,
+                                   kind=getattr(self.source, "kind", "frame"))
+        sampler = grain.IndexSampler(num_records=len(self.source), shard_options=self.shard_options,
+                                     shuffle=cfg.shuffle, num_epochs=cfg.num_epochs, seed=cfg.seed)
+        self._grain = grain.DataLoader(data_source=self.source, sampler=sampler,
+                                       operations=[TransformOp(self.transform)],
+                                       worker_count=cfg.num_workers,
+                                       worker_buffer_size=cfg.worker_buffer_size,
+                                       shard_options=self.shard_options)
+
+    def __iter__(self) -> "BatchIterator":
+        return BatchIterator(self)
+
+
+class BatchIterator:
+    """Batches of examples with exact save / restore; skipped frames counted in `stats`.
+
+    get_state() -> bytes and set_state(bytes) (the interface grain's PyGrainCheckpointHandler uses
+    for non-dataset iterators, so orbax can store it: see docs/data.md).
+    """
+
+    def __init__(self, loader: Loader):
+        self.loader = loader
+        self._it = iter(loader._grain)
+        self.stats = {"examples": 0, "skipped": 0, "nan_frames": 0, "nan_pixels": 0}
+        self.last_skip_reasons: list[str] = []
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> dict:
+        if self._it is None:
+            raise RuntimeError("BatchIterator: used after close()")
+        examples = []
+        while len(examples) < self.loader.host_batch:
+            try:
+                ex = next(self._it)
+            except StopIteration:
+                if examples and not self.loader.cfg.drop_remainder:
+                    break
+                raise
+            if "_skipped" in ex:
+                self._count_skip(ex)
+                continue
+            nan = int(ex.pop("_nan_pixels", 0))
+            self.stats["nan_frames"] += nan > 0
+            self.stats["nan_pixels"] += nan
+            examples.append(ex)
+        self.stats["examples"] += len(examples)
+        return {k: np.stack([ex[k] for ex in examples]) for k in examples[0]}
+
+    def _count_skip(self, marker):
+        self.stats["skipped"] += 1
+        reason = str(marker.get("_reason", "skipped"))
+        self.last_skip_reasons = (self.last_skip_reasons + [reason])[-10:]
+        n = self.stats["skipped"]
+        if n <= 10 or n % 100 == 0:
+            log.warning("skipped frame (%d so far): %s", n, reason)
+
+    def get_state(self) -> bytes:
+        """The position after the last batch returned, plus the counters (JSON bytes)."""
+        return json.dumps({"grain": self._it.get_state().decode(), "stats": self.stats}).encode()
+
+    def set_state(self, state: bytes) -> None:
+        s = json.loads(state.decode() if isinstance(state, (bytes, bytearray)) else state)
+        self._it.set_state(s["grain"].encode())
+        self.stats = dict(s["stats"])
+
+    def close(self) -> None:
+        """Stop the worker processes and free their shared-memory buffers (also on `with` exit)."""
+        inner = getattr(self._it, "_iterator", None)
+        if inner is not None and hasattr(inner, "close"):
+            inner.close()
+        self._it = None  # collected now, not during interpreter shutdown (grain's __del__ is noisy then)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def start_prefetch(self) -> None:
+        """Start the grain workers early (called by grain's checkpoint handler after restore)."""
+        if hasattr(self._it, "start_prefetch"):
+            self._it.start_prefetch()
+
+
+def make_loader(cfg: DataConfig, tcfg: TransformConfig, source=None, shard=None) -> Loader:
+    """The Loader for `cfg` (`source` overrides cfg.source; `shard` = (index, count) overrides JAX's)."""
+    return Loader(cfg, tcfg, source=source, shard=shard)
+
+
+def make_iterator(cfg: DataConfig, tcfg: TransformConfig, source=None, shard=None) -> BatchIterator:
+    """iter(make_loader(...))."""
+    return iter(make_loader(cfg, tcfg, source=source, shard=shard))
+
+
+def skipped_summary(it: BatchIterator) -> str:
+    """One line for logs: examples delivered, frames skipped (and why, last reason), NaN depth seen."""
+    s = it.stats
+    last = f"; last: {it.last_skip_reasons[-1]}" if it.last_skip_reasons else ""
+    return (f"{s['examples']} examples, {s['skipped']} frames skipped{last}; "
+            f"{s['nan_frames']} frames with NaN depth ({s['nan_pixels']} pixels treated as missing)")

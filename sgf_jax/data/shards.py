@@ -1,0 +1,133 @@
+"""ArrayRecord shards of crop records: a safe byte format, a writer, and the shard directory layout.
+
+Layout of a shard directory:
+  meta.json                   {format, source, split, num_records, cube_mm, center, shards: [...], ...}
+  faces.npz                   hand_faces, obj_faces (shared by every record)
+  data-00000-of-000NN.array_record, ...
+
+Record format (no pickle: a shard from elsewhere cannot run code): b'SGF1', a uint32 header length,
+a JSON header {name: [dtype, shape, offset, nbytes]} (str values as {"str": ...}), then the raw
+array bytes. `deserialize(serialize(d))` gives arrays equal bit for bit, with dtypes and shapes kept.
+"""
+from __future__ import annotations
+
+import json
+import pathlib
+import struct
+
+import numpy as np
+
+MAGIC = b"SGF1"
+FORMAT = "sgf_jax.crop.v1"
+
+
+def serialize(record: dict) -> bytes:
+    """Dict of numpy arrays / scalars / str -> bytes."""
+    header, chunks, offset = {}, [], 0
+    for name, value in record.items():
+        if isinstance(value, str):
+            header[name] = {"str": value}
+            continue
+        a = np.ascontiguousarray(value)
+        if a.dtype == object:
+            raise TypeError(f"serialize: field {name!r} has dtype object; only numeric arrays and str")
+        header[name] = [a.dtype.str, list(a.shape), offset, a.nbytes]
+        chunks.append(a.tobytes())
+        offset += a.nbytes
+    head = json.dumps(header, separators=(",", ":")).encode()
+    return b"".join([MAGIC, struct.pack("<I", len(head)), head] + chunks)
+
+
+def deserialize(data: bytes) -> dict:
+    """The inverse of `serialize` (arrays are read-only views of `data`)."""
+    if data[:4] != MAGIC:
+        raise ValueError(f"deserialize: not an sgf_jax record (magic {bytes(data[:4])!r}, expected {MAGIC!r})")
+    (n,) = struct.unpack("<I", data[4:8])
+    header = json.loads(data[8:8 + n])
+    base, out = 8 + n, {}
+    for name, spec in header.items():
+        if isinstance(spec, dict):
+            out[name] = spec["str"]
+            continue
+        dtype, shape, offset, nbytes = spec
+        a = np.frombuffer(data, dtype=np.dtype(dtype), count=int(np.prod(shape, dtype=np.int64)),
+                          offset=base + offset)
+        out[name] = a.reshape(shape) if shape else a.reshape(())[()]
+    return out
+
+
+def shard_names(num_shards: int) -> list[str]:
+    return [f"data-{i:05d}-of-{num_shards:05d}.array_record" for i in range(num_shards)]
+
+
+class ShardWriter:
+    """Writes records in order, `records_per_shard` per file; then `close(meta, faces...)`.
+
+    Usage: with ShardWriter(out_dir, num_records, records_per_shard) as w: w.write(record_dict).
+    """
+
+    def __init__(self, out_dir, num_records: int, records_per_shard: int = 1000):
+        from array_record.python.array_record_module import ArrayRecordWriter
+        self._writer_cls = ArrayRecordWriter
+        self.out = pathlib.Path(out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        if (self.out / "meta.json").exists():
+            raise FileExistsError(f"{self.out}/meta.json exists: refusing to overwrite a shard directory")
+        self.num_shards = max(1, -(-int(num_records) // int(records_per_shard)))
+        self.per_shard = int(records_per_shard)
+        self.names = shard_names(self.num_shards)
+        self.count, self._writer = 0, None
+
+    def write(self, record: dict) -> None:
+        shard = self.count // self.per_shard
+        if shard >= self.num_shards:
+            raise ValueError(f"ShardWriter: more records than the {self.num_shards * self.per_shard} planned")
+        if self.count % self.per_shard == 0:
+            self._close_writer()
+            # group_size:1 = every record its own chunk: fast random access for the sampler.
+            self._writer = self._writer_cls(str(self.out / self.names[shard]), "group_size:1")
+        self._writer.write(serialize(record))
+        self.count += 1
+
+    def _close_writer(self):
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    def close(self, meta: dict, hand_faces, obj_faces) -> None:
+        """Finish the last shard, write faces.npz and meta.json (written last: marks completion)."""
+        self._close_writer()
+        used = -(-self.count // self.per_shard) if self.count else 0
+        for name in self.names[used:]:  # fewer records than planned (skipped frames)
+            (self.out / name).unlink(missing_ok=True)
+        np.savez(self.out / "faces.npz", hand_faces=np.asarray(hand_faces, np.int32),
+                 obj_faces=np.asarray(obj_faces, np.int32))
+        meta = dict(meta, format=FORMAT, num_records=self.count, shards=self.names[:used])
+        (self.out / "meta.json").write_text(json.dumps(meta, indent=2))
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self._close_writer()
+
+
+def read_meta(path):
+    """-> (meta dict, faces {'hand_faces', 'obj_faces'}, [shard paths]); clear errors if incomplete."""
+    path = pathlib.Path(path)
+    meta_file = path / "meta.json"
+    if not meta_file.exists():
+        raise FileNotFoundError(f"{meta_file}: not found (write shards with python -m sgf_jax.data.prepare; "
+                                f"meta.json is written last, so its absence also means an unfinished run)")
+    meta = json.loads(meta_file.read_text())
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{meta_file}: format {meta.get('format')!r}, expected {FORMAT!r}")
+    with np.load(path / "faces.npz", allow_pickle=False) as f:
+        faces = {k: f[k] for k in ("hand_faces", "obj_faces")}
+    files = [path / name for name in meta["shards"]]
+    missing = [str(f) for f in files if not f.exists()]
+    if missing:
+        raise FileNotFoundError(f"{path}: shard files listed in meta.json are missing: {missing[:3]}")
+    if not files:
+        raise ValueError(f"{path}: meta.json lists no shards (0 records)")
+    return meta, faces, files

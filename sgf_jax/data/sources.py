@@ -1,0 +1,185 @@
+"""grain RandomAccessDataSources: `len(source)`, `source[i] -> record`, plus mesh metadata.
+
+Every source exposes
+- `kind`: 'frame' (records are frames, docs/interfaces.md "frames") or 'crop' (crop records from
+  `transforms.crop_frame`, as stored in shards);
+- `hand_faces (F, 3)`, `obj_faces (5120, 3)`, `hand_model_name`.
+Records are deterministic functions of the index (no hidden state), so any worker may read any index.
+
+Registry: `SOURCES` maps a name to a constructor `(split, **kwargs) -> source`. Real-dataset modules
+register themselves with `register_source` when imported; `make_source` imports the module named in
+`PLUGINS` the first time its name is asked for.
+"""
+from __future__ import annotations
+
+import importlib
+import json
+import pathlib
+from typing import Callable
+
+import numpy as np
+
+from sgf_jax.geometry import icosphere
+from sgf_jax.data import shards
+
+
+class SpheresSource:
+    """Analytic frames: a 'hand' sphere and an 'object' sphere rendered exactly (ray-sphere).
+
+    A tiny, dependency-free source for tests and benchmarks of the transform chain. Deterministic
+    from (seed, index); `split` picks the seed range ('train' 0.., 'val' 10^6.., 'test' 2*10^6..).
+    The hand mesh is an icosphere (level `hand_level`), joints are 21 points on its visible cap,
+    the object is the level-4 icosphere, corners its bounding box.
+    """
+    kind = "frame"
+    hand_model_name = "sphere"
+
+    def __init__(self, split: str = "train", num_frames: int = 1000, seed: int = 0,
+                 width: int = 160, height: int = 120, hand_level: int = 2):
+        offsets = {"train": 0, "val": 1_000_000, "test": 2_000_000}
+        if split not in offsets:
+            raise ValueError(f"SpheresSource.split: expected one of {list(offsets)}, got {split!r}")
+        self.split, self.num_frames, self.seed = split, int(num_frames), int(seed)
+        self.offset = offsets[split]
+        self.width, self.height = int(width), int(height)
+        f = 617.0 * width / 640.0
+        self.K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]], np.float32)
+        self.hand_unit, self.hand_faces = icosphere(hand_level)
+        self.obj_unit, self.obj_faces = icosphere(4)
+
+    def __len__(self) -> int:
+        return self.num_frames
+
+    def __repr__(self) -> str:  # grain checks the source of a restored state by repr
+        return (f"SpheresSource(split={self.split!r}, num_frames={self.num_frames}, seed={self.seed}, "
+                f"width={self.width}, height={self.height}, hand_faces={len(self.hand_faces)})")
+
+    def __getitem__(self, index: int) -> dict:
+        if not 0 <= index < self.num_frames:
+            raise IndexError(f"SpheresSource: index {index} out of range [0, {self.num_frames})")
+        rng = np.random.default_rng([self.seed, self.offset + int(index)])
+        hand_c = np.array([rng.uniform(-60, 60), rng.uniform(-40, 40), rng.uniform(350, 700)])
+        hand_r = rng.uniform(30, 45)
+        direction = rng.normal(size=3)
+        direction /= np.linalg.norm(direction)
+        obj_r = rng.uniform(25, 45)
+        obj_c = hand_c + direction * (hand_r + obj_r) * rng.uniform(0.9, 1.1)
+        depth = _render_spheres(self.K, self.height, self.width, [(hand_c, hand_r), (obj_c, obj_r)])
+        cap = rng.normal(size=(21, 3)) * [0.4, 0.4, 0.1] + [0, 0, -1]  # toward the camera
+        cap /= np.linalg.norm(cap, axis=1, keepdims=True)
+        lo, hi = obj_c - obj_r, obj_c + obj_r
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                            for z in (lo[2], hi[2])])
+        return {
+            "depth": depth, "K": self.K.copy(),
+            "joints": (hand_c + hand_r * cap).astype(np.float32),
+            "hand_verts": (hand_c + hand_r * self.hand_unit).astype(np.float32),
+            "obj_verts": (obj_c + obj_r * self.obj_unit).astype(np.float32),
+            "obj_corners": corners.astype(np.float32),
+            "obj_id": np.int32(index % 10), "frame_id": np.int64(self.offset + index),
+        }
+
+
+def _render_spheres(K, height, width, spheres) -> np.ndarray:
+    """Exact z-buffer depth (H, W) float32 mm of spheres [(center (3,), radius)], 0 = background."""
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)  # z = 1
+    dd = (d * d).sum(-1)
+    depth = np.full((height, width), np.inf)
+    for c, r in spheres:
+        dc = d @ np.asarray(c, np.float64)
+        disc = dc * dc - dd * (np.dot(c, c) - r * r)
+        t = (dc - np.sqrt(np.maximum(disc, 0.0))) / dd  # nearest root: z of the hit (d_z = 1)
+        depth = np.where((disc > 0) & (t > 0) & (t < depth), t, depth)
+    return np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+
+
+class SynthSource:
+    """Frames from the synthetic scene generator `sgf_jax.data.synth.SynthFrames(cfg, split)`.
+
+    `synth_config` is passed through to SynthFrames (None = its defaults); the generator is
+    deterministic from (seed, index), so this source needs no files.
+    """
+    kind = "frame"
+
+    def __init__(self, split: str = "train", synth_config=None, **kwargs):
+        from sgf_jax.data.synth import SynthFrames  # the synthetic-scenes module (issue 3, first half)
+        self.frames = SynthFrames(synth_config, split, **kwargs) if synth_config is not None or kwargs \
+            else SynthFrames(None, split)
+        self.hand_faces = np.asarray(self.frames.hand_faces)
+        self.obj_faces = np.asarray(self.frames.obj_faces)
+        self.hand_model_name = getattr(self.frames, "hand_model_name", "procedural")
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __repr__(self) -> str:  # grain checks the source of a restored state by repr
+        return f"SynthSource({self.frames!r}, len={len(self.frames)})"
+
+    def __getitem__(self, index: int) -> dict:
+        return self.frames[index]
+
+
+class ShardSource:
+    """Crop records read back from ArrayRecord shards written by `python -m sgf_jax.data.prepare`.
+
+    `path`: the shard directory (holding meta.json, faces.npz and *.array_record files).
+    `meta` gives the crop settings the shards were made with (cube_mm, center, source, split).
+    """
+    kind = "crop"
+
+    def __init__(self, split: str | None = None, path: str | None = None):
+        if path is None:
+            raise ValueError("ShardSource: 'path' (the directory written by sgf_jax.data.prepare) is required")
+        self.path = pathlib.Path(path)
+        self.meta, faces, files = shards.read_meta(self.path)
+        if split is not None and split != self.meta.get("split"):
+            raise ValueError(f"ShardSource: {self.path} holds split {self.meta.get('split')!r}, "
+                             f"asked for {split!r}")
+        self.hand_faces, self.obj_faces = faces["hand_faces"], faces["obj_faces"]
+        self.hand_model_name = self.meta.get("hand_model_name", "unknown")
+        self.cube_mm = float(self.meta["cube_mm"])
+        import grain.python as grain
+        self._records = grain.ArrayRecordDataSource([str(f) for f in files])
+        if len(self._records) != self.meta["num_records"]:
+            raise ValueError(f"ShardSource: {self.path}: shards hold {len(self._records)} records, "
+                             f"meta.json says {self.meta['num_records']}")
+
+    def __len__(self) -> int:
+        return len(self._records)
+
+    def __repr__(self) -> str:  # grain checks the source of a restored state by repr
+        return f"ShardSource(path={str(self.path)!r}, num_records={len(self._records)})"
+
+    def __getitem__(self, index: int) -> dict:
+        return shards.deserialize(self._records[index])
+
+
+SOURCES: dict[str, Callable[..., object]] = {
+    "spheres": SpheresSource,
+    "synth": SynthSource,
+    "shards": ShardSource,
+}
+
+# Modules that call register_source(...) for these names when imported (the datasets engineer's).
+PLUGINS = {"ho3d_v2": "sgf_jax.data.ho3d", "ho3d_v3": "sgf_jax.data.ho3d",
+           "dexycb_s1": "sgf_jax.data.dexycb"}
+
+
+def register_source(name: str, constructor: Callable[..., object]) -> None:
+    """Add a source constructor `(split, **kwargs) -> source` under `name`."""
+    SOURCES[name] = constructor
+
+
+def make_source(name: str, split: str, **kwargs):
+    """The source `name` for `split`; kwargs go to its constructor (e.g. root=..., path=...)."""
+    if name not in SOURCES and name in PLUGINS:
+        importlib.import_module(PLUGINS[name])
+    if name not in SOURCES:
+        raise ValueError(f"data source {name!r}: unknown; known: {sorted(set(SOURCES) | set(PLUGINS))}")
+    return SOURCES[name](split=split, **kwargs)
+
+
+def describe(source) -> str:
+    """One line naming a source and its size, for logs."""
+    return json.dumps({"source": type(source).__name__, "kind": source.kind, "len": len(source)})

@@ -1,0 +1,100 @@
+"""The grain pipeline: determinism across worker counts, exact resume, sharding, skip counting,
+and the device-side expansion."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sgf_jax.data import pipeline
+from sgf_jax.data.device import expand_batch
+from sgf_jax.data.sources import SpheresSource
+from sgf_jax.data.transforms import TransformConfig
+from sgf_jax.geometry import heatmaps, voxels
+
+TCFG = TransformConfig(pose_grid=16, augment=True, min_points=8)
+
+
+def _cfg(**kw):
+    base = dict(source="spheres", split="train", source_kwargs=dict(num_frames=12, width=64, height=48),
+                batch_size=4, seed=3, shard_by_process=False)
+    return pipeline.DataConfig(**dict(base, **kw))
+
+
+def _equal(a, b):
+    return set(a) == set(b) and all(np.array_equal(a[k], b[k]) and a[k].dtype == b[k].dtype for k in a)
+
+
+def test_same_batches_with_0_and_2_workers():
+    with pipeline.make_iterator(_cfg(num_workers=0), TCFG) as it0:
+        ref = [next(it0) for _ in range(4)]  # crosses an epoch boundary (12 records, batch 4)
+    with pipeline.make_iterator(_cfg(num_workers=2), TCFG) as it2:
+        got = [next(it2) for _ in range(4)]
+    for a, b in zip(ref, got):
+        assert _equal(a, b)
+    assert not np.array_equal(ref[0]["frame_id"], ref[3]["frame_id"])  # reshuffled per epoch
+
+
+def test_restored_iterator_yields_same_next_batch():
+    with pipeline.make_iterator(_cfg(), TCFG) as it:
+        next(it)
+        state = it.get_state()
+        expect = [next(it), next(it)]
+    with pipeline.make_iterator(_cfg(), TCFG) as fresh:
+        fresh.set_state(state)
+        assert _equal(next(fresh), expect[0]) and _equal(next(fresh), expect[1])
+        assert fresh.stats["examples"] == 12
+
+
+def test_shards_by_process_are_disjoint_and_cover():
+    ids = []
+    for index in range(2):
+        loader = pipeline.make_loader(_cfg(num_epochs=1, shuffle=False, drop_remainder=False),
+                                      TCFG, shard=(index, 2))
+        assert loader.host_batch == 2
+        ids.append(np.concatenate([b["frame_id"] for b in loader]))
+    assert not set(ids[0]) & set(ids[1])
+    assert sorted(np.concatenate(ids)) == list(range(12))
+    with pytest.raises(ValueError, match="divisible"):
+        pipeline.make_loader(_cfg(batch_size=3), TCFG, shard=(0, 2))
+
+
+class _SomeEmpty(SpheresSource):
+    """Every third frame's reference point is far from anything -> an empty crop."""
+
+    def __getitem__(self, index):
+        frame = super().__getitem__(index)
+        if index % 3 == 0:
+            frame["center"] = np.array([9000.0, 0.0, 500.0], np.float32)
+        return frame
+
+
+def test_empty_crops_skipped_and_counted_or_raise():
+    src = _SomeEmpty("train", num_frames=12, width=64, height=48)
+    cfg = _cfg(num_epochs=1, shuffle=False, drop_remainder=False)
+    skip = TransformConfig(pose_grid=16, on_empty="skip", min_points=8)
+    with pipeline.make_iterator(cfg, skip, source=src) as it:
+        batches = list(it)
+        assert [len(b["frame_id"]) for b in batches] == [4, 4]
+        assert it.stats["skipped"] == 4 and it.stats["examples"] == 8
+        assert all(i % 3 for b in batches for i in b["frame_id"])
+        assert "4 frames skipped" in pipeline.skipped_summary(it)
+    with pipeline.make_iterator(cfg, TransformConfig(pose_grid=16, min_points=8), source=src) as it:
+        with pytest.raises(Exception, match="min_points"):
+            next(it)
+
+
+def test_expand_batch_matches_numpy_dense():
+    with pipeline.make_iterator(_cfg(), TCFG) as it:
+        batch = next(it)
+    G, g = 16, 8
+    out = jax.jit(expand_batch, static_argnums=(1, 2))(batch, G, g)
+    assert out["vd_pose"].shape == (4, G, G, G, 1) and out["vd_pose"].dtype == jnp.float32
+    assert out["vox"].shape == (4, g, g, g, 2)
+    for b in range(4):
+        ref_hand = heatmaps.dense_heatmaps(batch["joints"][b], g)
+        np.testing.assert_allclose(out["hm_hand"][b], ref_hand, atol=1e-6)
+        np.testing.assert_allclose(out["hm_obj"][b], heatmaps.dense_heatmaps(batch["corners"][b], g), atol=1e-6)
+        np.testing.assert_array_equal(out["vd_pose"][b, ..., 0], voxels.unpack_bits(batch["vd_pose"][b], G))
+        np.testing.assert_array_equal(out["vox"][b, ..., 1], voxels.unpack_bits(batch["vox_obj"][b], g))
+    with pytest.raises(ValueError, match="vd_pose"):
+        expand_batch(batch, 32, 16)
