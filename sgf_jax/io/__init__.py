@@ -1,0 +1,6 @@
+"""Safe file readers: restricted unpicklers (MANO, HO-3D meta) and depth PNG codecs."""
+from sgf_jax.io.images import (HO3D_DEPTH_SCALE, HO3D_DEPTH_STEP_MM, ImageFormatError,
+                               decode_ho3d_depth, encode_ho3d_depth, read_ho3d_depth, read_png,
+                               read_uint16_depth, write_ho3d_depth, write_uint16_depth)
+from sgf_jax.io.pickles import (PickleFormatError, UnsafePickleError, load_mano_pickle,
+                                load_meta_pickle, to_numpy)
