@@ -28,11 +28,11 @@ def serialize(record: dict) -> bytes:
         if isinstance(value, str):
             header[name] = {"str": value}
             continue
-        a = np.ascontiguousarray(value)
+        a = np.asarray(value)  # (ascontiguousarray would make 0-d arrays 1-d)
         if a.dtype == object:
             raise TypeError(f"serialize: field {name!r} has dtype object; only numeric arrays and str")
         header[name] = [a.dtype.str, list(a.shape), offset, a.nbytes]
-        chunks.append(a.tobytes())
+        chunks.append(a.tobytes(order="C"))
         offset += a.nbytes
     head = json.dumps(header, separators=(",", ":")).encode()
     return b"".join([MAGIC, struct.pack("<I", len(head)), head] + chunks)

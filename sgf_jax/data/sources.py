@@ -97,24 +97,32 @@ def _render_spheres(K, height, width, spheres) -> np.ndarray:
 class SynthSource:
     """Frames from the synthetic scene generator `sgf_jax.data.synth.SynthFrames(cfg, split)`.
 
-    `synth_config` is passed through to SynthFrames (None = its defaults); the generator is
-    deterministic from (seed, index), so this source needs no files.
+    `synth_config`: a `SynthConfig`, or None for its defaults; keyword overrides (e.g. width=160,
+    num_train=100) are applied on top with dataclasses.replace. Deterministic from (seed, index),
+    so this source needs no files.
     """
     kind = "frame"
 
-    def __init__(self, split: str = "train", synth_config=None, **kwargs):
-        from sgf_jax.data.synth import SynthFrames  # the synthetic-scenes module (issue 3, first half)
-        self.frames = SynthFrames(synth_config, split, **kwargs) if synth_config is not None or kwargs \
-            else SynthFrames(None, split)
+    def __init__(self, split: str = "train", synth_config=None, **overrides):
+        import dataclasses
+        from sgf_jax.data.synth import SynthConfig, SynthFrames  # the synthetic-scenes module
+        cfg = synth_config if synth_config is not None else SynthConfig()
+        if overrides:
+            unknown = sorted(set(overrides) - {f.name for f in dataclasses.fields(cfg)})
+            if unknown:
+                raise ValueError(f"SynthSource: unknown SynthConfig fields {unknown}")
+            cfg = dataclasses.replace(cfg, **overrides)
+        self.synth_config, self.split = cfg, split
+        self.frames = SynthFrames(cfg, split)
         self.hand_faces = np.asarray(self.frames.hand_faces)
         self.obj_faces = np.asarray(self.frames.obj_faces)
-        self.hand_model_name = getattr(self.frames, "hand_model_name", "procedural")
+        self.hand_model_name = getattr(self.frames, "hand_model_name", cfg.hand_model)
 
     def __len__(self) -> int:
         return len(self.frames)
 
     def __repr__(self) -> str:  # grain checks the source of a restored state by repr
-        return f"SynthSource({self.frames!r}, len={len(self.frames)})"
+        return f"SynthSource(split={self.split!r}, {self.synth_config!r})"
 
     def __getitem__(self, index: int) -> dict:
         return self.frames[index]

@@ -1,0 +1,143 @@
+"""Write ArrayRecord shards of crop records: `python -m sgf_jax.data.prepare`.
+
+    python -m sgf_jax.data.prepare --source synth --split train --num 10000 --out /tmp/shards/train \\
+        [--cube-mm 200] [--num-workers 2] [--records-per-shard 1000] [--arg width=320 ...]
+
+What is stored: the output of the augmentation-independent first stage of the transform chain
+(`transforms.crop_frame`: the points inside the cube as int16 cube-frame coordinates plus the
+targets in the cube frame), not finished examples. Training still needs augmentation, which acts
+on the points and the meshes, so finished (voxelised) examples could not be augmented; raw frames
+would repeat the back-projection and carry 640 x 480 depth images (1.2 MB) instead of ~100 KB.
+The grids are not fixed at prepare time: the same shards serve the tiny (32/16) and paper (88/44)
+configs. Only cube_mm and the reference-point rule are baked in (recorded in meta.json and checked
+by the loader).
+"""
+from __future__ import annotations
+
+import argparse
+import ast
+import sys
+
+import grain.python as grain
+from tqdm import tqdm
+
+from sgf_jax.data import shards, sources
+from sgf_jax.data.transforms import EmptyCropError, TransformConfig, crop_frame, skip_marker
+
+
+class _Prefix:
+    """The first `n` records of a source (picklable for grain workers)."""
+
+    def __init__(self, source, n: int):
+        self.source, self.n = source, n
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, index):
+        return self.source[index]
+
+    def __repr__(self):
+        return f"_Prefix({self.source!r}, {self.n})"
+
+
+class CropOp(grain.MapTransform):
+    """frame -> crop record, or a skip marker for an empty crop (module level: picklable)."""
+
+    def __init__(self, cfg: TransformConfig):
+        self.cfg = cfg
+
+    def map(self, frame):
+        if "_skipped" in frame:
+            return frame
+        try:
+            return crop_frame(frame, self.cfg)
+        except EmptyCropError as e:
+            if self.cfg.on_empty == "skip":
+                return skip_marker(frame.get("frame_id"), str(e))
+            raise
+
+
+def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = TransformConfig(on_empty="skip"),
+            num_workers: int = 0, records_per_shard: int = 1000, meta: dict | None = None,
+            progress: bool = True) -> dict:
+    """Crop the first `num` frames of `source` into shards under `out_dir`; -> the written meta.json dict.
+
+    Frames are written in index order; empty crops are skipped (counted in meta['skipped']) or raise,
+    by cfg.on_empty.
+    """
+    if getattr(source, "kind", "frame") != "frame":
+        raise ValueError(f"prepare: source {source!r} does not yield frames (kind={source.kind!r})")
+    n = len(source) if num is None else int(num)
+    if not 0 < n <= len(source):
+        raise ValueError(f"prepare: --num {num}: expected 1..{len(source)} (the source's length)")
+    sampler = grain.IndexSampler(num_records=n, shard_options=grain.NoSharding(), shuffle=False,
+                                 num_epochs=1, seed=0)
+    loader = grain.DataLoader(data_source=_Prefix(source, n), sampler=sampler, operations=[CropOp(cfg)],
+                              worker_count=num_workers, shard_options=grain.NoSharding())
+    skipped, reasons, nan_frames = 0, [], 0
+    with shards.ShardWriter(out_dir, n, records_per_shard) as writer:
+        bar = tqdm(loader, total=n, desc=f"prepare {out_dir}", unit="frame", disable=not progress)
+        for record in bar:
+            if "_skipped" in record:
+                skipped += 1
+                reasons = (reasons + [str(record.get("_reason"))])[-5:]
+                bar.set_postfix(skipped=skipped)
+                continue
+            nan_frames += int(record["_nan_pixels"]) > 0
+            writer.write(record)
+        info = dict(meta or {}, cube_mm=cfg.cube_mm, center=cfg.center, min_points=cfg.min_points,
+                    skipped=skipped, skip_reasons=reasons, nan_frames=nan_frames, num_frames_read=n,
+                    hand_model_name=getattr(source, "hand_model_name", "unknown"))
+        writer.close(info, source.hand_faces, source.obj_faces)
+    return shards.read_meta(out_dir)[0]
+
+
+def _parse_args(argv):
+    p = argparse.ArgumentParser(prog="python -m sgf_jax.data.prepare", description=__doc__.split("\n")[0])
+    p.add_argument("--source", required=True, help=f"a frame source: {sorted(sources.SOURCES)} or a plugin")
+    p.add_argument("--split", default="train")
+    p.add_argument("--num", type=int, default=None, help="first N frames (default: all)")
+    p.add_argument("--out", required=True, help="output directory (must not hold shards already)")
+    p.add_argument("--cube-mm", type=float, default=200.0)
+    p.add_argument("--center", default="auto", choices=["auto", "wrist_corners", "frame"])
+    p.add_argument("--min-points", type=int, default=TransformConfig.min_points)
+    p.add_argument("--on-empty", default="skip", choices=["skip", "raise"])
+    p.add_argument("--num-workers", type=int, default=0)
+    p.add_argument("--records-per-shard", type=int, default=1000)
+    p.add_argument("--arg", action="append", default=[], metavar="KEY=VALUE",
+                   help="source constructor argument (Python literal or string), repeatable")
+    return p.parse_args(argv)
+
+
+def _source_kwargs(pairs):
+    out = {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise SystemExit(f"--arg {pair!r}: expected KEY=VALUE")
+        k, v = pair.split("=", 1)
+        try:
+            out[k] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            out[k] = v
+    return out
+
+
+def main(argv=None) -> int:
+    args = _parse_args(sys.argv[1:] if argv is None else argv)
+    kwargs = _source_kwargs(args.arg)
+    source = sources.make_source(args.source, args.split, **kwargs)
+    cfg = TransformConfig(cube_mm=args.cube_mm, center=args.center, min_points=args.min_points,
+                          on_empty=args.on_empty)
+    meta = prepare(source, args.out, args.num, cfg, num_workers=args.num_workers,
+                   records_per_shard=args.records_per_shard,
+                   meta={"source": args.source, "split": args.split, "source_kwargs": repr(kwargs),
+                         "source_repr": repr(source)})
+    print(f"wrote {meta['num_records']} records in {len(meta['shards'])} shards to {args.out}; "
+          f"{meta['skipped']} frames skipped (too few points in the crop), "
+          f"{meta['nan_frames']} frames had NaN depth (treated as missing)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
