@@ -1,0 +1,26 @@
+"""show: the picture is written, and its heatmap peaks agree with the joints."""
+import numpy as np
+
+from sgf_jax.data import show
+from sgf_jax.data.sources import SpheresSource
+from sgf_jax.data.transforms import Transform, TransformConfig
+from sgf_jax.geometry import voxels
+
+
+def test_heatmap_peaks_within_half_a_cell_of_the_joints():
+    src = SpheresSource("train", num_frames=2, width=64, height=48)
+    cfg = TransformConfig(pose_grid=16, min_points=8)
+    ex = Transform(cfg, src.hand_faces, src.obj_faces)(src[0])
+    peaks = show.heatmap_peaks(ex["hm_hand_factors"], cfg.g)
+    inside = np.all(np.abs(ex["joints"]) < 1, axis=-1)
+    assert np.abs(peaks - voxels.to_grid(ex["joints"], cfg.g))[inside].max() <= 0.5 + 1e-6
+
+
+def test_show_cli_writes_png(tmp_path):
+    out = tmp_path / "frame.png"
+    rc = show.main(["--source", "spheres", "--index", "1", "--out", str(out), "--grid", "16",
+                    "--augment", "--arg", "width=64", "--arg", "height=48", "--arg", "num_frames=4"])
+    assert rc == 0
+    from PIL import Image
+    img = np.asarray(Image.open(out))
+    assert img.shape[0] > 400 and img.shape[1] > 800 and img.std() > 1  # a drawn figure, not blank
