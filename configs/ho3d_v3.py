@@ -1,0 +1,26 @@
+"""HO-3D v3 (licensed download; see SPEC 7): the paper's settings.
+
+Command:
+  python -m sgf_jax.train --config configs/ho3d_v3.py --config.data.root=/data/HO3D_v3 \
+      --config.data.mano_path=/data/mano/MANO_RIGHT.pkl --workdir runs/ho3d_v3
+  variants: ':full' (default, refinement on) or any ablation row (':no_vd', ':no_fv',
+  ':no_voxel_shape', ':no_gcn', ':no_transformer', ':hand_only', ':hand_only_refine',
+  ':no_refine', ':contact').
+Should reach (paper Table 1, HO-3D v3 evaluation split): hand J err 2.15 cm / V err 2.09 cm
+(hand-object, with refinement); hand only 1.99 / 1.94 cm. Score the evaluation split with
+python -m sgf_jax.evaluate --workdir runs/ho3d_v3 --ho3d-submission OUT (the official server).
+"""
+
+import common
+
+
+def get_config(variant: str = "full"):
+    c = common.base(88, 44)
+    c.data.source = "ho3d_v3"
+    c.data.hand_model = "mano"
+    c.data.train_split = "train"
+    c.data.val_split = "valid"
+    c.data.num_train = 83_325
+    c.data.image_height = 480
+    c.data.image_width = 640
+    return common.apply_ablation(c, variant or "full")

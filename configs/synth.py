@@ -1,0 +1,55 @@
+"""Synthetic hand-object scenes (built in, no download): the default training config.
+
+Commands:
+  python -m sgf_jax.train                                   # = --config configs/synth.py:tiny
+  python -m sgf_jax.train --config configs/synth.py:paper --workdir runs/synth_paper
+  python -m sgf_jax.train --config configs/synth.py:paper,no_gcn   # any ablation of common.ABLATIONS
+
+Variants:
+  tiny  (default) 32^3 input, 16^3 heatmaps / shapes, a narrow GraFormer, an icosphere-2 object,
+        a small depth image; both stages in about 15 minutes on a 2-core CPU. Should reach a
+        hand J err (PoseNet) clearly below the mean-pose baseline it prints next to it on the
+        held-out split of unseen objects.
+  paper the paper's sizes (88^3 / 44^3, sphere 2562, d=128 x 5 layers, refinement on), for a GPU.
+Append ',ABLATION' for an ablation row (no_vd, no_fv, no_voxel_shape, no_gcn, no_transformer,
+hand_only, hand_only_refine, no_refine, contact).
+"""
+
+import common
+
+
+def get_config(variant: str = "tiny"):
+    size, ablation = common.split_variant(variant, "tiny")
+    if size == "paper":
+        c = common.base(88, 44)
+        c.data.batch_size = 32
+        c.eval.batch_size = 32
+    elif size == "tiny":
+        c = common.base(32, 16)
+        c.data.batch_size = 4
+        c.data.num_train = 20_000
+        c.data.num_val = 256
+        c.data.workers = 0
+        c.data.image_height = 120
+        c.data.image_width = 160
+        c.data.sphere_level = 2
+        c.model.posenet.width = 0.5
+        c.model.voxelnet.width = 0.5
+        c.model.graformer.hidden = 64
+        c.model.graformer.num_layers = 2
+        c.model.graformer.num_heads = 4
+        c.model.graformer.dropout = 0.0
+        c.model.shape.fv_features = 64
+        c.model.shape.shape_features = 32
+        c.train.pose_steps = 300
+        c.train.shape_steps = 200
+        c.train.log_every = 25
+        c.train.checkpoint_every = 100
+        c.eval.batch_size = 8
+        c.eval.num_batches = 8
+        c.eval.baseline_batches = 8
+    else:
+        raise ValueError(f"configs/synth.py: unknown variant {size!r} (valid: tiny, paper, "
+                         f"optionally with ',ABLATION': {sorted(common.ABLATIONS)})")
+    c.data.source = "synth"
+    return common.apply_ablation(c, ablation)

@@ -1,0 +1,161 @@
+"""One orbax CheckpointManager per workdir: train state + grain iterator state + metadata (STYLE 6).
+
+Layout: ``WORKDIR/checkpoints/<step>/{state, data, meta}``. orbax writes each step into a
+temporary directory and renames it when complete, so a killed save leaves only a
+``*.orbax-checkpoint-tmp-*`` directory: it is never listed as a step, is reported and deleted
+when the manager opens. A step directory that still fails to restore is reported and the
+next older step is used. ``meta`` holds the stage that wrote it and the run's config (JSON).
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import shutil
+from pathlib import Path
+from typing import Any
+
+import grain
+import jax
+import ml_collections
+import orbax.checkpoint as ocp
+
+log = logging.getLogger(__name__)
+
+TMP_MARKER = ".orbax-checkpoint-tmp"
+
+
+def checkpoint_dir(workdir: str | Path) -> Path:
+    return Path(workdir).resolve() / "checkpoints"
+
+
+def unfinished(directory: Path) -> list[Path]:
+    """Temporary directories of saves that never finished (killed mid-write)."""
+    if not directory.is_dir():
+        return []
+    return sorted(p for p in directory.iterdir() if TMP_MARKER in p.name)
+
+
+class Checkpointer:
+    """Saves / restores (TrainState, grain iterator, meta) at global steps, keeping the last ``keep``."""
+
+    def __init__(self, workdir: str | Path, keep: int = 3, async_save: bool = False):
+        self.directory = checkpoint_dir(workdir)
+        stale = unfinished(self.directory)
+        if stale and jax.process_index() == 0:
+            log.warning("ignoring %d unfinished checkpoint write(s) in %s: %s", len(stale),
+                        self.directory, ", ".join(p.name for p in stale))
+        self.ignored = [p.name for p in stale]
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=keep, create=True, cleanup_tmp_directories=True,
+            enable_async_checkpointing=async_save)
+        self.manager = ocp.CheckpointManager(self.directory, options=options,
+                                             item_names=("state", "data", "meta"))
+
+    def steps(self) -> list[int]:
+        return sorted(self.manager.all_steps())
+
+    def latest_step(self) -> int | None:
+        steps = self.steps()
+        return steps[-1] if steps else None
+
+    def save(self, step: int, state: Any, data_iter: Any, meta: dict) -> None:
+        args = {"state": ocp.args.StandardSave(state), "meta": ocp.args.JsonSave(meta)}
+        if data_iter is not None:
+            args["data"] = grain.checkpoint.CheckpointSave(data_iter)
+        self.manager.save(step, args=ocp.args.Composite(**args), force=True)
+
+    def wait(self) -> None:
+        self.manager.wait_until_finished()
+
+    def read_meta(self, step: int) -> dict:
+        out = self.manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+        return dict(out["meta"])
+
+    def restore(self, step: int, abstract_state: Any, data_iter: Any) -> Any:
+        """The TrainState saved at ``step`` (shaped/sharded like ``abstract_state``); the
+        iterator ``data_iter`` is set to its saved position in place."""
+        args = {"state": ocp.args.StandardRestore(abstract_state)}
+        if data_iter is not None:
+            args["data"] = grain.checkpoint.CheckpointRestore(data_iter)
+        out = self.manager.restore(step, args=ocp.args.Composite(**args))
+        return out["state"]
+
+    def restore_latest_good(self, restore_fn) -> tuple[int, Any] | None:
+        """Try ``restore_fn(step)`` from the newest step down. A step that fails is reported and
+        renamed ``<step>.damaged`` (kept for inspection, out of the way of the re-save)."""
+        damaged = []
+        found = None
+        for step in reversed(self.steps()):
+            try:
+                found = step, restore_fn(step)
+                break
+            except Exception as err:  # noqa: BLE001 - a damaged step is reported, then skipped
+                log.error("checkpoint step %d in %s cannot be restored (%s: %s); trying an "
+                          "older one", step, self.directory, type(err).__name__,
+                          str(err).splitlines()[0][:300])
+                damaged.append(step)
+        if found is not None and damaged and jax.process_index() == 0:
+            for step in damaged:
+                src = self.directory / str(step)
+                if src.is_dir():
+                    dst = self.directory / f"{step}.damaged"
+                    shutil.rmtree(dst, ignore_errors=True)
+                    src.rename(dst)
+                    log.error("moved damaged checkpoint %s to %s", src, dst.name)
+                self.ignored.append(str(step))
+        if damaged:
+            if jax.process_count() > 1:
+                from jax.experimental import multihost_utils
+                multihost_utils.sync_global_devices("checkpoint_damaged_moved")
+            self.manager.reload()
+        return found
+
+    def close(self) -> None:
+        self.manager.wait_until_finished()
+        self.manager.close()
+
+
+def restore_raw(workdir: str | Path, step: int | None = None) -> tuple[int, dict, dict]:
+    """(step, meta, state as nested dicts of numpy arrays) of a workdir's latest good checkpoint."""
+    directory = checkpoint_dir(workdir)
+    if not directory.is_dir():
+        raise FileNotFoundError(f"no checkpoints in {directory} (train first: python -m sgf_jax.train "
+                                f"--workdir {workdir})")
+    options = ocp.CheckpointManagerOptions(read_only=True)
+    with ocp.CheckpointManager(directory, options=options,
+                               item_names=("state", "data", "meta")) as manager:
+        steps = sorted(manager.all_steps()) if step is None else [step]
+        if not steps:
+            raise FileNotFoundError(f"{directory} holds no finished checkpoint")
+        errors = []
+        for s in reversed(steps):
+            try:
+                meta = manager.restore(s, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+                item_meta = manager.item_metadata(s)["state"]
+                target = jax.tree.map(_numpy_restore_arg, item_meta)
+                state = manager.restore(s, args=ocp.args.Composite(
+                    state=ocp.args.PyTreeRestore(restore_args=target)))["state"]
+                return s, dict(meta), state
+            except Exception as err:  # noqa: BLE001
+                errors.append(f"step {s}: {type(err).__name__}: {err}")
+        raise RuntimeError(f"no checkpoint in {directory} could be restored: " + "; ".join(errors))
+
+
+def _numpy_restore_arg(leaf_meta: Any) -> ocp.RestoreArgs:
+    import numpy as np
+    return ocp.RestoreArgs(restore_type=np.ndarray)
+
+
+def restore_for_inference(workdir: str | Path, step: int | None = None
+                          ) -> tuple[ml_collections.ConfigDict, dict]:
+    """The run's config and model variables ``{'params', 'batch_stats'}`` (numpy arrays) from the
+    latest good checkpoint of ``workdir`` (or ``step``). Works on any device count."""
+    _, meta, state = restore_raw(workdir, step)
+    config = ml_collections.ConfigDict(meta["config"])
+    variables = {"params": state["params"], "batch_stats": state.get("batch_stats", {})}
+    return config, variables
+
+
+def is_step_dir(name: str) -> bool:
+    return re.fullmatch(r"\d+", name) is not None

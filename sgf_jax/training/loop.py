@@ -1,0 +1,315 @@
+"""``train_and_evaluate(config, workdir)``: both stages, resumable, sharded, observable.
+
+The loop asks a *task* (``sgf_jax.training.task``) for the model-specific parts: variables
+init, the stage loss, per-example validation errors, data iterators and the picture. Everything
+else lives here: mesh, TrainState, optimizer per stage, checkpoint / resume, signal handling,
+NaN stop, progress lines, metrics.jsonl, final validation.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from sgf_jax import config as config_lib
+from sgf_jax.training import checkpointing, optim, sharding as sharding_lib, step as step_lib
+from sgf_jax.training.metrics import MetricsWriter
+from sgf_jax.training.state import TrainState, create_state, parameter_overview, split_params
+
+log = logging.getLogger("sgf_jax.train")
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss or gradients became NaN/inf; the message names the step and the last checkpoint."""
+
+
+class _StopFlag:
+    """SIGTERM / SIGINT -> save a checkpoint at the next step boundary and return."""
+
+    def __init__(self):
+        self.signum = 0
+        self._old = {}
+
+    def __enter__(self):
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                self._old[sig] = signal.signal(sig, self._handle)
+            except ValueError:  # not the main thread: no handlers
+                pass
+        return self
+
+    def _handle(self, signum, frame):
+        if self.signum and signum == signal.SIGINT:
+            raise KeyboardInterrupt  # a second Ctrl-C stops at once
+        self.signum = signum
+
+    def __exit__(self, *exc):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+    def requested(self) -> bool:
+        flag = np.asarray([self.signum != 0], np.int32)
+        if jax.process_count() > 1:  # any process signalled -> all stop at the same step
+            from jax.experimental import multihost_utils
+            flag = multihost_utils.process_allgather(flag)
+        return bool(np.any(flag))
+
+
+def setup_logging(level: int = logging.INFO) -> None:
+    """Our progress lines on stdout; orbax / absl chatter only from WARNING up."""
+    logging.basicConfig(level=level, format="%(asctime)s %(message)s", datefmt="%H:%M:%S",
+                        stream=sys.stdout, force=True)
+    for name in ("absl", "orbax", "jax", "grain"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+
+
+def _fmt_time(seconds: float) -> str:
+    seconds = int(max(0, seconds))
+    h, rem = divmod(seconds, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
+
+
+def _abstract_state(task, tx, trained, variables_shape, sharding) -> TrainState:
+    """ShapeDtypeStructs (with replicated shardings) of a TrainState for restoring."""
+    shapes = jax.eval_shape(lambda v: create_state(v, tx, trained, jax.random.PRNGKey(0)),
+                            variables_shape)
+    repl = sharding.replicated
+    return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=repl), shapes)
+
+
+def _init_from(variables: dict, source_workdir: str, modules: tuple[str, ...]) -> dict:
+    """Replace top-level ``modules`` (all shared ones when empty) by another run's checkpoint."""
+    _, src = checkpointing.restore_for_inference(source_workdir)
+    names = modules or tuple(k for k in variables["params"] if k in src["params"])
+    if not names:
+        raise ValueError(f"train.init_from={source_workdir!r} shares no module with this model "
+                         f"({sorted(variables['params'])} vs {sorted(src['params'])})")
+    out = {"params": dict(variables["params"]), "batch_stats": dict(variables["batch_stats"])}
+    for name in names:
+        for coll in ("params", "batch_stats"):
+            if name not in variables[coll]:
+                continue
+            if name not in src[coll]:
+                raise ValueError(f"train.init_from: {source_workdir} has no {coll}/{name}")
+            want = jax.tree.map(lambda x: (x.shape, str(x.dtype)), variables[coll][name])
+            got = jax.tree.map(lambda x: (x.shape, str(x.dtype)), src[coll][name])
+            if want != got:
+                raise ValueError(f"train.init_from: {coll}/{name} in {source_workdir} has other "
+                                 f"shapes than this config's model (different sizes?)")
+            out[coll][name] = jax.tree.map(jnp.asarray, src[coll][name])
+    log.info("initialised %s from %s", ", ".join(names), source_workdir)
+    return out
+
+
+def _summary(acc: dict[str, list[float]]) -> dict[str, float]:
+    return {k: float(np.mean(v)) for k, v in acc.items() if v}
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *, task: Any = None
+                       ) -> dict[str, Any]:
+    """Train every stage of ``config.train.stages`` in ``workdir`` (resuming from its latest
+    checkpoint if any), then validate. Returns the final metrics dict ('status' says how it ended:
+    'done' or 'preempted'). Raises NonFiniteLossError on a NaN/inf loss."""
+    workdir = Path(workdir)
+    is_main = jax.process_index() == 0
+    if is_main:
+        workdir.mkdir(parents=True, exist_ok=True)
+        (workdir / "config.json").write_text(config.to_json(indent=2))
+    dur = config_lib.durations(config)
+    sharding = sharding_lib.Sharding.create()
+    local_bs = sharding.check_batch_size(config.data.batch_size)
+    if task is None:
+        from sgf_jax.training.task import build_task  # the real models, imported lazily
+        task = build_task(config)
+    optim_cfg = config_lib.view(optim.OptimConfig, config.optim)
+    writer = MetricsWriter(workdir, enabled=is_main)
+    ckpt = checkpointing.Checkpointer(workdir, keep=config.train.keep_checkpoints,
+                                      async_save=config.train.async_checkpoint)
+    log.info("devices: %d x %s over %d process(es); global batch %d (%d per process)",
+             jax.device_count(), jax.devices()[0].platform, jax.process_count(),
+             config.data.batch_size, local_bs)
+
+    train_iter = task.train_iterator(local_bs, jax.process_index(), jax.process_count())
+    example = sharding.global_batch(task.example_batch(local_bs))
+    rng = jax.random.PRNGKey(config.seed)
+    init_rng, state_rng = jax.random.split(rng)
+    init = jax.jit(task.init, out_shardings=sharding.replicated)
+    variables_shape = jax.eval_shape(task.init, init_rng, example)
+
+    def optimizer_for(stage_name: str):
+        _, first, end = next(s for s in _stage_spans(dur) if s[0] == stage_name)
+        return optim.make_optimizer(optim_cfg, end - first)
+
+    # ---- resume, init_from, or fresh
+    state, state_stage = None, None
+    latest = ckpt.latest_step()
+    if latest is not None:
+        def restore(step_no):
+            meta = ckpt.read_meta(step_no)
+            tx_saved = optimizer_for(meta["stage"])
+            abstract = _abstract_state(task, tx_saved, task.trained_modules(meta["stage"]),
+                                       variables_shape, sharding)
+            return meta["stage"], ckpt.restore(step_no, abstract, train_iter)
+        found = ckpt.restore_latest_good(restore)
+        if found is None:
+            raise RuntimeError(f"{ckpt.directory} has checkpoints {ckpt.steps()} but none restores; "
+                               "move them away to start afresh")
+        latest, (state_stage, state) = found
+        log.info("resumed from %s step %d (stage %s)", ckpt.directory, latest, state_stage)
+    else:
+        variables = init(init_rng, example)
+        if config.train.init_from:
+            variables = _init_from(variables, config.train.init_from,
+                                   tuple(config.train.init_from_modules))
+        first_stage = dur.stages[0][0]
+        tx0 = optimizer_for(first_stage)
+        state = jax.jit(lambda v, r: create_state(v, tx0, task.trained_modules(first_stage), r),
+                        out_shardings=sharding.replicated)(variables, state_rng)
+        state_stage = first_stage
+    if is_main:
+        log.info("parameters:\n%s", parameter_overview(
+            state.params, task.trained_modules(state_stage)))
+
+    step = int(jax.device_get(state.step))
+    result: dict[str, Any] = {"status": "done", "step": step}
+    with _StopFlag() as stop:
+        for stage_name, first, end in _stage_spans(dur):
+            if step >= end:
+                continue
+            tx = optimizer_for(stage_name)
+            trained = task.trained_modules(stage_name)
+            if stage_name != state_stage:  # stage change: new optimizer over the new subset
+                trainable, _ = split_params(state.params, trained)
+                state = state.replace(opt_state=jax.jit(tx.init, out_shardings=sharding.replicated)(trainable))
+                state_stage = stage_name
+                log.info("stage %s: training %s, frozen %s", stage_name, ", ".join(trained),
+                         ", ".join(sorted(set(state.params) - set(trained))) or "-")
+            t_compile = time.time()
+            step_fn = step_lib.compile_train_step(task, tx, stage_name, sharding, state, example)
+            acc: dict[str, list[float]] = {}
+            t_last, n_last, t_stage = time.time(), step, time.time()
+            while step < end:
+                batch = sharding.global_batch(next(train_iter))
+                state, metrics = step_fn(state, batch)
+                metrics = jax.device_get(metrics)
+                if not metrics["finite"]:
+                    bad = sorted(k for k, v in metrics.items() if not np.all(np.isfinite(v)))
+                    good = ckpt.latest_step()
+                    ckpt.close()
+                    writer.write(step + 1, {"nonfinite": 1, **{k: metrics[k] for k in bad}})
+                    writer.close()
+                    raise NonFiniteLossError(
+                        f"non-finite {', '.join(bad) or 'loss'} at step {step + 1} (stage "
+                        f"{stage_name}, loss={metrics['loss']}); run stopped, nothing saved after "
+                        f"it; last good checkpoint: "
+                        + (f"step {good} in {ckpt.directory}" if good is not None else "none"))
+                step += 1
+                if step == first + 1:
+                    log.info("stage %s: first step (compile + run) took %.1f s", stage_name,
+                             time.time() - t_compile)
+                    t_last, n_last = time.time(), step
+                for k, v in metrics.items():
+                    if k != "finite":
+                        acc.setdefault(k, []).append(float(v))
+                if step % dur.log_every == 0 or step == end:
+                    now = time.time()
+                    rate = (step - n_last) / max(now - t_last, 1e-9) if step > n_last else 0.0
+                    eta = (dur.total - step) / rate if rate > 0 else float("nan")
+                    summary = _summary(acc)
+                    if is_main:
+                        shown = " ".join(f"{k}={v:.4g}" for k, v in summary.items()
+                                         if k not in ("grad_norm",))
+                        log.info("[%s] step %d/%d  %s  %.2f steps/s  ETA %s", stage_name, step,
+                                 dur.total, shown, rate, _fmt_time(eta) if rate > 0 else "?")
+                    writer.write(step, {"stage": stage_name, **summary, "steps_per_s": rate})
+                    acc, t_last, n_last = {}, now, step
+                stopping = stop.requested()
+                if step % dur.checkpoint_every == 0 or step == end or stopping:
+                    ckpt.save(step, state, train_iter, {"stage": stage_name, "step": step,
+                                                        "config": config.to_dict()})
+                if stopping:
+                    ckpt.close()
+                    log.warning("signal %d: saved step %d in %s, exiting; run again to resume",
+                                stop.signum, step, ckpt.directory)
+                    writer.close()
+                    return {"status": "preempted", "step": step}
+            log.info("stage %s done in %s", stage_name, _fmt_time(time.time() - t_stage))
+    ckpt.close()
+    result["step"] = step
+    result.update(validate(config, task, state, sharding, state_stage, workdir, writer, step))
+    writer.close()
+    return result
+
+
+def _stage_spans(dur: config_lib.Durations) -> list[tuple[str, int, int]]:
+    spans, start = [], 0
+    for name, n in dur.stages:
+        spans.append((name, start, start + n))
+        start += n
+    return spans
+
+
+def validate(config, task, state: TrainState, sharding, stage: str, workdir: Path,
+             writer: MetricsWriter, step: int) -> dict[str, float]:
+    """Per-example errors over ``eval.num_batches`` held-out batches, the mean-prediction
+    baseline, a picture; logged and written to metrics.jsonl (split 'val')."""
+    from jax.experimental import multihost_utils
+
+    if config.eval.num_batches <= 0:
+        return {}
+    t0 = time.time()
+    local_bs = sharding.check_batch_size(config.eval.batch_size)
+    val_iter = task.val_iterator(local_bs, jax.process_index(), jax.process_count())
+    variables = state.variables
+    eval_fn = None
+    per_example: dict[str, list[np.ndarray]] = {}
+    val_batches = []
+    for _ in range(config.eval.num_batches):
+        try:
+            local = next(val_iter)
+        except StopIteration:
+            break
+        val_batches.append(local)
+        batch = sharding.global_batch(local)
+        if eval_fn is None:
+            eval_fn = jax.jit(lambda v, b: task.evaluate(v, b, stage),
+                              out_shardings=sharding.batch)
+        out = eval_fn(variables, batch)
+        for k, v in out.items():
+            per_example.setdefault(k, []).append(np.asarray(
+                multihost_utils.process_allgather(v, tiled=True)))
+    if hasattr(val_iter, "close"):
+        val_iter.close()
+    results = {k: float(np.mean(np.concatenate(v))) for k, v in per_example.items()}
+    n = int(sum(len(a) for a in per_example[next(iter(per_example))])) if per_example else 0
+    baseline = task.baseline(val_batches, stage)  # this process's examples only
+    results.update({f"baseline_{k}": v for k, v in baseline.items() if k in results})
+    results["num_examples"] = n
+    if jax.process_index() == 0:
+        log.info("validation on %d held-out examples (%s) after %d steps, %.1f s:", n,
+                 config.eval.split, step, time.time() - t0)
+        for k, v in results.items():
+            if k.startswith("baseline_") or k == "num_examples":
+                continue
+            base = results.get(f"baseline_{k}")
+            log.info("  %-22s %9.2f%s", k, v,
+                     f"   (mean-prediction baseline {base:.2f})" if base is not None else "")
+        if val_batches:
+            host_vars = jax.device_get(variables)
+            path = task.picture(host_vars, val_batches[0], stage, workdir / "val_prediction.png")
+            if path:
+                log.info("picture: %s", path)
+        (workdir / "val_metrics.json").write_text(json.dumps({"step": step, **results}, indent=2))
+    writer.write(step, results, split="val")
+    return results

@@ -1,0 +1,67 @@
+"""Metrics to WORKDIR/metrics.jsonl (one JSON object per line) and TensorBoard where importable."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+
+def _tb_writer(logdir: Path):
+    """A TensorBoard SummaryWriter from tensorboardX or torch, else None (events are optional)."""
+    for mod in ("tensorboardX", "torch.utils.tensorboard"):
+        try:
+            module = __import__(mod, fromlist=["SummaryWriter"])
+            return module.SummaryWriter(str(logdir))
+        except Exception:  # noqa: BLE001 - not installed or broken: JSON lines only
+            continue
+    return None
+
+
+def _scalar(v: Any) -> float | int | str:
+    if isinstance(v, str):
+        return v
+    a = np.asarray(v)
+    if a.dtype.kind in "iu":
+        return int(a)
+    f = float(a)
+    return f if math.isfinite(f) else str(f)
+
+
+class MetricsWriter:
+    """``write(step, {name: scalar}, split='train')``; only the writing process (index 0) writes."""
+
+    def __init__(self, workdir: str | Path, enabled: bool = True):
+        self.enabled = enabled
+        self.path = Path(workdir) / "metrics.jsonl"
+        self._tb = _tb_writer(Path(workdir) / "tensorboard") if enabled else None
+        if enabled:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+
+    def write(self, step: int, metrics: Mapping[str, Any], split: str = "train") -> None:
+        if not self.enabled:
+            return
+        record = {"step": int(step), "split": split, "time": round(time.time(), 3)}
+        record.update({k: _scalar(v) for k, v in metrics.items()})
+        with self.path.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+        if self._tb is not None:
+            for k, v in record.items():
+                if k not in ("step", "time", "split") and isinstance(v, (int, float)):
+                    self._tb.add_scalar(f"{split}/{k}", v, step)
+            self._tb.flush()
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+
+
+def read_metrics(workdir: str | Path) -> list[dict]:
+    path = Path(workdir) / "metrics.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]

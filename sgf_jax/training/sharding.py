@@ -1,0 +1,91 @@
+"""Multi-host start-up and the one sharding object (STYLE 5).
+
+One mesh over every device of every process with a single 'data' axis: batches are sharded
+along it, parameters and optimizer state are replicated. Host-local batches become global
+arrays with ``jax.make_array_from_process_local_data``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec as P
+
+
+def initialize_distributed(coordinator: str = "", num_processes: int = 0, process_id: int = -1,
+                           cpu_collectives: str = "") -> None:
+    """Start jax.distributed when the run spans several processes; a no-op for one process.
+
+    Explicit ``coordinator`` ('host:port') + ``num_processes`` + ``process_id`` win; otherwise a
+    SLURM job with more than one task is auto-detected (jax reads SLURM_* itself). For CPU
+    processes ``cpu_collectives='gloo'`` selects gloo cross-process collectives.
+    """
+    if cpu_collectives:
+        jax.config.update("jax_cpu_collectives_implementation", cpu_collectives)
+    if coordinator:
+        if num_processes <= 0 or process_id < 0:
+            raise ValueError("--coordinator needs --num_processes > 0 and --process_id >= 0")
+        jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
+                                   process_id=process_id)
+    elif int(os.environ.get("SLURM_NTASKS", "1")) > 1 and "SLURM_JOB_ID" in os.environ:
+        jax.distributed.initialize()  # SLURM cluster auto-detection
+
+
+@dataclasses.dataclass(frozen=True)
+class Sharding:
+    """mesh: 1-D mesh ('data',) over all devices. Maps state -> replicated, batch -> sharded."""
+
+    mesh: jax.sharding.Mesh
+
+    @classmethod
+    def create(cls) -> "Sharding":
+        # Auto axis: the compiler propagates shardings (jax >= 0.7 defaults to Explicit types,
+        # which would make every op inside the models sharding-typed).
+        return cls(jax.make_mesh((jax.device_count(),), ("data",),
+                                 axis_types=(jax.sharding.AxisType.Auto,)))
+
+    @property
+    def replicated(self) -> NamedSharding:
+        return NamedSharding(self.mesh, P())
+
+    @property
+    def batch(self) -> NamedSharding:
+        return NamedSharding(self.mesh, P("data"))
+
+    @property
+    def num_devices(self) -> int:
+        return self.mesh.size
+
+    def state_shardings(self, state: Any) -> Any:
+        return jax.tree.map(lambda _: self.replicated, state)
+
+    def batch_shardings(self, batch: Any) -> Any:
+        return jax.tree.map(lambda _: self.batch, batch)
+
+    def check_batch_size(self, global_batch: int) -> int:
+        """The per-process batch for ``global_batch``; errors when it does not divide evenly."""
+        if global_batch % self.num_devices:
+            raise ValueError(f"data.batch_size={global_batch} must be a multiple of the "
+                             f"{self.num_devices} devices of the mesh")
+        return global_batch // jax.process_count()
+
+    def global_batch(self, local: dict[str, np.ndarray]) -> dict[str, jax.Array]:
+        """Process-local numpy batch -> global jax arrays sharded along 'data'."""
+        out = {}
+        for k, v in local.items():
+            v = np.asarray(v)
+            if v.dtype == np.int64:
+                v = v.astype(np.int32)
+            elif v.dtype == np.float64:
+                v = v.astype(np.float32)
+            out[k] = jax.make_array_from_process_local_data(self.batch, v)
+        return out
+
+    def put_replicated(self, tree: Any) -> Any:
+        """Host pytree (identical on every process) -> replicated global arrays."""
+        return jax.tree.map(
+            lambda x: jax.make_array_from_process_local_data(self.replicated, np.asarray(x)), tree)

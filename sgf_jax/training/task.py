@@ -1,0 +1,258 @@
+"""The hand-object task: what the generic loop needs to know about ShapeGraFormer and its data.
+
+A task provides (all the loop calls; a stand-in in tests/training has the same methods):
+  trained_modules(stage) -> top-level parameter names trained in that stage
+  train_iterator(batch, shard, count) / val_iterator(...) -> grain-checkpointable batch iterators
+  example_batch(batch) -> one host batch (numpy) for shapes
+  init(rng, batch) -> variables;  loss(variables, batch, rng, stage) -> (loss, (metrics, batch_stats))
+  evaluate(variables, batch, stage) -> per-example errors (B,) in mm
+  baseline(val_batches, stage) -> the same errors of the mean training prediction
+  picture(host_variables, host_batch, stage, path) -> path of a PNG (or None)
+Typed views: the ConfigDict sections become PoseNetConfig, VoxelNetConfig, ShapeGraFormerConfig,
+DataConfig and TransformConfig here, and nowhere else.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from sgf_jax.config import view
+
+log = logging.getLogger("sgf_jax.train")
+
+TRAINED = {"pose": ("posenet",), "shape": ("voxelnet", "sgf")}
+
+
+def model_config(config: ml_collections.ConfigDict):
+    """config.model + config.data grids -> HandObjectNetConfig (the models' frozen dataclasses)."""
+    from sgf_jax.models.graformer import GraFormerConfig
+    from sgf_jax.models.pipeline import HandObjectNetConfig
+    from sgf_jax.models.posenet import PoseNetConfig
+    from sgf_jax.models.shape_graformer import ShapeGraFormerConfig
+    from sgf_jax.models.voxelnet import VoxelNetConfig
+
+    m, d = config.model, config.data
+    common = {"dtype": m.dtype, "conv_impl": m.conv_impl}
+    return HandObjectNetConfig(
+        posenet=view(PoseNetConfig, m.posenet, grid=d.pose_grid, **common),
+        voxelnet=view(VoxelNetConfig, m.voxelnet, grid=d.shape_grid, **common),
+        shape=view(ShapeGraFormerConfig, m.shape, grid=d.shape_grid,
+                   graformer=view(GraFormerConfig, m.graformer, dtype=m.dtype), **common),
+        gt_heatmaps=m.gt_heatmaps)
+
+
+def source_kwargs(config: ml_collections.ConfigDict, split: str) -> dict:
+    """Constructor arguments of the configured data source for ``split``."""
+    d = config.data
+    if d.source == "synth":
+        from sgf_jax.data import synth
+        cfg_cls = getattr(synth, "SynthConfig", None)
+        if cfg_cls is None:
+            return {}
+        fields = {f.name for f in dataclasses.fields(cfg_cls)}
+        wanted = {"image_height": d.image_height, "image_width": d.image_width,
+                  "height": d.image_height, "width": d.image_width,
+                  "sphere_level": d.sphere_level, "hand_model": d.hand_model,
+                  "num_frames": d.num_train if split == "train" else d.num_val,
+                  "seed": config.seed}
+        return {"synth_config": cfg_cls(**{k: v for k, v in wanted.items() if k in fields})}
+    if d.source == "spheres":
+        return {"num_frames": d.num_train if split == "train" else d.num_val,
+                "width": d.image_width, "height": d.image_height}
+    if d.source == "shards":
+        return {"path": d.root}
+    kwargs = {"root": d.root}
+    if d.mano_path:
+        kwargs["mano_path"] = d.mano_path
+    return kwargs
+
+
+def data_configs(config, split: str, batch: int, train: bool):
+    """(DataConfig, TransformConfig) of one split; ``batch`` is the global batch."""
+    from sgf_jax.data.pipeline import DataConfig
+    from sgf_jax.data.transforms import TransformConfig
+
+    d = config.data
+    dcfg = DataConfig(source=d.source, split=split, source_kwargs=source_kwargs(config, split),
+                      batch_size=batch, shuffle=train, seed=config.seed,
+                      num_epochs=None, num_workers=d.workers, drop_remainder=True)
+    tcfg = TransformConfig(pose_grid=d.pose_grid, shape_grid=d.shape_grid, cube_mm=d.cube_mm,
+                           augment=train and d.augment, on_empty=d.on_empty)
+    return dcfg, tcfg
+
+
+def _templates(source, hand_model: str, sphere_faces: np.ndarray):
+    """(hand template (Vh,3), hand faces, object template (Vo,3), object faces, (21,Vh) regressor)."""
+    from sgf_jax.geometry.icosphere import icosphere
+    from sgf_jax.models.pipeline import joint_regressor_21
+
+    hand_faces = np.asarray(source.hand_faces, np.int32)
+    obj_faces = np.asarray(source.obj_faces, np.int32)
+    level = {80: 1, 320: 2, 1280: 3, 5120: 4, 20480: 5}.get(len(obj_faces))
+    if level is None:
+        raise ValueError(f"object faces ({len(obj_faces)}) are not an icosphere's")
+    obj_template, _ = icosphere(level)
+    name = getattr(source, "hand_model_name", hand_model)
+    if name in ("procedural", "mano"):
+        from sgf_jax.hands import get_hand_model
+        hand = get_hand_model(name) if name == "procedural" else get_hand_model(name)
+        regressor = joint_regressor_21(hand.joint_regressor, hand.tip_vertex_ids)
+        return hand.template_verts, hand_faces, obj_template, obj_faces, regressor
+    nverts = int(hand_faces.max()) + 1  # a sphere stand-in hand (spheres source): no joints
+    hlevel = {42: 1, 162: 2, 642: 3, 2562: 4}.get(nverts)
+    return icosphere(hlevel)[0], hand_faces, obj_template, obj_faces, None
+
+
+class HandObjectTask:
+    """HandObjectNet on the configured source (see module docstring for the protocol)."""
+
+    def __init__(self, config: ml_collections.ConfigDict):
+        from sgf_jax.data import pipeline as data_pipeline
+        from sgf_jax.data import sources
+        from sgf_jax.models.pipeline import HandObjectNet
+
+        self.config = config
+        self.pose_grid, self.shape_grid = config.data.pose_grid, config.data.shape_grid
+        self._pipeline = data_pipeline
+        self.train_source = sources.make_source(config.data.source, config.data.train_split,
+                                                **source_kwargs(config, "train"))
+        self.val_source = sources.make_source(config.data.source, config.data.val_split,
+                                              **source_kwargs(config, "val"))
+        hand_t, hand_f, obj_t, obj_f, reg = _templates(self.train_source, config.data.hand_model,
+                                                       None)
+        self.hand_faces, self.obj_faces = hand_f, obj_f
+        self.cfg = model_config(config)
+        self.model = HandObjectNet(self.cfg, hand_t, hand_f, obj_t, obj_f, reg)
+        self.has_joint_regressor = reg is not None
+        self.loss_cfg = config.loss
+
+    # ---------------------------------------------------------------- protocol
+    def trained_modules(self, stage: str) -> tuple[str, ...]:
+        return TRAINED[stage]
+
+    def _iterator(self, source, split, batch, shard, count, train):
+        dcfg, tcfg = data_configs(self.config, split, batch * count, train)
+        return self._pipeline.make_iterator(dcfg, tcfg, source=source, shard=(shard, count))
+
+    def train_iterator(self, batch, shard, count):
+        return self._iterator(self.train_source, self.config.data.train_split, batch, shard, count,
+                              True)
+
+    def val_iterator(self, batch, shard, count):
+        return self._iterator(self.val_source, self.config.data.val_split, batch, shard, count,
+                              False)
+
+    def example_batch(self, batch):
+        it = self._iterator(self.train_source, self.config.data.train_split, 1, 0, 1, False)
+        ex = next(it)
+        it.close()
+        return {k: np.repeat(v, batch, axis=0) for k, v in ex.items()}
+
+    def _device(self, batch):
+        from sgf_jax.data.device import expand_batch
+        return expand_batch(batch, self.pose_grid, self.shape_grid)
+
+    def init(self, rng, batch):
+        from sgf_jax.models import pipeline
+        return dict(pipeline.init(self.model, rng, self._device(batch)))
+
+    def loss(self, variables, batch, rng, stage):
+        from sgf_jax.models import pipeline
+        b = self._device(batch)
+        out, stats = pipeline.apply(self.model, variables, b, train=True, stage=stage, rng=rng)
+        terms = stage_losses(out, b, stage, self.loss_cfg, self.cfg.shape)
+        total = sum(w * v for w, v in terms.values())
+        return total, ({k: v for k, (_, v) in terms.items()}, stats)
+
+    def evaluate(self, variables, batch, stage):
+        from sgf_jax.geometry.heatmaps import decode
+        from sgf_jax.models import pipeline
+        b = self._device(batch)
+        half = b["cube"][:, None] / 2.0  # (B, 1) mm per cube unit
+
+        def err(pred, gt):  # (B, N, 3) cube frame -> (B,) mean Euclidean distance in mm
+            return jnp.linalg.norm(pred.astype(jnp.float32) - gt, axis=-1).mean(-1) * half[:, 0]
+
+        if stage == "pose":
+            out, _ = pipeline.apply(self.model, variables, b, train=False, stage="pose")
+            return {"posenet_j_err_mm": err(decode(out["hm_hand"]), b["joints"]),
+                    "obj_corner_err_mm": err(decode(out["hm_obj"]), b["corners"])}
+        pred = self.model.apply(variables, b["vd_pose"], b["vd_shape"], method=type(self.model).infer)
+        res = {"posenet_j_err_mm": err(pred["hand_joints_posenet"], b["joints"]),
+               "obj_corner_err_mm": err(pred["obj_corners"], b["corners"]),
+               "hand_v_err_mm": err(pred["hand_verts"], b["hand_verts"])}
+        if "hand_joints" in pred:
+            res["hand_j_err_mm"] = err(pred["hand_joints"], b["joints"])
+        if "obj_verts" in pred:
+            res["obj_v_err_mm"] = err(pred["obj_verts"], b["obj_verts"])
+        return res
+
+    def baseline(self, val_batches, stage):
+        """Errors (mm) of predicting the mean training shape / pose (cube frame) for every frame."""
+        it = self.train_iterator(self.config.eval.batch_size, 0, 1)
+        keys = {"joints": ("posenet_j_err_mm", "hand_j_err_mm"), "corners": ("obj_corner_err_mm",),
+                "hand_verts": ("hand_v_err_mm",), "obj_verts": ("obj_v_err_mm",)}
+        sums = {k: 0.0 for k in keys}
+        n = 0
+        for _ in range(max(1, self.config.eval.baseline_batches)):
+            tb = next(it)
+            for k in keys:
+                sums[k] = sums[k] + tb[k].sum(0)
+            n += len(tb["joints"])
+        it.close()
+        out = {}
+        for k, names in keys.items():
+            mean = sums[k] / n
+            errs = np.concatenate([np.linalg.norm(vb[k] - mean, axis=-1).mean(-1) * vb["cube"] / 2
+                                   for vb in val_batches])
+            for name in names:
+                out[name] = float(errs.mean())
+        return out
+
+    def picture(self, variables, batch, stage, path):
+        from sgf_jax.training.pictures import prediction_figure
+        one = {k: v[:1] for k, v in batch.items()}
+        b = self._device(jax.tree.map(jnp.asarray, one))
+        if stage == "pose":
+            from sgf_jax.geometry.heatmaps import decode
+            from sgf_jax.models import pipeline
+            out, _ = pipeline.apply(self.model, variables, b, train=False, stage="pose")
+            pred = {"hand_joints_posenet": decode(out["hm_hand"]), "obj_corners": decode(out["hm_obj"])}
+        else:
+            pred = self.model.apply(variables, b["vd_pose"], b["vd_shape"],
+                                    method=type(self.model).infer)
+        pred = jax.tree.map(lambda x: np.asarray(x[0], np.float32), pred)
+        gt = {k: np.asarray(one[k][0]) for k in ("joints", "corners", "hand_verts", "obj_verts")}
+        vd = np.asarray(b["vd_shape"][0, ..., 0])
+        return prediction_figure(pred, gt, vd, self.hand_faces, self.obj_faces, Path(path))
+
+
+def stage_losses(out: dict, b: dict, stage: str, w: ml_collections.ConfigDict, shape_cfg) -> dict:
+    """{name: (weight, value)} of one stage's loss terms (paper Sec. III-F)."""
+    from sgf_jax.models import losses
+
+    if stage == "pose":
+        return {"heatmap": (w.heatmap, losses.heatmap_mse(out["hm_hand"], b["hm_hand"])
+                            + losses.heatmap_mse(out["hm_obj"], b["hm_obj"]))}
+    terms = {"voxel": (w.voxel, losses.voxel_bce(out["voxel_logits"], b["vox"], w.voxel_pos_weight))}
+    parts = [("hand", "hand_verts")] + ([] if shape_cfg.hand_only else [("obj", "obj_verts")])
+    for part, key in parts:
+        terms[f"{part}_verts"] = (w.vertex, losses.vertex_mse(out[key], b[key]))
+        if shape_cfg.refine:
+            terms[f"{part}_verts_refined"] = (w.vertex, losses.vertex_mse(out[key + "_refined"], b[key]))
+    if w.contact > 0 and not shape_cfg.hand_only:
+        suffix = "_refined" if shape_cfg.refine else ""
+        terms["contact"] = (w.contact, losses.contact_loss(out["hand_verts" + suffix],
+                                                           out["obj_verts" + suffix]))
+    return terms
+
+
+def build_task(config: ml_collections.ConfigDict) -> HandObjectTask:
+    return HandObjectTask(config)

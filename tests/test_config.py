@@ -1,0 +1,74 @@
+"""Config files, variants, overrides, unknown keys, typed views and durations."""
+
+import dataclasses
+
+import pytest
+
+from sgf_jax import config as config_lib
+
+
+def test_every_config_and_variant_loads():
+    for spec in ["configs/synth.py", "configs/synth.py:paper", "configs/synth.py:paper,no_gcn",
+                 "configs/ho3d_v3.py", "configs/ho3d_v2.py:hand_only", "configs/dexycb_s1.py:no_refine"]:
+        c = config_lib.load_config(spec)
+        assert config_lib.durations(c).total > 0
+    tiny = config_lib.load_config("configs/synth.py")
+    assert (tiny.data.pose_grid, tiny.data.shape_grid) == (32, 16)
+    paper = config_lib.load_config("configs/ho3d_v3.py")
+    assert (paper.data.pose_grid, paper.data.shape_grid, paper.data.cube_mm) == (88, 44, 200.0)
+    assert paper.optim.lr == 1e-3 and paper.model.shape.refine and paper.data.sphere_level == 4
+    assert not config_lib.load_config("configs/synth.py:paper,no_gcn").model.shape.use_gcn
+    assert config_lib.load_config("configs/ho3d_v2.py:contact").loss.contact > 0
+
+
+def test_overrides_use_the_field_types():
+    c, flags = config_lib.parse_argv(["--config", "configs/synth.py:tiny", "--config.train.pose_steps=7",
+                                      "--config.optim.lr=3e-4", "--config.data.augment=false",
+                                      "--config.train.stages=pose", "--workdir=/tmp/w"])
+    assert c.train.pose_steps == 7 and isinstance(c.train.pose_steps, int)
+    assert c.optim.lr == 3e-4 and c.data.augment is False and c.train.stages == ("pose",)
+    assert flags == {"workdir": "/tmp/w"}
+    with pytest.raises(config_lib.ConfigError, match="expected a int"):
+        config_lib.apply_overrides(c, ["train.pose_steps=many"])
+
+
+def test_unknown_key_lists_the_valid_ones():
+    c = config_lib.load_config("configs/synth.py")
+    with pytest.raises(config_lib.ConfigError) as err:
+        config_lib.apply_overrides(c, ["--config.train.stepz=100"])
+    msg = str(err.value)
+    assert "train.stepz" in msg and "pose_steps" in msg and "checkpoint_every" in msg
+    with pytest.raises(config_lib.ConfigError, match="valid keys: .*data"):
+        config_lib.apply_overrides(c, ["nosuch.key=1"])
+    with pytest.raises(AttributeError):  # locked: code cannot add keys silently either
+        c.train.new_key = 1
+
+
+def test_view_builds_frozen_dataclasses_and_rejects_unknown_fields():
+    @dataclasses.dataclass(frozen=True)
+    class Inner:
+        a: int = 1
+
+    @dataclasses.dataclass(frozen=True)
+    class Outer:
+        grid: int = 8
+        sizes: tuple = ()
+        inner: Inner = Inner()
+
+    c = config_lib.ConfigDict({"sizes": [1, 2]})
+    v = config_lib.view(Outer, c, grid=16)
+    assert v == Outer(grid=16, sizes=(1, 2))
+    with pytest.raises(config_lib.ConfigError, match="unknown setting.*'bogus'.*valid"):
+        config_lib.view(Outer, config_lib.ConfigDict({"bogus": 1}))
+
+
+def test_durations_convert_epochs_in_one_place():
+    c = config_lib.load_config("configs/synth.py")
+    config_lib.apply_overrides(c, ["train.duration_unit=epochs", "train.pose_steps=2",
+                                   "train.shape_steps=1", "data.num_train=40", "data.batch_size=4"])
+    d = config_lib.durations(c)
+    assert d.stages == (("pose", 20), ("shape", 10)) and d.total == 30
+    assert d.stage_at(19)[0] == "pose" and d.stage_at(20) == ("shape", 20, 30)
+    config_lib.apply_overrides(c, ["train.stages=pose,bogus"])
+    with pytest.raises(config_lib.ConfigError, match="unknown stage"):
+        config_lib.durations(c)

@@ -1,0 +1,169 @@
+"""The training machinery end to end, on the stand-in task (tests/training/standin.py).
+
+One uninterrupted reference run (in this process, 1 CPU device) is shared by the tests that
+compare against it: 4 fake devices give the same losses; a run SIGKILLed, then SIGTERMed, then
+resumed ends bitwise equal; a workdir with a half-written and a damaged checkpoint resumes from
+the last good one and also ends bitwise equal.
+"""
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from sgf_jax.training import checkpointing, loop
+from sgf_jax.training.metrics import read_metrics
+from tests.training.standin import StandInTask, tiny_config
+
+REPO = Path(__file__).resolve().parents[2]
+SCRIPT = str(REPO / "tests" / "training" / "standin.py")
+# 5 pose steps + 7 shape steps; checkpoints at 3, 5 (stage end), 6, 9, 12; a line per step.
+RUN = {"train.pose_steps": 5, "train.shape_steps": 7, "train.log_every": 1,
+       "train.checkpoint_every": 3, "train.keep_checkpoints": 3}
+LOSS_RTOL = 1e-5  # 1 vs 4 devices: the same math, only the order of the batch reductions differs
+
+
+def _run(workdir, **overrides):
+    config = tiny_config(**{**RUN, **overrides})
+    return loop.train_and_evaluate(config, workdir, task=StandInTask(config))
+
+
+def _script(workdir, *flags, devices=1, **overrides):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu",
+           "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
+    args = [f"--config.{k}={v}" for k, v in {**RUN, **overrides}.items()]
+    return subprocess.Popen([sys.executable, SCRIPT, f"--workdir={workdir}", *args, *flags],
+                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+def _losses(workdir):
+    return {r["step"]: r["loss"] for r in read_metrics(workdir) if r["split"] == "train"}
+
+
+def _params(workdir):
+    _, variables = checkpointing.restore_for_inference(workdir)
+    return jax.tree_util.tree_leaves_with_path(variables)
+
+
+def _assert_bitwise_equal(a, b):
+    assert [p for p, _ in a] == [p for p, _ in b]
+    for (path, x), (_, y) in zip(a, b):
+        assert np.array_equal(np.asarray(x), np.asarray(y)), f"differs at {path}"
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("reference")
+    result = _run(workdir)
+    assert result["status"] == "done" and result["step"] == 12
+    return workdir
+
+
+def test_reference_run_writes_metrics_checkpoints_and_validation(reference):
+    steps = sorted(_losses(reference))
+    assert steps == list(range(1, 13))
+    assert checkpointing.Checkpointer(reference).steps() == [6, 9, 12]  # keep the last 3
+    val = [r for r in read_metrics(reference) if r["split"] == "val"][0]
+    assert np.isfinite(val["err"]) and np.isfinite(val["baseline_err"]) and val["num_examples"] == 8
+    config, variables = checkpointing.restore_for_inference(reference)
+    assert config.train.pose_steps == 5 and set(variables["params"]) == {"posenet", "head"}
+
+
+def test_one_device_and_four_fake_devices_give_the_same_losses(reference, tmp_path):
+    proc = _script(tmp_path / "four", devices=4, **{"train.stages": "pose", "train.pose_steps": 3})
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0, out
+    assert "devices: 4 x cpu" in out
+    four, one = _losses(tmp_path / "four"), _losses(reference)
+    np.testing.assert_allclose([four[s] for s in (1, 2, 3)], [one[s] for s in (1, 2, 3)],
+                               rtol=LOSS_RTOL)
+
+
+def test_killed_then_preempted_run_resumes_bitwise(reference, tmp_path):
+    workdir = tmp_path / "resumed"
+    # SIGKILL while fetching the batch of step 9: the last checkpoint is step 6 (mid stage 2).
+    proc = _script(workdir, "--signals=8:KILL")
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == -9, out
+    assert checkpointing.Checkpointer(workdir).latest_step() == 6
+    # Resumed from 6; SIGTERM during the fetch for step 10 -> saves step 10 and exits cleanly.
+    proc = _script(workdir, "--signals=9:TERM")
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0, out
+    assert "resumed from" in out and '"status": "preempted", "step": 10' in out
+    result = _run(workdir)  # resumes from 10 and finishes
+    assert result["status"] == "done" and result["step"] == 12
+    _assert_bitwise_equal(_params(workdir), _params(reference))
+
+
+def test_half_written_and_damaged_checkpoints_are_reported_and_skipped(reference, tmp_path, caplog):
+    workdir = tmp_path / "damaged"
+    shutil.copytree(reference, workdir)
+    ckdir = workdir / "checkpoints"
+    # A save killed mid-write (orbax's temporary directory, never renamed) ...
+    partial = ckdir / "15.orbax-checkpoint-tmp-1234567"
+    shutil.copytree(ckdir / "12", partial)
+    (partial / "state" / "manifest.ocdbt").unlink(missing_ok=True)
+    # ... and step 12 damaged afterwards (its array data gone): resume must fall back to 9.
+    shutil.rmtree(ckdir / "12" / "state")
+    (ckdir / "12" / "state").mkdir()
+    metrics_before = len(read_metrics(workdir))
+    with caplog.at_level("WARNING"):
+        result = _run(workdir)
+    assert "unfinished checkpoint" in caplog.text and "15.orbax-checkpoint-tmp" in caplog.text
+    assert "step 12" in caplog.text and "cannot be restored" in caplog.text
+    assert not partial.exists()  # cleaned up by the manager
+    assert result["step"] == 12
+    assert sorted(r["step"] for r in read_metrics(workdir)[metrics_before:]
+                  if r["split"] == "train") == [10, 11, 12]
+    _assert_bitwise_equal(_params(workdir), _params(reference))
+
+
+def test_nan_in_a_batch_stops_cleanly_keeping_the_last_good_checkpoint(tmp_path):
+    import grain
+    # the example at position 4 * 7 (first of the batch of step 8) carries a NaN voxel
+    nan_index = int(grain.MapDataset.range(0, 10_000).shuffle(seed=0)[4 * 7])
+    config = tiny_config(**RUN)
+    with pytest.raises(loop.NonFiniteLossError) as err:
+        loop.train_and_evaluate(config, tmp_path, task=StandInTask(config, nan_index=nan_index))
+    msg = str(err.value)
+    assert "at step 8" in msg and "last good checkpoint: step 6" in msg
+    assert checkpointing.Checkpointer(tmp_path).steps() == [3, 5, 6]
+    assert read_metrics(tmp_path)[-1]["nonfinite"] == 1
+
+
+def test_thirty_steps_reduce_the_loss(tmp_path):
+    result = _run(tmp_path, **{"train.stages": "pose", "train.pose_steps": 30,
+                               "train.checkpoint_every": 30, "optim.lr": 3e-2})
+    losses = _losses(tmp_path)
+    assert result["step"] == 30
+    assert np.mean([losses[s] for s in range(26, 31)]) < 0.5 * np.mean([losses[s] for s in range(1, 6)])
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_on_loopback_train_two_steps(tmp_path):
+    port = _free_port()
+    common = [f"--coordinator=127.0.0.1:{port}", "--num_processes=2", "--cpu_collectives=gloo"]
+    procs = [_script(tmp_path, *common, f"--process_id={i}",
+                     **{"train.stages": "pose", "train.pose_steps": 2, "train.checkpoint_every": 2,
+                        "eval.num_batches": 1}) for i in range(2)]
+    outs = [p.communicate(timeout=120)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    assert "devices: 2 x cpu over 2 process(es); global batch 4 (2 per process)" in outs[0]
+    assert checkpointing.Checkpointer(tmp_path).steps() == [2]
+    assert sorted(_losses(tmp_path)) == [1, 2]
+    assert sorted(p.name for p in (tmp_path / "checkpoints" / "2" / "data").iterdir()
+                  if p.suffix == ".json") == ["process_0-of-2.json", "process_1-of-2.json"]
