@@ -121,3 +121,38 @@ def test_foreign_params_file_is_refused(exported, tmp_path):
         artifact.load(d, check_hashes=False)
     with pytest.raises(artifact.ArtifactError, match="no manifest.json"):
         artifact.load(str(tmp_path))
+
+
+def test_hand_object_net_exports_with_a_symbolic_batch(tmp_path):
+    """The real HandObjectNet (tiny: grid 8/4, icosphere-1 meshes, random parameters from its
+    abstract shapes) lowers for cpu and cuda with a symbolic batch; compiling it is left to the
+    tiny stand-in tests above (a full compile of the network takes ~30 s on a loaded 2-core CPU)."""
+    import jax.numpy as jnp
+    from sgf_jax.geometry.icosphere import icosphere
+    from sgf_jax.models.graformer import GraFormerConfig
+    from sgf_jax.models.pipeline import HandObjectNet, HandObjectNetConfig, init, make_infer
+    from sgf_jax.models.posenet import PoseNetConfig
+    from sgf_jax.models.shape_graformer import ShapeGraFormerConfig
+    from sgf_jax.models.voxelnet import VoxelNetConfig
+
+    hv, hf = icosphere(1)
+    ov, of = icosphere(1)
+    cfg = HandObjectNetConfig(
+        PoseNetConfig(grid=8, width=0.25), VoxelNetConfig(grid=4, width=0.25),
+        ShapeGraFormerConfig(grid=4, graformer=GraFormerConfig(hidden=16, num_layers=1, num_heads=2),
+                             fv_features=8, shape_features=8, shape_width=2))
+    reg = np.zeros((21, len(hv)), np.float32)
+    reg[np.arange(21), np.arange(21)] = 1.0
+    model = HandObjectNet(cfg, hv * 80.0, hf, ov, of, reg)
+    batch = {"vd_pose": jnp.zeros((1, 8, 8, 8, 1)), "vd_shape": jnp.zeros((1, 4, 4, 4, 1))}
+    shapes = jax.eval_shape(lambda r: init(model, r, batch), jax.random.key(0))
+    rng = np.random.default_rng(0)
+    variables = jax.tree.map(lambda s: (rng.normal(size=s.shape) * 0.05).astype(s.dtype), shapes)
+    m = exporter.export_artifact(str(tmp_path), make_infer(model), variables,
+                                 exporter.ArtifactSpec(8, 4, 200.0, hf, of))
+    assert m["outputs"]["hand_verts"]["shape"] == ["b", 42, 3]
+    assert m["outputs"]["hand_joints_posenet"]["shape"] == ["b", 21, 3]
+    assert m["outputs"]["obj_corners"]["shape"] == ["b", 8, 3]
+    assert m["platforms"] == ["cpu", "cuda"]
+    art = artifact.load(str(tmp_path))  # deserialises and checks, no compile
+    assert art.exported.in_avals[-2].shape[1:] == (8, 8, 8)  # inputs flatten by name: ..., vd_pose, vd_shape

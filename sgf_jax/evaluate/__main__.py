@@ -1,0 +1,48 @@
+"""Evaluate a trained workdir (python -m sgf_jax.evaluate).
+
+    python -m sgf_jax.evaluate --workdir W [--config FILE[:variant]] [--config.KEY=V ...]
+        [--split val] [--step N] [--batch-size 8] [--max-batches N] [--ho3d-submission OUT]
+
+Restores the latest checkpoint, predicts over the split and prints the paper's metrics: hand J err
+(joints from the predicted mesh and from PoseNet) and V err, object V err overall and per object
+(cm), voxel IoU. Writes W/eval_<split>.json and W/eval_<split>.png (predictions vs ground truth).
+--ho3d-submission OUT (HO-3D evaluation split) writes OUT/pred.json and OUT/pred.zip.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sgf_jax.evaluate", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--workdir", required=True)
+    p.add_argument("--config", help="config FILE[:variant] (default: the workdir's saved config)")
+    p.add_argument("--split", default=None, help="split to evaluate (default: config.data.val_split)")
+    p.add_argument("--step", type=int)
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--max-batches", type=int)
+    p.add_argument("--picture-rows", type=int, default=4)
+    p.add_argument("--ho3d-submission", help="write pred.json + pred.zip for the HO-3D challenge here")
+    a, rest = p.parse_known_args(argv)
+
+    from sgf_jax.evaluate import runner
+
+    try:
+        config = runner.resolve_config(a.workdir, a.config, rest, a.step)
+        settings = runner.EvalSettings(split=a.split or config.data.val_split, batch_size=a.batch_size,
+                                       max_batches=a.max_batches, picture_rows=a.picture_rows,
+                                       ho3d_submission=a.ho3d_submission)
+        summary = runner.run(config, a.workdir, settings, a.step)
+    except (FileNotFoundError, ValueError, RuntimeError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(runner.format_table(summary))
+    print(json.dumps({k: v for k, v in summary.items() if k != "obj_v_err_cm_per_object"}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,234 @@
+"""Evaluation of a trained workdir: restore, predict over a split, the paper's metrics, a picture.
+
+`run(config, workdir, split, ...) -> metrics` is what `python -m sgf_jax.evaluate` calls (STYLE 12:
+export.run has the same shape). The pieces are separate so tests can drive them with tiny models:
+`make_predict(model)` (jittable, eval mode, adds the voxel probabilities to the model's `infer`),
+`Accumulator` (numpy, per-example errors in mm -> summary in cm), `format_table`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+from collections import defaultdict
+from typing import Any, Iterable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sgf_jax.evaluate import metrics
+
+log = logging.getLogger("sgf_jax.evaluate")
+
+
+def make_predict(model):
+    """predict(variables, vd_pose (B,G,G,G,1), vd_shape (B,g,g,g,1)) -> model.infer's dict (cube frame)
+    + 'voxel_probs' (B,g,g,g,2) (hand, object) read from VoxelNet's output in the same pass."""
+    from sgf_jax.models.voxelnet import VoxelNet
+
+    def predict(variables, vd_pose, vd_shape):
+        pred, state = model.apply(variables, vd_pose, vd_shape, method=type(model).infer,
+                                  capture_intermediates=lambda mdl, _: isinstance(mdl, VoxelNet))
+        try:  # VoxelNet's __call__ returned (logits, F_V); captured once
+            logits = state["intermediates"]["voxelnet"]["__call__"][0][0]
+        except (KeyError, IndexError, TypeError):
+            raise RuntimeError("make_predict: VoxelNet's output was not captured (is the "
+                               "submodule still named 'voxelnet'?)") from None
+        pred["voxel_probs"] = jax.nn.sigmoid(logits.astype(jnp.float32))
+        return pred
+
+    return predict
+
+
+def resolve_config(workdir: str, spec: str | None, overrides: list[str], step: int | None = None):
+    """--config FILE[:variant], else the workdir's saved config (WORKDIR/config.json, or the
+    checkpoint's meta), with --config.KEY=VALUE overrides applied."""
+    import ml_collections
+    from sgf_jax import config as config_lib
+
+    bad = [o for o in overrides if not o.startswith("--config.")]
+    if bad:
+        raise ValueError(f"unrecognised arguments: {' '.join(bad)}")
+    if spec:
+        config = config_lib.load_config(spec)
+    elif os.path.isfile(os.path.join(workdir, "config.json")):
+        with open(os.path.join(workdir, "config.json")) as f:
+            config = ml_collections.ConfigDict(json.load(f))
+    else:
+        from sgf_jax.training import checkpointing
+        config = ml_collections.ConfigDict(checkpointing.restore_for_inference(workdir, step)[0].to_dict())
+    config.lock()
+    return config_lib.apply_overrides(config, overrides)
+
+
+def to_mm(x_cube: np.ndarray, center: np.ndarray, cube: np.ndarray) -> np.ndarray:
+    """(B, N, 3) cube frame -> camera-frame mm with each example's center (B, 3) and cube (B,)."""
+    return np.asarray(x_cube, np.float64) * (np.asarray(cube, np.float64)[:, None, None] / 2.0) \
+        + np.asarray(center, np.float64)[:, None, :]
+
+
+class Accumulator:
+    """Per-example errors (mm) and IoUs over batches; `summary()` -> the paper's numbers (cm).
+
+    add(batch, pred): batch = host examples (docs/interfaces.md "examples", cube frame, batched)
+    with 'vox' (B,g,g,g,2) unpacked targets; pred = make_predict's outputs as numpy.
+    Hand errors count only frames with has_hand (HO-3D's evaluation split has no hand mesh).
+    """
+
+    def __init__(self, object_names: dict[int, str] | None = None):
+        self.errors: dict[str, list[np.ndarray]] = defaultdict(list)
+        self.obj_ids: list[np.ndarray] = []
+        self.object_names = object_names or {}
+        self.n = 0
+        self.n_hand = 0
+
+    def add(self, batch: dict, pred: dict) -> dict[str, np.ndarray]:
+        center, cube = batch["center"], batch["cube"]
+        mm = lambda x: to_mm(x, center, cube)
+        has_hand = np.asarray(batch.get("has_hand", np.ones(len(center), bool)), bool)
+        per = {}
+
+        def err(name, pred_key, gt_key, mask=None):
+            if pred_key in pred:
+                e = metrics.point_errors(mm(batch[gt_key]), mm(pred[pred_key])).mean(-1)  # (B,)
+                per[name] = e if mask is None else np.where(mask, e, np.nan)
+
+        err("hand_v_err", "hand_verts", "hand_verts", has_hand)
+        err("hand_j_err", "hand_joints", "joints", has_hand)
+        err("hand_j_err_posenet", "hand_joints_posenet", "joints", has_hand)
+        err("obj_v_err", "obj_verts", "obj_verts")
+        err("obj_corner_err", "obj_corners", "corners")
+        if "voxel_probs" in pred and "vox" in batch:
+            iou = metrics.voxel_iou(pred["voxel_probs"], batch["vox"])  # (B, 2)
+            per["voxel_iou_hand"] = np.where(has_hand, iou[:, 0], np.nan)
+            per["voxel_iou_obj"] = iou[:, 1]
+        for k, v in per.items():
+            self.errors[k].append(v)
+        self.obj_ids.append(np.asarray(batch["obj_id"]).reshape(-1))
+        self.n += len(center)
+        self.n_hand += int(has_hand.sum())
+        return per
+
+    def summary(self) -> dict[str, Any]:
+        """Errors in cm (paper units), IoU in [0, 1], per-object object V err, frame counts."""
+        out: dict[str, Any] = {"num_frames": self.n, "num_frames_with_hand": self.n_hand}
+        for k, chunks in self.errors.items():
+            v = np.concatenate(chunks)
+            val = float(np.nanmean(v)) if np.any(~np.isnan(v)) else float("nan")
+            out[k if k.startswith("voxel_iou") else f"{k}_cm"] = val if k.startswith("voxel_iou") else val / 10.0
+        if "obj_v_err" in self.errors:
+            v, ids = np.concatenate(self.errors["obj_v_err"]), np.concatenate(self.obj_ids)
+            out["obj_v_err_cm_per_object"] = {
+                self.object_names.get(int(i), str(int(i))): float(v[ids == i].mean() / 10.0)
+                for i in np.unique(ids)}
+        return out
+
+
+LABELS = {
+    "hand_j_err_cm": "hand J err, mesh joints (cm)",
+    "hand_j_err_posenet_cm": "hand J err, PoseNet (cm)",
+    "hand_v_err_cm": "hand V err (cm)",
+    "obj_v_err_cm": "object V err (cm)",
+    "obj_corner_err_cm": "object corner err (cm)",
+    "voxel_iou_hand": "voxel IoU, hand",
+    "voxel_iou_obj": "voxel IoU, object",
+}
+
+
+def format_table(summary: dict[str, Any]) -> str:
+    """A plain-text table of a summary (the printed report)."""
+    rows = [(LABELS[k], f"{summary[k]:.3f}") for k in LABELS if k in summary]
+    per = summary.get("obj_v_err_cm_per_object", {})
+    rows += [(f"  object V err, {name} (cm)", f"{v:.3f}") for name, v in sorted(per.items())]
+    rows.append(("frames (with a hand mesh)", f"{summary['num_frames']} ({summary['num_frames_with_hand']})"))
+    w = max(len(r[0]) for r in rows)
+    return "\n".join(f"{a:<{w}}  {b:>10}" for a, b in rows)
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalSettings:
+    """split: source split name; max_batches: stop early (None = the whole split); batch_size;
+    picture_rows: rows of the PNG grid; ho3d_submission: folder for pred.json / pred.zip or None."""
+
+    split: str = "val"
+    batch_size: int = 8
+    max_batches: int | None = None
+    picture_rows: int = 4
+    ho3d_submission: str | None = None
+
+
+def evaluate_batches(predict, variables, batches: Iterable[dict], pose_grid: int, shape_grid: int,
+                     acc: Accumulator, picture_rows: int = 4, max_batches: int | None = None,
+                     keep_predictions: bool = False):
+    """Run predict over host batches -> (acc, picture samples, {frame_id: (joints_mm, verts_mm)})."""
+    from sgf_jax.data.device import expand_batch
+
+    jitted = jax.jit(predict)
+    samples, kept = [], {}
+    for i, host in enumerate(batches):
+        if max_batches is not None and i >= max_batches:
+            break
+        dev = expand_batch({k: jnp.asarray(v) for k, v in host.items() if not isinstance(v, str)},
+                           pose_grid, shape_grid)
+        pred = jax.tree.map(np.asarray, jitted(variables, dev["vd_pose"], dev["vd_shape"]))
+        batch = dict(host, vox=np.asarray(dev["vox"]))
+        acc.add(batch, pred)
+        if keep_predictions:
+            joints = pred.get("hand_joints", pred.get("hand_joints_posenet"))
+            jm, vm = to_mm(joints, host["center"], host["cube"]), to_mm(pred["hand_verts"], host["center"], host["cube"])
+            for j, fid in enumerate(np.asarray(host["frame_id"]).reshape(-1)):
+                kept[int(fid)] = (jm[j], vm[j])
+        for j in range(len(host["center"])):
+            if len(samples) >= picture_rows:
+                break
+            s = {"vd": np.asarray(dev["vd_pose"][j, ..., 0]), "hand_pred": pred["hand_verts"][j],
+                 "hand_gt": host["hand_verts"][j], "title": f"frame {int(host['frame_id'][j])}"}
+            if "obj_verts" in pred:
+                s.update(obj_pred=pred["obj_verts"][j], obj_gt=host["obj_verts"][j])
+            else:
+                s.update(obj_pred=np.zeros((0, 3)), obj_gt=host["obj_verts"][j])
+            samples.append(s)
+    return acc, samples, kept
+
+
+def run(config, workdir: str, settings: EvalSettings = EvalSettings(), step: int | None = None) -> dict:
+    """Restore WORKDIR's latest checkpoint (or `step`), evaluate `settings.split`, write
+    WORKDIR/eval_<split>.json and eval_<split>.png; returns the metrics dict."""
+    from sgf_jax.data import pipeline, sources
+    from sgf_jax.evaluate import ho3d, pictures
+    from sgf_jax.training import checkpointing, task as task_lib
+
+    saved_config, variables = checkpointing.restore_for_inference(workdir, step)
+    config = config or saved_config
+    task = task_lib.build_task(config)
+    predict = make_predict(task.model)
+    src = sources.make_source(config.data.source, settings.split, **task_lib.source_kwargs(config, settings.split))
+    dcfg, tcfg = task_lib.data_configs(config, settings.split, settings.batch_size, train=False)
+    dcfg = dataclasses.replace(dcfg, num_epochs=1, drop_remainder=False, shuffle=False)
+    names = getattr(src, "object_names", None)
+    acc = Accumulator(dict(enumerate(names)) if names else None)
+    it = pipeline.make_iterator(dcfg, tcfg, source=src)
+    try:
+        acc, samples, kept = evaluate_batches(predict, variables, it, task.pose_grid, task.shape_grid, acc,
+                                              settings.picture_rows, settings.max_batches,
+                                              keep_predictions=settings.ho3d_submission is not None)
+    finally:
+        it.close()
+    summary = acc.summary()
+    summary.update(split=settings.split, workdir=os.path.abspath(workdir))
+    tag = settings.split.replace("/", "_")
+    with open(os.path.join(workdir, f"eval_{tag}.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    if samples:
+        pictures.prediction_grid(os.path.join(workdir, f"eval_{tag}.png"), samples, settings.picture_rows)
+    if settings.ho3d_submission:
+        items = getattr(src, "items", None)
+        if items is None:
+            raise ValueError(f"--ho3d-submission needs an HO-3D source, got {config.data.source!r}")
+        frame_names = [f"{seq}/{name}" for seq, name in items]
+        preds = {frame_names[i]: ho3d.to_submission_frame(*kept[i]) for i in kept}
+        paths = ho3d.write_submission(settings.ho3d_submission, frame_names, preds)
+        summary["ho3d_submission"] = list(paths)
+    return summary

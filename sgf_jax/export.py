@@ -1,0 +1,43 @@
+"""Export a trained model as a self-contained inference artifact (python -m sgf_jax.export).
+
+    python -m sgf_jax.export --workdir W --out DIR [--config FILE[:variant]] [--config.KEY=V ...]
+        [--step N] [--platforms cpu,cuda] [--verify-batch N]
+
+DIR gets manifest.json, function.jax (jax.export, symbolic batch), params.npz and sgf_artifact.py,
+a loader that needs only jax + numpy: `import sgf_artifact; m = sgf_artifact.load(DIR)`.
+Without --config the run's own config (saved with its checkpoints) is used.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sgf_jax.export", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--workdir", required=True, help="training workdir (its latest checkpoint is exported)")
+    p.add_argument("--out", required=True, help="artifact folder to write")
+    p.add_argument("--config", help="config FILE[:variant] (default: the workdir's saved config)")
+    p.add_argument("--step", type=int, help="checkpoint step (default: the latest good one)")
+    p.add_argument("--platforms", default="cpu,cuda", help="lowering platforms, comma-separated")
+    p.add_argument("--verify-batch", type=int, default=0,
+                   help="compare the artifact with the in-process model on N validation examples")
+    a, rest = p.parse_known_args(argv)
+
+    from sgf_jax.evaluate.runner import resolve_config
+    from sgf_jax.inference import export_run
+
+    try:
+        config = resolve_config(a.workdir, a.config, rest, a.step)
+        result = export_run.run(config, a.workdir, a.out, a.step, tuple(a.platforms.split(",")), a.verify_batch)
+    except (FileNotFoundError, ValueError, RuntimeError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,69 @@
+"""Export a trained workdir: restore -> HandObjectNet.infer -> artifact (see exporter / artifact).
+
+`run(config, workdir, out_dir, ...) -> metrics` is what `python -m sgf_jax.export` calls; it has
+the shape of sgf_jax.evaluate.runner.run (STYLE 12). The metrics describe the artifact and, with
+verify_batch > 0, the largest difference between the loaded artifact and the in-process model on
+a batch of the validation split (mm).
+"""
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import jax
+import numpy as np
+
+from sgf_jax.inference import artifact, exporter
+
+
+def spec_from_task(task, config, platforms=("cpu", "cuda")) -> exporter.ArtifactSpec:
+    from sgf_jax.hands.joints import CANONICAL_NAMES
+    return exporter.ArtifactSpec(
+        pose_grid=task.pose_grid, shape_grid=task.shape_grid, cube_mm=float(config.data.cube_mm),
+        hand_faces=task.hand_faces, obj_faces=task.obj_faces, config=config.to_dict(),
+        platforms=tuple(platforms),
+        extra={"joint_order": list(CANONICAL_NAMES), "hand_model": config.data.hand_model,
+               "source": config.data.source})
+
+
+def run(config, workdir: str, out_dir: str, step: int | None = None, platforms=("cpu", "cuda"),
+        verify_batch: int = 0) -> dict[str, Any]:
+    """Restore WORKDIR's latest checkpoint (or `step`) and write the artifact to out_dir."""
+    from sgf_jax.models.pipeline import make_infer
+    from sgf_jax.training import checkpointing, task as task_lib
+
+    saved_config, variables = checkpointing.restore_for_inference(workdir, step)
+    config = config or saved_config
+    task = task_lib.build_task(config)
+    infer = make_infer(task.model)
+    manifest = exporter.export_artifact(out_dir, infer, variables, spec_from_task(task, config, platforms))
+    result: dict[str, Any] = {
+        "out_dir": os.path.abspath(out_dir), "platforms": manifest["platforms"],
+        "num_params": int(sum(int(np.prod(p["shape"])) for p in manifest["params"].values())),
+        "outputs": {k: v["shape"] for k, v in manifest["outputs"].items()},
+        "bytes": {f["path"]: os.path.getsize(os.path.join(out_dir, f["path"])) for f in manifest["files"].values()},
+    }
+    if verify_batch > 0:
+        result["max_abs_diff_mm"] = verify(task, variables, out_dir, verify_batch)
+    return result
+
+
+def verify(task, variables, out_dir: str, batch: int) -> float:
+    """Largest |artifact - in-process| (mm) on `batch` validation examples."""
+    import jax.numpy as jnp
+    from sgf_jax.data.device import expand_batch
+    from sgf_jax.geometry import voxels
+    from sgf_jax.models.pipeline import make_infer
+
+    it = task.val_iterator(batch, 0, 1)
+    host = next(it)
+    it.close()
+    dev = expand_batch({k: jnp.asarray(v) for k, v in host.items()}, task.pose_grid, task.shape_grid)
+    want = jax.jit(exporter.camera_function(make_infer(task.model)))(
+        exporter.flatten_variables(variables),
+        {"vd_pose": dev["vd_pose"][..., 0].astype(jnp.uint8), "vd_shape": dev["vd_shape"][..., 0].astype(jnp.uint8),
+         "center": jnp.asarray(host["center"]), "cube": jnp.asarray(host["cube"])})
+    art = artifact.load(out_dir)
+    got = art(voxels.unpack_bits(host["vd_pose"], task.pose_grid), voxels.unpack_bits(host["vd_shape"], task.shape_grid),
+              host["center"], host["cube"])
+    return float(max(np.abs(np.asarray(want[k]) - got[k]).max() for k in got))

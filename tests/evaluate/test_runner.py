@@ -1,0 +1,55 @@
+"""The evaluation accumulator (per-example errors in mm -> cm), its table, config resolution."""
+import json
+
+import numpy as np
+import pytest
+
+from sgf_jax.evaluate import runner
+
+
+def _batch(b=3, vh=5, vo=4, g=4):
+    rng = np.random.default_rng(0)
+    vox = np.zeros((b, g, g, g, 2), np.float32)
+    vox[:, :2] = 1
+    return {"hand_verts": rng.uniform(-0.5, 0.5, (b, vh, 3)), "obj_verts": rng.uniform(-0.5, 0.5, (b, vo, 3)),
+            "joints": rng.uniform(-0.5, 0.5, (b, 21, 3)), "corners": rng.uniform(-0.5, 0.5, (b, 8, 3)),
+            "center": np.tile([0.0, 0.0, 500.0], (b, 1)), "cube": np.full((b,), 200.0),
+            "obj_id": np.array([1, 2, 1]), "has_hand": np.array([True, True, False]), "vox": vox,
+            "frame_id": np.arange(b)}
+
+
+def test_accumulator_units_and_masks():
+    batch = _batch()
+    shift = np.array([0.1, 0.0, 0.0])  # 0.1 cube units = 10 mm = 1 cm at cube 200 mm
+    pred = {"hand_verts": batch["hand_verts"] + shift, "hand_joints": batch["joints"] + 2 * shift,
+            "hand_joints_posenet": batch["joints"], "obj_verts": batch["obj_verts"] + 3 * shift,
+            "obj_corners": batch["corners"], "voxel_probs": batch["vox"] * 0.9}
+    pred["obj_verts"][0] += shift  # object 1 (frames 0, 2): 4 and 3 cm; object 2: 3 cm
+    acc = runner.Accumulator({1: "mug"})
+    acc.add(batch, pred)
+    s = acc.summary()
+    assert s["hand_v_err_cm"] == pytest.approx(1.0)
+    assert s["hand_j_err_cm"] == pytest.approx(2.0)
+    assert s["hand_j_err_posenet_cm"] == pytest.approx(0.0)
+    assert s["obj_v_err_cm"] == pytest.approx((4 + 3 + 3) / 3)
+    assert s["obj_v_err_cm_per_object"] == pytest.approx({"mug": 3.5, "2": 3.0})
+    assert s["voxel_iou_hand"] == 1.0 and s["voxel_iou_obj"] == 1.0
+    assert s["num_frames"] == 3 and s["num_frames_with_hand"] == 2
+    table = runner.format_table(s)
+    assert "hand J err, PoseNet (cm)" in table and "object V err, mug (cm)" in table
+
+
+def test_to_mm_uses_each_example_center_and_cube():
+    x = np.zeros((2, 1, 3)) + [1.0, 0, 0]
+    out = runner.to_mm(x, np.array([[0, 0, 500.0], [10, 0, 0]]), np.array([200.0, 100.0]))
+    np.testing.assert_allclose(out[:, 0], [[100, 0, 500], [60, 0, 0]])
+
+
+def test_resolve_config_from_workdir_and_overrides(tmp_path):
+    (tmp_path / "config.json").write_text(json.dumps({"data": {"val_split": "val", "batch_size": 4}}))
+    c = runner.resolve_config(str(tmp_path), None, ["--config.data.batch_size=2"])
+    assert c.data.batch_size == 2 and c.data.val_split == "val"
+    with pytest.raises(ValueError, match="unrecognised"):
+        runner.resolve_config(str(tmp_path), None, ["--bogus"])
+    with pytest.raises(Exception, match="unknown config key"):
+        runner.resolve_config(str(tmp_path), None, ["--config.data.nope=1"])
