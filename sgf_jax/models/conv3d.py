@@ -4,7 +4,7 @@ XLA's native 3D convolution is very slow on CPU; the lowerings here compute the 
 through faster primitives. ``impl``:
   'xla'        lax.conv_general_dilated in 3D (the reference; cuDNN on GPU).
   'stacked2d'  kernel depth folded into channels: kx shifted copies of the input stacked as channels,
-               X folded into the batch, one 2D (ky, kz) convolution.
+               X folded into the batch, one 2D (ky, kz) convolution; 1^3 kernels are a plain matmul.
   'auto'       'xla' on GPU/TPU, 'stacked2d' on CPU.
 Parameters are named like flax.linen.Conv: 'kernel' (kx, ky, kz, Cin, Cout) and 'bias' (Cout,).
 """
@@ -78,6 +78,9 @@ def conv3d_stacked2d(x: Array, kernel: Array, strides, pads) -> Array:
     kx, ky, kz, cin, cout = kernel.shape
     sx, sy, sz = strides
     b = x.shape[0]
+    if (kx, ky, kz) == (1, 1, 1) and all(p == (0, 0) for p in pads):
+        # a 1^3 conv is a matmul over channels
+        return jnp.dot(x[:, ::sx, ::sy, ::sz], kernel[0, 0, 0])
     x = jnp.pad(x, ((0, 0), pads[0], (0, 0), (0, 0), (0, 0)))
     xo = (x.shape[1] - kx) // sx + 1
     # (B, X', Y, Z, kx*Cin): channel index dx*Cin + c
