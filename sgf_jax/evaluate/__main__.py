@@ -6,7 +6,9 @@
 Restores the latest checkpoint, predicts over the split and prints the paper's metrics: hand J err
 (joints from the predicted mesh and from PoseNet) and V err, object V err overall and per object
 (cm), voxel IoU. Writes W/eval_<split>.json and W/eval_<split>.png (predictions vs ground truth).
---ho3d-submission OUT (HO-3D evaluation split) writes OUT/pred.json and OUT/pred.zip.
+--ho3d-submission OUT (HO-3D evaluation split) writes OUT/pred.json and OUT/pred.zip; on DexYCB the
+S1 scores (absolute / root-relative / Procrustes MPJPE in mm, AUC) are added and --dexycb-results
+FILE writes the dex-ycb-toolkit results file (one line per image id, 63 numbers in mm).
 """
 from __future__ import annotations
 
@@ -26,6 +28,7 @@ def main(argv=None) -> int:
     p.add_argument("--max-batches", type=int)
     p.add_argument("--picture-rows", type=int, default=4)
     p.add_argument("--ho3d-submission", help="write pred.json + pred.zip for the HO-3D challenge here")
+    p.add_argument("--dexycb-results", help="write the dex-ycb-toolkit HPE results file (DexYCB S1) here")
     a, rest = p.parse_known_args(argv)
 
     from sgf_jax.evaluate import runner
@@ -34,12 +37,15 @@ def main(argv=None) -> int:
         config = runner.resolve_config(a.workdir, a.config, rest, a.step)
         settings = runner.EvalSettings(split=a.split or config.data.val_split, batch_size=a.batch_size,
                                        max_batches=a.max_batches, picture_rows=a.picture_rows,
-                                       ho3d_submission=a.ho3d_submission)
+                                       ho3d_submission=a.ho3d_submission, dexycb_results=a.dexycb_results)
         summary = runner.run(config, a.workdir, settings, a.step)
     except (FileNotFoundError, ValueError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(runner.format_table(summary))
+    if "dexycb_s1" in summary:
+        for name, r in summary["dexycb_s1"].items():
+            print(f"DexYCB S1 {name:<14} MPJPE {r['mpjpe']:8.2f} mm   AUC {r['auc']:.3f}")
     print(json.dumps({k: v for k, v in summary.items() if k != "obj_v_err_cm_per_object"}))
     return 0
 

@@ -150,19 +150,38 @@ def format_table(summary: dict[str, Any]) -> str:
 @dataclasses.dataclass(frozen=True)
 class EvalSettings:
     """split: source split name; max_batches: stop early (None = the whole split); batch_size;
-    picture_rows: rows of the PNG grid; ho3d_submission: folder for pred.json / pred.zip or None."""
+    picture_rows: rows of the PNG grid; ho3d_submission: folder for pred.json / pred.zip or None;
+    dexycb_results: path of a dex-ycb-toolkit HPE results file or None."""
 
     split: str = "val"
     batch_size: int = 8
     max_batches: int | None = None
     picture_rows: int = 4
     ho3d_submission: str | None = None
+    dexycb_results: str | None = None
+
+
+def dexycb_image_joints(src, kept: dict) -> dict[int, np.ndarray]:
+    """{toolkit image id: predicted joints (21,3) mm} for a DexYcbSource: its frame index is the
+    toolkit's sample index when all 8 cameras are used and no hand is skipped; mirrored left
+    hands are mirrored back (x -> -x) so the joints are in the real camera frame."""
+    s = src.settings
+    if s.left_hands == "skip" or len(src.serials) != 8:
+        raise ValueError("--dexycb-results needs data with all 8 cameras and left_hands 'mirror' or 'keep' "
+                         f"(got serials {tuple(s.serials)}, left_hands {s.left_hands!r}): otherwise the frame "
+                         "index is not the toolkit's image id")
+    out = {}
+    for fid, (joints, _, _) in kept.items():
+        left = src.sequences[int(src.mapping[fid][0])]["side"] == "left"
+        out[fid] = joints * ([-1.0, 1.0, 1.0] if left and s.left_hands == "mirror" else 1.0)
+    return out
 
 
 def evaluate_batches(predict, variables, batches: Iterable[dict], pose_grid: int, shape_grid: int,
                      acc: Accumulator, picture_rows: int = 4, max_batches: int | None = None,
                      keep_predictions: bool = False):
-    """Run predict over host batches -> (acc, picture samples, {frame_id: (joints_mm, verts_mm)})."""
+    """Run predict over host batches -> (acc, picture samples, kept) where kept (keep_predictions)
+    = {frame_id: (pred joints (21,3), pred hand verts (Vh,3), gt joints (21,3))}, camera-frame mm."""
     from sgf_jax.data.device import expand_batch
 
     jitted = jax.jit(predict)
@@ -178,8 +197,9 @@ def evaluate_batches(predict, variables, batches: Iterable[dict], pose_grid: int
         if keep_predictions:
             joints = pred.get("hand_joints", pred.get("hand_joints_posenet"))
             jm, vm = to_mm(joints, host["center"], host["cube"]), to_mm(pred["hand_verts"], host["center"], host["cube"])
+            gm = to_mm(host["joints"], host["center"], host["cube"])
             for j, fid in enumerate(np.asarray(host["frame_id"]).reshape(-1)):
-                kept[int(fid)] = (jm[j], vm[j])
+                kept[int(fid)] = (jm[j], vm[j], gm[j])
         for j in range(len(host["center"])):
             if len(samples) >= picture_rows:
                 break
@@ -213,11 +233,22 @@ def run(config, workdir: str, settings: EvalSettings = EvalSettings(), step: int
     try:
         acc, samples, kept = evaluate_batches(predict, variables, it, task.pose_grid, task.shape_grid, acc,
                                               settings.picture_rows, settings.max_batches,
-                                              keep_predictions=settings.ho3d_submission is not None)
+                                              keep_predictions=True)
     finally:
         it.close()
     summary = acc.summary()
     summary.update(split=settings.split, workdir=os.path.abspath(workdir))
+    if config.data.source.startswith("dexycb") and kept:
+        from sgf_jax.evaluate import dexycb
+        ids = sorted(kept)
+        summary["dexycb_s1"] = dexycb.dexycb_scores(np.stack([kept[i][2] for i in ids]),
+                                                     np.stack([kept[i][0] for i in ids]))
+        if settings.dexycb_results:
+            joints = dexycb_image_joints(src, kept)
+            dexycb.write_results(settings.dexycb_results, ids, np.stack([joints[i] for i in ids]))
+            summary["dexycb_results"] = os.path.abspath(settings.dexycb_results)
+    elif settings.dexycb_results:
+        raise ValueError(f"--dexycb-results needs a DexYCB source, got {config.data.source!r}")
     tag = settings.split.replace("/", "_")
     with open(os.path.join(workdir, f"eval_{tag}.json"), "w") as f:
         json.dump(summary, f, indent=2)
@@ -228,7 +259,7 @@ def run(config, workdir: str, settings: EvalSettings = EvalSettings(), step: int
         if items is None:
             raise ValueError(f"--ho3d-submission needs an HO-3D source, got {config.data.source!r}")
         frame_names = [f"{seq}/{name}" for seq, name in items]
-        preds = {frame_names[i]: ho3d.to_submission_frame(*kept[i]) for i in kept}
+        preds = {frame_names[i]: ho3d.to_submission_frame(kept[i][0], kept[i][1]) for i in kept}
         paths = ho3d.write_submission(settings.ho3d_submission, frame_names, preds)
         summary["ho3d_submission"] = list(paths)
     return summary

@@ -53,3 +53,17 @@ def test_resolve_config_from_workdir_and_overrides(tmp_path):
         runner.resolve_config(str(tmp_path), None, ["--bogus"])
     with pytest.raises(Exception, match="unknown config key"):
         runner.resolve_config(str(tmp_path), None, ["--config.data.nope=1"])
+
+
+def test_dexycb_image_ids_unmirror_left_hands():
+    from types import SimpleNamespace
+    src = SimpleNamespace(settings=SimpleNamespace(left_hands="mirror", serials=tuple(range(8))),
+                          serials=list("abcdefgh"), sequences=[{"side": "right"}, {"side": "left"}],
+                          mapping=np.array([[0, 0, 0], [1, 0, 0]]))
+    j = np.ones((21, 3))
+    out = runner.dexycb_image_joints(src, {0: (j, None, None), 1: (j, None, None)})
+    np.testing.assert_array_equal(out[0][0], [1, 1, 1])
+    np.testing.assert_array_equal(out[1][0], [-1, 1, 1])
+    src.settings.left_hands = "skip"
+    with pytest.raises(ValueError, match="toolkit's image id"):
+        runner.dexycb_image_joints(src, {})
