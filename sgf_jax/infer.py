@@ -44,6 +44,8 @@ def main(argv=None) -> int:
         return 2
     for path, reason in summary["failed"].items():
         print(f"failed: {reason}", file=sys.stderr)
+    if summary["ok"] and center is None:
+        print(f"crop center: {summary['center_source']}")
     print(f"{len(summary['ok'])} frame(s) written to {a.out}, {len(summary['failed'])} failed")
     return 1 if summary["failed"] else 0
 

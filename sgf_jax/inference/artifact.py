@@ -134,6 +134,7 @@ class Artifact:
             raise ArtifactError(f"{directory}: exported for {list(self.exported.platforms)}, but jax runs on "
                                 f"{platform}; re-export with that platform")
         self._jax = jax
+        self._call = jax.jit(self.exported.call)  # compiled once per batch size
         self._device_params = None
         self.pose_grid, self.shape_grid = int(m["pose_grid"]), int(m["shape_grid"])
         self.cube_mm = float(m["cube_mm"])
@@ -153,7 +154,7 @@ class Artifact:
                 raise ArtifactError(f"input {name}: expected shape {want}, got {list(x.shape)}")
         if self._device_params is None:
             self._device_params = self._jax.device_put(self.params)
-        out = self.exported.call(self._device_params, inputs)
+        out = self._call(self._device_params, inputs)
         return {k: np.asarray(v) for k, v in out.items()}
 
 

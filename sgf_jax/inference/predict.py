@@ -104,17 +104,18 @@ def run(model_dir: str, depth: str, intrinsics: str, out_dir: str, settings: Inf
     art = artifact_lib.load(model_dir)
     os.makedirs(out_dir, exist_ok=True)
     expected_hw = settings.size
-    ok, failed, used = [], {}, set()
+    ok, failed, used, how = [], {}, set(), None
     for path in tqdm(paths, desc="frames", unit="frame", disable=not progress or len(paths) < 2):
         try:
-            _, hw = predict_frame(art, path, K, settings, expected_hw, _frame_dir(out_dir, path, used))
+            record, hw = predict_frame(art, path, K, settings, expected_hw, _frame_dir(out_dir, path, used))
+            how = how or record["center_source"]
             ok.append(path)
             if expected_hw is None:  # one set of intrinsics: every frame must have the first one's size
                 expected_hw = hw
         except (ValueError, OSError) as e:  # FrameInputError and friends: report, go on
             msg = str(e)
             failed[path] = msg if path in msg else f"{path}: {msg}"
-    summary = {"out_dir": out_dir, "ok": ok, "failed": failed}
+    summary = {"out_dir": out_dir, "ok": ok, "failed": failed, "center_source": how}
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1)
     return summary
