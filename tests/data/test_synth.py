@@ -1,0 +1,121 @@
+"""Synthetic frames: contract, determinism, depth vs ground truth, penetration."""
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.ndimage import minimum_filter
+
+from sgf_jax.data.synth import SynthConfig, SynthFrames, penetration_stats
+from sgf_jax.geometry.camera import depth_to_points, project
+from sgf_jax.hands import get_hand_model
+from sgf_jax.objects.library import SEEN_OBJECTS, UNSEEN_OBJECTS, object_id
+
+CFG = SynthConfig(width=160, height=120, sphere_level=2, sphere_method="project",
+                  num_train=50, num_val=10, num_test=10)
+FIELDS = {"depth": ((120, 160), np.float32), "K": ((3, 3), np.float32),
+          "joints": ((21, 3), np.float32), "hand_verts": ((780, 3), np.float32),
+          "obj_verts": ((162, 3), np.float32), "obj_corners": ((8, 3), np.float32),
+          "obj_id": ((), np.int32), "frame_id": ((), np.int64), "hand_pose": ((48,), np.float32),
+          "hand_shape": ((3,), np.float32), "hand_trans": ((3,), np.float32),
+          "center": ((3,), np.float32), "has_hand": ((), np.bool_)}
+
+
+@pytest.fixture(scope="module")
+def train():
+    return SynthFrames(CFG, "train")
+
+
+def test_frame_contract(train):
+    frame = train[0]
+    assert set(frame) == set(FIELDS)
+    for key, (shape, dtype) in FIELDS.items():
+        assert np.shape(frame[key]) == shape and np.asarray(frame[key]).dtype == dtype, key
+    assert len(train) == 50 and train.hand_faces.shape == (1536, 3)
+    assert train.obj_faces.shape == (320, 3) and train.hand_model_name == "procedural"
+    np.testing.assert_allclose(frame["K"], [[153.5, 0, 80], [0, 153.5, 60], [0, 0, 1]])
+    assert 300.0 <= np.linalg.norm(frame["obj_corners"].mean(0)[2]) <= 800.0
+    with pytest.raises(IndexError):
+        train[50]
+
+
+def test_same_seed_and_index_is_bitwise_identical(train):
+    a, b = train[7], SynthFrames(CFG, "train")[7]
+    c = train[7]
+    for key in a:
+        assert np.asarray(a[key]).tobytes() == np.asarray(b[key]).tobytes(), key
+        assert np.asarray(a[key]).tobytes() == np.asarray(c[key]).tobytes(), key
+    other = SynthFrames(dataclasses.replace(CFG, seed=1), "train")[7]
+    assert not np.array_equal(other["joints"], a["joints"])
+
+
+def test_splits_use_their_objects_and_distinct_ids(train):
+    test = SynthFrames(CFG, "test")
+    seen = {object_id(n) for n in SEEN_OBJECTS}
+    unseen = {object_id(n) for n in UNSEEN_OBJECTS}
+    assert {int(train[i]["obj_id"]) for i in range(6)} <= seen
+    assert {int(test[i]["obj_id"]) for i in range(4)} <= unseen
+    assert int(train[0]["frame_id"]) != int(test[0]["frame_id"])
+
+
+def test_hand_pose_reproduces_the_mesh(train):
+    frame = train[3]
+    hand = get_hand_model(train.hand_model_name)
+    verts, joints = hand(frame["hand_pose"].astype(np.float64),
+                         frame["hand_shape"].astype(np.float64),
+                         frame["hand_trans"].astype(np.float64))
+    np.testing.assert_allclose(verts, frame["hand_verts"], atol=0.05)
+    np.testing.assert_allclose(joints, frame["joints"], atol=0.05)
+
+
+@pytest.mark.parametrize("noise", [False, True])
+def test_ground_truth_lies_on_the_depth_surface(noise):
+    cfg = dataclasses.replace(CFG, noise=noise, table_prob=0.0)
+    src = SynthFrames(cfg, "train")
+    tol = 3.0 if not noise else 8.0  # mm; noise: 1.5 mm Gaussian and missing pixels
+    seen = {"hand_verts": [], "obj_verts": []}
+    for i in range(6):
+        f = src[i]
+        K = f["K"].astype(np.float64)
+        depth = f["depth"]
+        blocked = np.where(depth > 0, depth, np.inf)
+        nearest = minimum_filter(blocked, size=3)  # the nearest surface around each pixel
+        full = minimum_filter((depth > 0).astype(np.uint8), size=3) == 1  # no pixel missing there
+        for key in ("hand_verts", "obj_verts"):
+            v = f[key].astype(np.float64)
+            uv = np.round(project(v, K)).astype(int)
+            assert ((uv >= 0) & (uv < [160, 120])).all(), key
+            d = depth[uv[:, 1], uv[:, 0]]
+            # no vertex in front of every rendered surface around it (the render missed nothing)
+            in_front = v[:, 2] < nearest[uv[:, 1], uv[:, 0]] - tol
+            if noise:  # a dropped pixel can hide a thin finger: judge only where none is missing
+                in_front &= full[uv[:, 1], uv[:, 0]]
+            assert in_front.mean() <= (0.0 if not noise else 0.01), (i, key, in_front.mean())
+            seen[key].append((d > 0) & (np.abs(d - v[:, 2]) < tol))  # seen by the camera
+        pts = depth_to_points(depth, K)  # the depth map back-projects near the scene
+        centre = f["center"]
+        assert np.median(np.linalg.norm(pts - centre, axis=1)) < 150.0
+    for key, flags in seen.items():  # a frame may hide one part behind the other, not all frames
+        assert np.concatenate(flags).mean() > 0.1, key
+
+
+def test_joints_project_inside_the_image(train):
+    for i in range(8):
+        f = train[i]
+        uv = project(f["joints"].astype(np.float64), f["K"].astype(np.float64))
+        assert ((uv >= 0) & (uv <= [159, 119])).all(), i
+
+
+def test_noise_and_table():
+    clean = SynthFrames(dataclasses.replace(CFG, noise=False, table_prob=1.0), "train")[2]
+    noisy = SynthFrames(dataclasses.replace(CFG, table_prob=1.0), "train")[2]
+    both = (clean["depth"] > 0) & (noisy["depth"] > 0)
+    diff = noisy["depth"][both] - clean["depth"][both]
+    assert 0.8 < diff.std() < 2.5  # about 1.5 mm Gaussian
+    assert (noisy["depth"] == 0).sum() > (clean["depth"] == 0).sum()  # missing pixels added
+    assert (clean["depth"] > 0).mean() > 0.3  # the table fills the lower image
+
+
+def test_mean_penetration_is_small(train):
+    stats = penetration_stats(train, range(12))
+    assert stats["mean_max_mm"] < 1.5, stats  # measured ~0.14 mm over 100 frames
+    assert stats["frac_contact_2mm"] > 0.6, stats
