@@ -224,15 +224,21 @@ def _pack_whole_bytes(vox):
 class MeshSampler:
     """Dense surface samples of a fixed-topology triangle mesh (faces (F, 3)), vertices vary.
 
-    With n steps per edge (n = ceil(longest edge / spacing), capped at max_steps) it returns the
-    vertices, n - 1 points on every unique edge and the interior points of every face's barycentric
-    grid, so neighbouring samples are at most `spacing` apart and no point is repeated.
+    Adaptive per edge and per face: an edge of length l gets n_e = ceil(l / spacing) steps (n_e - 1
+    points strictly inside it), a face the interior points of a barycentric grid with n_f = ceil(its
+    longest edge / spacing) steps (capped at max_steps); with the vertices, every sample is within
+    about `spacing` of its neighbours and no point is repeated. Long thin triangles (a procedural
+    hand's fingers) get many samples, small ones (a dense icosphere) none beyond their vertices.
     """
 
     def __init__(self, faces, max_steps: int = 16):
         self.faces = np.asarray(faces, np.int64)
-        e = np.sort(self.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-        self.edges = np.unique(e, axis=0) if len(e) else np.zeros((0, 2), np.int64)  # (E, 2)
+        e = np.sort(self.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)  # (3F, 2)
+        if len(e):
+            self.edges, inverse = np.unique(e, axis=0, return_inverse=True)  # (E, 2)
+            self.face_edges = inverse.reshape(-1, 3)  # (F, 3) edge index of each face side
+        else:
+            self.edges, self.face_edges = np.zeros((0, 2), np.int64), np.zeros((0, 3), np.int64)
         self.max_steps = max_steps
 
     def __call__(self, verts, spacing: float) -> np.ndarray:
@@ -242,15 +248,21 @@ class MeshSampler:
             return verts
         a = verts[self.edges[:, 0]]  # (E, 3)
         d = verts[self.edges[:, 1]] - a  # (E, 3) edge vectors
-        longest = float(np.sqrt(np.einsum("ij,ij->i", d, d).max()))
-        n = int(min(max(np.ceil(longest / spacing), 1), self.max_steps))
-        if n == 1:
-            return verts
-        w = (np.arange(1, n, dtype=np.float32) / n)[None, :, None]  # (1, n-1, 1)
-        parts = [verts, (a[:, None] + d[:, None] * w).reshape(-1, 3)]
-        inner = _interior_barycentric(n)
-        if len(inner):
-            parts.append(np.matmul(inner, verts[self.faces]).reshape(-1, 3))  # (F, P, 3)
+        steps = np.ceil(np.sqrt(np.einsum("ij,ij->i", d, d)) / np.float32(spacing))
+        steps = np.clip(steps, 1, self.max_steps).astype(np.int64)  # (E,) n_e
+        parts = [verts]
+        extra = steps - 1  # points strictly inside each edge
+        total = int(extra.sum())
+        if total:
+            edge = np.repeat(np.arange(len(steps)), extra)  # (total,)
+            first = np.cumsum(extra) - extra  # (E,) offset of each edge's first point
+            k = np.arange(total) - first[edge] + 1  # 1 .. n_e - 1
+            w = (k / steps[edge]).astype(np.float32)[:, None]
+            parts.append(a[edge] + d[edge] * w)
+        face_steps = steps[self.face_edges].max(axis=1)  # (F,) n_f
+        for n in np.unique(face_steps[face_steps >= 3]):  # n < 3: no interior points
+            tri = verts[self.faces[face_steps == n]]  # (F_n, 3, 3)
+            parts.append(np.matmul(_interior_barycentric(int(n)), tri).reshape(-1, 3))
         return np.concatenate(parts)
 
 

@@ -171,3 +171,29 @@ def test_mesh_sampler_spacing():
     q = np.einsum("nk,nkc->nc", w, tri)
     d = np.sqrt(((q[:, None] - pts[None]) ** 2).sum(-1)).min(1)
     assert d.max() < 0.1
+
+
+def test_synth_frames_targets_cover_input_voxels():
+    """On the synthetic source (clean depth, no table) the hand + object surface targets hold the
+    occupied input voxels at g (measured 0.97 exact, 1.00 within one voxel at 32/16)."""
+    synth = pytest.importorskip("sgf_jax.data.synth")
+    from sgf_jax.data.sources import SynthSource
+    src = SynthSource("train", width=160, height=120, noise=False, table_prob=0.0,
+                      sphere_method="project", sphere_level=3)
+    del synth
+    cfg = T.TransformConfig(pose_grid=32, augment=True, min_points=16)
+    tf = T.Transform(cfg, src.hand_faces, src.obj_faces)
+    exact, near = [], []
+    for i in range(3):
+        ex = tf(src[i], np.random.default_rng(i))
+        g = cfg.g
+        vd = voxels.unpack_bits(ex["vd_shape"], g).astype(bool)
+        tgt = (voxels.unpack_bits(ex["vox_hand"], g) | voxels.unpack_bits(ex["vox_obj"], g)).astype(bool)
+        pad = np.pad(tgt, 1)
+        dil = np.zeros_like(tgt)
+        for d in np.ndindex(3, 3, 3):
+            dil |= pad[d[0]:d[0] + g, d[1]:d[1] + g, d[2]:d[2] + g]
+        exact.append((vd & tgt).sum() / vd.sum())
+        near.append((vd & dil).sum() / vd.sum())
+    print(f"synth: covered exact {np.mean(exact):.3f}, within one voxel {np.mean(near):.3f}")
+    assert np.mean(exact) > 0.9 and np.mean(near) > 0.98

@@ -1,0 +1,116 @@
+"""Data pipeline throughput, examples/s on ONE core (in-process, no workers).
+
+    python benchmarks/data.py [--frames 24] [--repeats 5] [--source synth|spheres] [--grids 32,88]
+
+(a) synthetic generation + transform: source[i] (render the frame) -> crop -> example;
+(b) from prepared shards: ShardSource[i] (ArrayRecord read + decode) -> example with augmentation,
+    the training path; the per-example work of the shipped chain vs a straightforward baseline
+    measured in the same run (geometry.voxelize at G and at g, np.packbits, every face sampled on
+    its own barycentric grid: the obvious numpy implementation);
+(c) the loader end to end from shards (batching included), 0 workers.
+Medians over `repeats` passes over the frames. Multiply by cores for a node's rate (workers scale
+close to linearly: each example is independent).
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+import statistics
+import tempfile
+import time
+
+import numpy as np
+
+from sgf_jax.data import pipeline, prepare, sources
+from sgf_jax.data import transforms as T
+from sgf_jax.geometry import heatmaps, voxels
+
+
+def baseline_example(crop, cfg, hand_faces, obj_faces, rng):
+    """The straightforward chain (same outputs up to surface-sample order): the ratio's baseline."""
+    A, t = T.sample_augmentation(cfg, rng)
+    p = crop["points_q"].astype(np.float32) / T.QUANT @ A.T + t
+    aug = lambda x: x @ A.T + t
+    hv, ov = aug(crop["hand_verts"]), aug(crop["obj_verts"])
+    out = {"vd_pose": voxels.pack_bits(voxels.voxelize(p, cfg.pose_grid)),
+           "vd_shape": voxels.pack_bits(voxels.voxelize(p, cfg.g))}
+    for name, v, f in (("vox_hand", hv, hand_faces), ("vox_obj", ov, obj_faces)):
+        tri = v[f]  # (F, 3, 3)
+        longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=-1).max()
+        n = int(np.ceil(longest / (cfg.surface_spacing * 2 / cfg.g)))
+        i, j = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
+        keep = i + j <= n
+        w = np.stack([n - i[keep] - j[keep], i[keep], j[keep]], 1).astype(np.float32) / n
+        out[name] = voxels.pack_bits(voxels.voxelize(np.einsum("pk,fkc->fpc", w, tri).reshape(-1, 3), cfg.g))
+    out["hm_hand_factors"] = heatmaps.gaussian_factors(aug(crop["joints"]), cfg.g)
+    out["hm_obj_factors"] = heatmaps.gaussian_factors(aug(crop["corners"]), cfg.g)
+    return out
+
+
+def per_example_ms(fn, n, repeats):
+    """Median over repeats of the mean ms per call of fn(i), i in range(n) (one warm-up pass)."""
+    for i in range(n):
+        fn(i)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for i in range(n):
+            fn(i)
+        times.append((time.perf_counter() - t0) / n * 1e3)
+    return statistics.median(times)
+
+
+def row(name, ms, base_ms=None):
+    ratio = f"  {base_ms / ms:5.2f}x vs baseline" if base_ms else ""
+    print(f"  {name:58s} {ms:8.3f} ms/example  {1e3 / ms:8.0f} examples/s/core{ratio}")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=24)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--source", default="synth")
+    ap.add_argument("--grids", default="32,88")
+    args = ap.parse_args(argv)
+    kwargs = {"sphere_method": "project"} if args.source == "synth" else {}
+    src = sources.make_source(args.source, "train", **kwargs)
+    n = args.frames
+    frames = [src[i] for i in range(n)]  # warm caches (object library, spheres)
+    print(f"source {args.source} ({frames[0]['depth'].shape[1]}x{frames[0]['depth'].shape[0]}), "
+          f"{n} frames, {args.repeats} repeats, medians; 1 process, in-process (no workers)")
+    crop_cfg = T.TransformConfig(on_empty="skip")
+    crops = [T.crop_frame(f, crop_cfg) for f in frames]
+    print(f"  points in the crop: median {int(np.median([len(c['points_q']) for c in crops]))}")
+    with tempfile.TemporaryDirectory() as tmp:
+        meta = prepare.prepare(src, f"{tmp}/shards", num=n, cfg=crop_cfg, progress=False,
+                               meta={"split": "train"})
+        shard_src = sources.ShardSource("train", path=f"{tmp}/shards")
+        print(f"  shard bytes per record: {sum((p.stat().st_size) for p in shard_src.path.glob('*.array_record')) / meta['num_records']:.0f}")
+        gen_ms = per_example_ms(lambda i: src[i], n, max(1, args.repeats // 2))
+        row("(a0) synthetic frame generation alone (render)", gen_ms)
+        for G in [int(x) for x in args.grids.split(",")]:
+            cfg = T.TransformConfig(pose_grid=G, augment=True)
+            tf = T.Transform(cfg, src.hand_faces, src.obj_faces)
+            rng = np.random.default_rng(0)
+            print(f"grid {G}/{G // 2}:")
+            chain_ms = per_example_ms(lambda i: tf(frames[i], rng), n, args.repeats)
+            row(f"(a) generation + transform (= a0 + this)", gen_ms + chain_ms)
+            row(f"    transform from a frame (crop + example)", chain_ms)
+            read_ms = per_example_ms(lambda i: shard_src[i], n, args.repeats)
+            base_ms = per_example_ms(lambda i: baseline_example(
+                crops[i], cfg, src.hand_faces, src.obj_faces, rng), n, args.repeats)
+            ex_ms = per_example_ms(lambda i: T.make_example(
+                crops[i], cfg, tf.hand_sampler, tf.obj_sampler, rng), n, args.repeats)
+            row("    baseline: straightforward example from a crop", base_ms)
+            row("    shipped: make_example from a crop", ex_ms, base_ms)
+            row("    shard read + decode alone", read_ms)
+            row("(b) from shards: read + decode + make_example", read_ms + ex_ms, read_ms + base_ms)
+            dcfg = pipeline.DataConfig(source="shards", split="train", source_kwargs={"path": f"{tmp}/shards"},
+                                       batch_size=8, shard_by_process=False)
+            with pipeline.make_iterator(dcfg, cfg) as it:
+                loader_ms = per_example_ms(lambda i: next(it), max(1, n // 8), args.repeats) / 8
+            row("(c) loader from shards, 0 workers, batch 8 (per example)", loader_ms)
+
+
+if __name__ == "__main__":
+    main()
