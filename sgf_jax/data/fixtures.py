@@ -34,7 +34,7 @@ _JOINT_TARGETS = np.array([
     [0.094, 0.008, 0.0], [0.128, 0.008, 0.0], [0.152, 0.008, 0.0],
     [0.080, -0.034, 0.0], [0.103, -0.036, 0.0], [0.120, -0.037, 0.0],
     [0.090, -0.013, 0.0], [0.122, -0.014, 0.0], [0.145, -0.015, 0.0],
-    [0.030, 0.040, 0.0], [0.052, 0.060, 0.0], [0.070, 0.075, 0.0],
+    [0.030, 0.030, 0.0], [0.050, 0.038, 0.0], [0.068, 0.044, 0.0],
 ])
 
 
@@ -62,7 +62,7 @@ def fake_mano_arrays(side: str = "right", seed: int = 0) -> dict:
     """A dict with MANO's keys and shapes (metres), deterministic from `seed`; left = mirrored."""
     rng = np.random.default_rng(seed)
     verts, faces = _mitten()
-    faces = faces[:1538]  # MANO has 1538 faces (an open wrist); drop part of the wrist cap
+    faces = faces[14:]  # MANO has 1538 faces (an open wrist): drop the wrist cap and 6 more
     d = np.linalg.norm(verts[:, None] - _JOINT_TARGETS[None], axis=-1)  # (778, 16)
     w = np.exp(-d / 0.012)
     w[w < np.sort(w, axis=1)[:, -3:-2]] = 0.0  # keep the 3 strongest joints per vertex
@@ -73,8 +73,9 @@ def fake_mano_arrays(side: str = "right", seed: int = 0) -> dict:
     comps, _ = np.linalg.qr(rng.normal(size=(45, 45)))
     arrays = {
         "v_template": verts,
-        "shapedirs": rng.normal(size=(778, 3, 10)) * 2e-3,
-        "posedirs": rng.normal(size=(778, 3, 135)) * 5e-4,
+        # smooth (linear in the position) blend shapes, so the surface never gets spiky
+        "shapedirs": np.einsum("bij,vj->vib", rng.normal(size=(10, 3, 3)) * 0.03, verts),
+        "posedirs": np.einsum("pij,vj->vip", rng.normal(size=(135, 3, 3)) * 0.005, verts),
         "J_regressor": reg,
         "weights": weights,
         "kintree_table": np.stack([np.r_[np.int64(2**32 - 1), J.MANO_PARENTS[1:].astype(np.int64)], np.arange(16)]).astype(np.int64),
@@ -177,6 +178,18 @@ def _scene(rng, hand_center_mm):
     obj_rot = (rng.normal(size=3) * 0.3).astype(np.float64)
     obj_t = np.asarray(hand_center_mm) + [rng.uniform(-20, 20), 70.0, rng.uniform(10, 30)]
     return obj_rot, obj_t
+
+
+def store_box_approximation(models_dir: str, cache_dir: str, level: int = 4) -> str:
+    """Cache the fixture box's sphere approximation without registering: the icosphere's
+    vertices pushed radially onto the box surface (exact for a box). -> the cache file."""
+    from sgf_jax.data.ycb import YcbObjects, YcbSettings
+    from sgf_jax.geometry.icosphere import icosphere
+    d = icosphere(level)[0].astype(np.float64)
+    half = np.asarray(BOX_SIZE_M) * 1000.0 / 2
+    t = np.min(half / np.maximum(np.abs(d), 1e-12), axis=1)  # ray length to the box surface
+    objects = YcbObjects(YcbSettings(models_dir=models_dir, cache_dir=cache_dir, level=level))
+    return objects.store(BOX_NAME, d * t[:, None])
 
 
 # ----------------------------------------------------------------------------- HO-3D
@@ -284,7 +297,7 @@ DEXYCB_SERIALS = ("836212060125", "839512060362", "840412060917", "841412060263"
 
 
 def write_dexycb_tree(root: str, mano_dir: str, subjects=tuple(range(10)), serials=(0,), frames: int = 2,
-                      left_subject: int = 6, seed: int = 0) -> dict:
+                      left_subject: int = 7, seed: int = 0) -> dict:
     """DexYCB layout: ROOT/SUBJECT/SEQ/{meta.yml, SERIAL/{color,aligned_depth_to_color,labels}_N},
     ROOT/calibration/{intrinsics/SERIAL_640x480.yml, mano_CALIB/mano.yml}, ROOT/models/NAME/.
 
@@ -361,7 +374,11 @@ def main(argv=None) -> None:
     write_fake_mano(mano)
     write_ho3d_tree(os.path.join(a.out, "HO3D_v3"), mano)
     write_dexycb_tree(os.path.join(a.out, "DexYCB"), mano)
-    print(f"wrote fake MANO, HO3D_v3 and DexYCB fixtures under {a.out}")
+    cache = os.path.join(a.out, "cache", "ycb")  # = default_cache_dir() with SGF_JAX_CACHE=OUT/cache
+    store_box_approximation(os.path.join(a.out, "YCB_Video_Models", "models"), cache)
+    store_box_approximation(os.path.join(a.out, "DexYCB", "models"), cache)
+    print(f"wrote fake MANO, HO3D_v3 and DexYCB fixtures under {a.out}; use "
+          f"SGF_JAX_MANO_DIR={mano} SGF_JAX_CACHE={os.path.join(a.out, 'cache')} (the object approximations are cached there)")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,177 @@
+"""HO-3D reader on a fixture tree written in the release's formats (sgf_jax.data.ho3d)."""
+import os
+import pickle
+import shutil
+
+import numpy as np
+import pytest
+
+from sgf_jax.data import fixtures as fx
+from sgf_jax.data.ho3d import Ho3dSource
+from sgf_jax.geometry.camera import project
+from sgf_jax.io.images import ImageFormatError, write_ho3d_depth
+
+
+@pytest.fixture(scope="module")
+def tree(tmp_path_factory):
+    base = tmp_path_factory.mktemp("ho3d")
+    mano = str(base / "mano")
+    fx.write_fake_mano(mano)
+    root = str(base / "HO3D_v3")
+    truth = fx.write_ho3d_tree(root, mano, version=3)
+    cache = str(base / "cache")
+    fx.store_box_approximation(str(base / "YCB_Video_Models" / "models"), cache)
+    return {"base": base, "root": root, "mano": mano, "cache": cache, "truth": truth}
+
+
+def source(tree, split, root=None, **kw):
+    kw.setdefault("valid_every", 2)
+    return Ho3dSource(split, root=root or tree["root"], mano_dir=tree["mano"], cache_dir=tree["cache"], **kw)
+
+
+def depth_at(frame, points):
+    """Rendered depth (mm) at the pixels of `points` (N, 3) mm; NaN outside the image."""
+    uv = np.rint(np.asarray(project(points.astype(np.float64), frame["K"].astype(np.float64)))).astype(int)
+    H, W = frame["depth"].shape
+    ok = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    out = np.full(len(points), np.nan)
+    out[ok] = frame["depth"][uv[ok, 1], uv[ok, 0]]
+    return out
+
+
+def check_on_depth_surface(frame, hand_thickness_mm=35.0):
+    """Joints lie on or behind the visible surface (the nearest depth in their pixel's 5x5
+    neighbourhood, as joints near the silhouette may project onto the object behind), within a
+    hand's thickness; vertices are not in front of the depth (3x3, a z-buffer property) and many
+    lie on it."""
+    d = depth_at(frame, frame["joints"])
+    near = depth_at(dict(frame, depth=_min_filter(frame["depth"], 5)), frame["joints"])
+    z = frame["joints"][:, 2]
+    seen = np.isfinite(d) & (d > 0)
+    assert seen.sum() >= 15
+    assert np.all(z[seen] >= near[seen] - 2.0) and np.all(z[seen] <= d[seen] + hand_thickness_mm)
+    assert 0.0 <= np.median(z[seen] - d[seen]) <= 20.0
+    dv = depth_at(frame, frame["hand_verts"])
+    near = depth_at(dict(frame, depth=_min_filter(frame["depth"], 3)), frame["hand_verts"])
+    zv = frame["hand_verts"][:, 2]
+    sv = np.isfinite(dv) & (dv > 0)
+    assert np.all(zv[sv] >= near[sv] - 1.0)
+    assert np.mean(np.abs(zv[sv] - dv[sv]) < 1.0) > 0.3
+
+
+def _min_filter(depth, size):
+    from scipy.ndimage import minimum_filter
+    return minimum_filter(np.where(depth > 0, depth, np.inf), size=size)
+
+
+def test_splits_by_sequence(tree):
+    train, val = source(tree, "train"), source(tree, "val")
+    assert [q for q, _ in train.items] == ["ABF10", "ABF10"] and [q for q, _ in val.items] == ["MC1", "MC1"]
+    named = source(tree, "valid", valid_sequences=("ABF10",))
+    assert {q for q, _ in named.items} == {"ABF10"}
+    assert len(source(tree, "train_all")) == 4
+    with pytest.raises(ValueError, match="not in train.txt"):
+        source(tree, "val", valid_sequences=("XYZ1",))
+
+
+def test_train_frames_match_ground_truth_and_depth(tree):
+    src = source(tree, "train_all")
+    frame = src[0]
+    t = tree["truth"]["train/ABF10/0000"]
+    assert frame["depth"].shape == (480, 640) and frame["K"].shape == (3, 3)
+    np.testing.assert_allclose(frame["joints"], t["joints"], atol=1e-3)
+    np.testing.assert_allclose(frame["hand_verts"], t["verts"], atol=0.05)  # MANO from handPose, OpenGL
+    np.testing.assert_allclose(frame["obj_corners"], t["corners"], atol=1e-3)
+    np.testing.assert_allclose(frame["depth"], t["depth"], atol=0.07)  # HO-3D quantisation: 0.125 mm steps
+    assert frame["obj_verts"].shape == (2562, 3) and frame["obj_id"] == 2 and frame["has_hand"]
+    # the object's sphere vertices lie on the box: back in the box frame, the largest |coord|/half = 1
+    c = t["corners"]
+    center = c.mean(0)
+    R = np.stack([(c[4] - c[0]), (c[2] - c[0]), (c[1] - c[0])], 1)
+    R /= np.linalg.norm(R, axis=0)
+    local = (frame["obj_verts"] - center) @ R
+    np.testing.assert_allclose(np.max(np.abs(local) / (np.array(fx.BOX_SIZE_M) * 500), axis=1), 1, atol=1e-3)
+    check_on_depth_surface(frame)
+
+
+def test_none_fields_are_skipped_and_counted(tree, caplog):
+    src = source(tree, "train_all")
+    rec = src[1]  # ABF10/0001 has None fields
+    assert rec["_skipped"] == 1 and "none_fields" in rec["_reason"] and rec["frame_id"] == 1
+    assert src.skipped["none_fields"] == 1 and "ABF10/meta/0001.pkl" in caplog.text
+    assert src.scan() == {"frames": 4, "ok": 3, "skipped": {"none_fields": 2}}
+    with pytest.raises(ValueError, match="'handPose' is None"):
+        source(tree, "train_all", on_bad_frame="raise")[1]
+
+
+def test_evaluation_split_has_root_and_object_only(tree):
+    src = source(tree, "evaluation")
+    assert len(src) == 2
+    for i, key in enumerate(["evaluation/SM1/0000", "evaluation/SM1/0001"]):
+        frame, t = src[i], tree["truth"][key]
+        assert not frame["has_hand"]
+        np.testing.assert_allclose(frame["joints"], np.tile(t["wrist"], (21, 1)), atol=1e-3)
+        np.testing.assert_allclose(frame["center"], (t["wrist"] + t["corners"].mean(0)) / 2, atol=1e-3)
+        d = depth_at(frame, frame["joints"][:1])[0]
+        assert d - 0.5 <= frame["joints"][0, 2] <= d + 35.0
+
+
+def test_through_the_transform_chain(tree):
+    transforms = pytest.importorskip("sgf_jax.data.transforms")
+    from sgf_jax.geometry import voxels
+    src = source(tree, "train_all")
+    frame = src[0]
+    cfg = transforms.TransformConfig(pose_grid=16, cube_mm=200.0, min_points=16)
+    ex = transforms.Transform(cfg, src.hand_faces, src.obj_faces)(frame, np.random.default_rng(0))
+    assert ex["vd_pose"].shape == (16, 16, 2) and ex["hand_verts"].shape == (778, 3)
+    assert ex["obj_verts"].shape == (2562, 3) and bool(ex["has_hand"])
+    occ = voxels.unpack_bits(ex["vd_pose"], 16)
+    centres = (np.argwhere(occ) + 0.5) / 16 * 2 - 1  # cube frame
+    inside = np.all(np.abs(ex["joints"]) < 1, axis=1)
+    dist = np.min(np.linalg.norm(ex["joints"][inside, None] - centres[None], axis=-1), axis=1) * 100.0  # mm
+    assert inside.sum() >= 10 and np.median(dist) < 20.0 and dist.max() < 40.0
+
+
+def _copy(tree, name):
+    dst = tree["base"] / name
+    if not dst.exists():
+        shutil.copytree(tree["root"], dst)
+    return str(dst)
+
+
+def test_missing_root_and_split_file(tree):
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        source(tree, "train", root=str(tree["base"] / "nowhere"))
+    root = _copy(tree, "no_list")
+    os.remove(os.path.join(root, "evaluation.txt"))
+    with pytest.raises(FileNotFoundError, match="evaluation.txt"):
+        source(tree, "evaluation", root=root, models_dir=str(tree["base"] / "YCB_Video_Models" / "models"))
+
+
+def test_corrupt_and_wrong_size_depth(tree):
+    root = _copy(tree, "bad_depth")
+    models = str(tree["base"] / "YCB_Video_Models" / "models")
+    png = os.path.join(root, "train", "MC1", "depth", "0000.png")
+    with open(png, "r+b") as f:
+        f.truncate(os.path.getsize(png) // 3)
+    write_ho3d_depth(os.path.join(root, "train", "MC1", "depth", "0001.png"), np.ones((240, 320)))
+    src = source(tree, "train_all", root=root, models_dir=models)
+    assert src[2]["_skipped"] and src[3]["_skipped"]
+    assert src.skipped["ImageFormatError"] == 2
+    strict = source(tree, "train_all", root=root, models_dir=models, on_bad_frame="raise")
+    with pytest.raises(ImageFormatError, match="MC1/depth/0000.png"):
+        strict[2]
+    with pytest.raises(ImageFormatError, match="320x240.*expected 640x480"):
+        strict[3]
+
+
+def test_unknown_object_name(tree):
+    root = _copy(tree, "bad_object")
+    path = os.path.join(root, "train", "ABF10", "meta", "0000.pkl")
+    with open(path, "rb") as f:
+        meta = pickle.load(f)
+    meta["objName"] = "999_unicorn"
+    with open(path, "wb") as f:
+        pickle.dump(meta, f, protocol=2)
+    with pytest.raises(ValueError, match="unknown YCB object name '999_unicorn'"):
+        source(tree, "train_all", root=root, models_dir=str(tree["base"] / "YCB_Video_Models" / "models"))
