@@ -5,6 +5,7 @@ coordinate of the first hit (mm, OpenCV camera frame), pixel (u, v) centred at i
 coordinates, so `geometry.camera.depth_to_points` inverts it exactly. An optional table plane is
 intersected analytically for every pixel.
 """
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -32,6 +33,15 @@ def _rays(K, us, vs):
     return d  # (N, 3), z = 1
 
 
+@functools.lru_cache(maxsize=8)
+def _pixel_rays(fx, fy, cx, cy, height, width):
+    """(H, W, 3) rays (z = 1) through every pixel centre; cached per camera."""
+    vv, uu = np.mgrid[0:height, 0:width].astype(np.float64)
+    rays = _rays(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), uu, vv)
+    rays.setflags(write=False)
+    return rays
+
+
 def _first_hits(verts, faces, dirs):
     """Index of the first triangle hit by each ray from the origin along dirs (N, 3); -1 = miss."""
     if rtcore_scene is None:  # pragma: no cover
@@ -55,7 +65,7 @@ def _part_boxes_mask(uvs, height, width):
     return mask
 
 
-def render_depth(parts, K, height, width, table=None, max_range=1500.0):
+def render_depth(parts, K, height, width, table=None, max_range=1500.0, cull=True):
     """Ray-cast a scene of triangle meshes (+ an optional plane).
 
     Args:
@@ -63,6 +73,8 @@ def render_depth(parts, K, height, width, table=None, max_range=1500.0):
       K: (3, 3) intrinsics. height, width: image size.
       table: None or (normal (3,), offset) for the plane {p : normal . p = offset}.
       max_range: surfaces farther than this (mm) are not seen.
+      cull: cast only the rays through the parts' projected bounding boxes (False: every pixel,
+        the same image; a baseline for benchmarks/synth_frames.py).
     Returns:
       Rendered.
     """
@@ -77,7 +89,10 @@ def render_depth(parts, K, height, width, table=None, max_range=1500.0):
     faces = np.concatenate([np.asarray(f) + o for (_, f, _), o in zip(parts, offsets)])
     face_label = np.concatenate([np.full(len(f), lab, np.uint8) for _, f, lab in parts])
     uv = verts[:, :2] / verts[:, 2:] * K[[0, 1], [0, 1]] + K[[0, 1], [2, 2]]
-    mask = _part_boxes_mask(np.split(uv, offsets[1:-1]), height, width)
+    if cull:
+        mask = _part_boxes_mask(np.split(uv, offsets[1:-1]), height, width)
+    else:
+        mask = np.ones((height, width), bool)
     vs, us = np.nonzero(mask)
     if len(vs):
         us, vs = us.astype(np.float64), vs.astype(np.float64)
@@ -98,15 +113,14 @@ def render_depth(parts, K, height, width, table=None, max_range=1500.0):
                 np.linalg.norm(n, axis=-1) * np.linalg.norm(d, axis=-1), 1e-12)
     if table is not None:
         normal, offset = np.asarray(table[0], np.float64), float(table[1])
-        vv, uu = np.mgrid[0:height, 0:width]
-        dirs = _rays(K, uu.astype(np.float64), vv.astype(np.float64))  # (H, W, 3)
+        dirs = _pixel_rays(K[0, 0], K[1, 1], K[0, 2], K[1, 2], height, width)  # (H, W, 3)
         denom = dirs @ normal
         with np.errstate(divide="ignore", invalid="ignore"):
             z = offset / denom  # ray p = z * dirs hits the plane at depth z
         hit = np.isfinite(z) & (z > 0) & (z < max_range) & ((depth == 0) | (z < depth))
         depth[hit] = z[hit]
         label[hit] = LABEL_TABLE
-        cosi[hit] = (np.abs(denom) / np.linalg.norm(dirs, axis=-1))[hit]
+        cosi[hit] = np.abs(denom[hit]) / np.linalg.norm(dirs[hit], axis=-1)
     far = depth > max_range
     depth[far], label[far], cosi[far] = 0.0, LABEL_NONE, 0.0
     return Rendered(depth.astype(np.float32), label, cosi.astype(np.float32))
@@ -137,14 +151,15 @@ def sensor_noise(rng, rendered, cfg):
         nok = pok[dr:dr + d.shape[0], dc:dc + d.shape[1]]
         edge |= (~nok) | (np.abs(nb - d) > cfg.edge_threshold_mm)
     edge &= ok
-    u = rng.random(d.shape)
     cos_max = np.cos(np.deg2rad(cfg.grazing_deg))
     cos_ramp = np.cos(np.deg2rad(cfg.grazing_deg - 10.0))
     ci = rendered.cos_incidence[r0:r1, c0:c1]
     p_graze = np.clip((cos_ramp - ci) / (cos_ramp - cos_max), 0.0, 1.0)
-    drop = (edge & (u < cfg.edge_drop_prob)) | (rng.random(d.shape) < p_graze)
-    drop |= rng.random(d.shape) < cfg.dropout_prob
-    noisy = d + rng.normal(0.0, cfg.noise_std_mm, d.shape)
+    p_edge = edge * cfg.edge_drop_prob
+    # independent causes, one uniform draw: P(kept) = (1 - p_edge)(1 - p_graze)(1 - p_dropout)
+    p_keep = (1.0 - p_edge) * (1.0 - p_graze) * (1.0 - cfg.dropout_prob)
+    drop = rng.random(d.shape, dtype=np.float32) >= p_keep
+    noisy = d + cfg.noise_std_mm * rng.standard_normal(d.shape, dtype=np.float32)
     out = np.zeros_like(depth)
     out[r0:r1, c0:c1] = np.where(ok & ~drop, noisy, 0.0)
     return out.astype(np.float32)
