@@ -163,6 +163,47 @@ def zbuffer(meshes, K, hw=HW) -> np.ndarray:
     return np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
 
 
+def depth_at(frame: dict, points) -> np.ndarray:
+    """The frame's depth (mm) at the pixels of `points` (N, 3) mm; NaN outside the image."""
+    from sgf_jax.geometry.camera import project
+    uv = np.rint(np.asarray(project(np.asarray(points, np.float64), np.asarray(frame["K"], np.float64))))
+    uv = uv.astype(int)
+    H, W = frame["depth"].shape
+    ok = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    out = np.full(len(uv), np.nan)
+    out[ok] = frame["depth"][uv[ok, 1], uv[ok, 0]]
+    return out
+
+
+def _min_filter(depth, size):
+    from scipy.ndimage import minimum_filter
+    return minimum_filter(np.where(depth > 0, depth, np.inf), size=size)
+
+
+def check_on_depth_surface(frame: dict, hand_thickness_mm: float = 35.0) -> None:
+    """Assert that a frame's hand agrees with its depth (for tests of readers on fixture trees).
+
+    Joints lie on or behind the visible surface (the nearest depth in their pixel's 5x5
+    neighbourhood, as joints near the silhouette may project onto the object behind), within a
+    hand's thickness; vertices are not in front of the depth (3x3: a vertex is up to half a pixel
+    from its pixel centre) and at least 30% of those in the image lie on it (visible).
+    """
+    d = depth_at(frame, frame["joints"])
+    near = depth_at(dict(frame, depth=_min_filter(frame["depth"], 5)), frame["joints"])
+    z = frame["joints"][:, 2]
+    seen = np.isfinite(d) & (d > 0)
+    assert seen.sum() >= 15, f"only {seen.sum()} joints project onto measured depth"
+    assert np.all(z[seen] >= near[seen] - 2.0), f"joints in front of the surface: {(near - z)[seen]}"
+    assert np.all(z[seen] <= d[seen] + hand_thickness_mm), f"joints far behind: {(z - d)[seen]}"
+    assert 0.0 <= np.median(z[seen] - d[seen]) <= 20.0
+    dv = depth_at(frame, frame["hand_verts"])
+    near = depth_at(dict(frame, depth=_min_filter(frame["depth"], 3)), frame["hand_verts"])
+    zv = frame["hand_verts"][:, 2]
+    sv = np.isfinite(dv) & (dv > 0)
+    assert np.all(zv[sv] >= near[sv] - 1.0), "hand vertices in front of the depth surface"
+    assert np.mean(np.abs(zv[sv] - dv[sv]) < 1.0) > 0.3, "too few hand vertices on the depth surface"
+
+
 def _fake_hand(model, rng, trans_mm):
     """A random mildly bent pose -> (pose (48,), betas (10,), verts mm, joints mm canonical)."""
     pose = np.zeros(48, np.float32)
@@ -296,14 +337,16 @@ DEXYCB_SERIALS = ("836212060125", "839512060362", "840412060917", "841412060263"
                   "932122060857", "932122060861", "932122061900", "932122062010")
 
 
-def write_dexycb_tree(root: str, mano_dir: str, subjects=tuple(range(10)), serials=(0,), frames: int = 2,
+def write_dexycb_tree(root: str, mano_dir: str, subjects=tuple(range(10)), serials=(0,), frames=None,
                       left_subject: int = 7, seed: int = 0) -> dict:
     """DexYCB layout: ROOT/SUBJECT/SEQ/{meta.yml, SERIAL/{color,aligned_depth_to_color,labels}_N},
     ROOT/calibration/{intrinsics/SERIAL_640x480.yml, mano_CALIB/mano.yml}, ROOT/models/NAME/.
 
-    One sequence per subject; `left_subject`'s hand is a left hand. The last frame of the first
-    subject has joint_3d = -1 (invalid). OpenCV metres, as released. Returns {frame key: truth}.
+    One sequence per subject, `frames[subject index]` frames (default 2 for subjects 0 and 6,
+    1 otherwise); `left_subject`'s hand is a left hand. The last frame of the first subject has
+    joint_3d = -1 (invalid). OpenCV metres, as released. Returns {frame key: truth}.
     """
+    frames = frames or {i: 2 if i in (0, 6) else 1 for i in range(10)}
     from sgf_jax.hands.mano import ManoModel
     rng = np.random.default_rng(seed)
     bv, bf = box_mesh()
@@ -329,14 +372,15 @@ def write_dexycb_tree(root: str, mano_dir: str, subjects=tuple(range(10)), seria
         model = ManoModel(mano_dir=mano_dir, side=side, fingertips="manopth", flat_hand_mean=False)
         seq = os.path.join(root, subject, "20200709_141754")
         os.makedirs(seq, exist_ok=True)
+        n_frames = frames[si]
         with open(os.path.join(seq, "meta.yml"), "w") as f:
-            yaml.safe_dump({"serials": [DEXYCB_SERIALS[s] for s in serials], "num_frames": frames,
+            yaml.safe_dump({"serials": [DEXYCB_SERIALS[s] for s in serials], "num_frames": n_frames,
                             "ycb_ids": [2, 5], "ycb_grasp_ind": 0, "mano_sides": [side],
                             "mano_calib": [calib]}, f)
         for s in serials:
             sdir = os.path.join(seq, DEXYCB_SERIALS[s])
             os.makedirs(sdir, exist_ok=True)
-            for n in range(frames):
+            for n in range(n_frames):
                 pca = np.zeros(51, np.float32)
                 pca[:3] = rng.normal(size=3) * 0.15
                 pca[3:48] = rng.normal(size=45) * 0.2
@@ -354,7 +398,7 @@ def write_dexycb_tree(root: str, mano_dir: str, subjects=tuple(range(10)), seria
                 pose_y[0, :, :3], pose_y[0, :, 3] = R, obj_t / 1000.0
                 pose_y[1, :, :3], pose_y[1, :, 3] = np.eye(3), [0.15, 0.15, 0.9]
                 joint_3d = (joints / 1000.0)[None].astype(np.float32)
-                invalid = si == subjects[0] and n == frames - 1
+                invalid = si == subjects[0] and n == n_frames - 1
                 if invalid:
                     joint_3d[:] = -1
                 np.savez(os.path.join(sdir, f"labels_{n:06d}.npz"),

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from sgf_jax.data import fixtures as fx
+from sgf_jax.data.fixtures import check_on_depth_surface, depth_at
 from sgf_jax.data.ho3d import Ho3dSource
-from sgf_jax.geometry.camera import project
 from sgf_jax.io.images import ImageFormatError, write_ho3d_depth
 
 
@@ -27,41 +27,6 @@ def tree(tmp_path_factory):
 def source(tree, split, root=None, **kw):
     kw.setdefault("valid_every", 2)
     return Ho3dSource(split, root=root or tree["root"], mano_dir=tree["mano"], cache_dir=tree["cache"], **kw)
-
-
-def depth_at(frame, points):
-    """Rendered depth (mm) at the pixels of `points` (N, 3) mm; NaN outside the image."""
-    uv = np.rint(np.asarray(project(points.astype(np.float64), frame["K"].astype(np.float64)))).astype(int)
-    H, W = frame["depth"].shape
-    ok = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-    out = np.full(len(points), np.nan)
-    out[ok] = frame["depth"][uv[ok, 1], uv[ok, 0]]
-    return out
-
-
-def check_on_depth_surface(frame, hand_thickness_mm=35.0):
-    """Joints lie on or behind the visible surface (the nearest depth in their pixel's 5x5
-    neighbourhood, as joints near the silhouette may project onto the object behind), within a
-    hand's thickness; vertices are not in front of the depth (3x3, a z-buffer property) and many
-    lie on it."""
-    d = depth_at(frame, frame["joints"])
-    near = depth_at(dict(frame, depth=_min_filter(frame["depth"], 5)), frame["joints"])
-    z = frame["joints"][:, 2]
-    seen = np.isfinite(d) & (d > 0)
-    assert seen.sum() >= 15
-    assert np.all(z[seen] >= near[seen] - 2.0) and np.all(z[seen] <= d[seen] + hand_thickness_mm)
-    assert 0.0 <= np.median(z[seen] - d[seen]) <= 20.0
-    dv = depth_at(frame, frame["hand_verts"])
-    near = depth_at(dict(frame, depth=_min_filter(frame["depth"], 3)), frame["hand_verts"])
-    zv = frame["hand_verts"][:, 2]
-    sv = np.isfinite(dv) & (dv > 0)
-    assert np.all(zv[sv] >= near[sv] - 1.0)
-    assert np.mean(np.abs(zv[sv] - dv[sv]) < 1.0) > 0.3
-
-
-def _min_filter(depth, size):
-    from scipy.ndimage import minimum_filter
-    return minimum_filter(np.where(depth > 0, depth, np.inf), size=size)
 
 
 def test_splits_by_sequence(tree):
