@@ -173,7 +173,7 @@ class ManoModel:
     """The MANO layer behind the HandModel interface (sgf_jax/hands/base.py).
 
     name 'mano'; num_verts 778; faces (1538, 3) int32; template_verts (778, 3) float32 mm (the
-    mean shape at rest); joint_regressor (16, 778) float32; num_betas 10; side; tip_ids (5,).
+    mean shape at rest); joint_regressor (16, 778) float32; num_betas 10; side; tip_vertex_ids (5,) thumb..little.
     """
 
     name = "mano"
@@ -189,7 +189,7 @@ class ManoModel:
         self.faces = self.arrays.faces
         self.template_verts = self.arrays.v_template * np.float32(1000.0)
         self.joint_regressor = self.arrays.J_regressor
-        self.tip_ids = np.asarray(FINGERTIPS[s.fingertips][s.side], np.int32)
+        self.tip_vertex_ids = np.asarray(FINGERTIPS[s.fingertips][s.side], np.int32)
         mean = self.arrays.hands_mean if not s.flat_hand_mean else np.zeros(45, np.float32)
         self._finger_mean = mean  # (45,) added to the finger rotations
 
@@ -225,7 +225,7 @@ class ManoModel:
         t = trans.astype(full.dtype)[..., None, :]
         verts = verts_m * 1000.0 + t
         joints16 = joints_m * 1000.0 + t
-        tips = verts[..., self.tip_ids, :]
+        tips = verts[..., self.tip_vertex_ids, :]
         return verts, mano16_to_canonical(joints16, tips)
 
     def __call__(self, pose, shape, trans):
@@ -233,8 +233,18 @@ class ManoModel:
         return self.forward(pose, shape, trans, "axis_angle")
 
 
-def build(**kwargs) -> ManoModel:
-    """Registry entry point: ManoModel(ManoSettings(**kwargs))."""
+def mano_dir_from_path(path: str | None) -> str | None:
+    """A config's MANO path (the folder, or a MANO_*.pkl inside it) -> the folder; '' / None -> None."""
+    if not path:
+        return None
+    return os.path.dirname(path) if path.endswith(".pkl") else path
+
+
+def build(mano_path: str | None = None, **kwargs) -> ManoModel:
+    """Registry entry point: ManoModel(ManoSettings(**kwargs)); `mano_path` (a folder or a
+    MANO_*.pkl in it, as configs give it) sets mano_dir."""
+    if mano_path:
+        kwargs["mano_dir"] = mano_dir_from_path(mano_path)
     return ManoModel(ManoSettings(**kwargs))
 
 

@@ -30,7 +30,11 @@ def source(tree, split, root=None, **kw):
 
 
 def test_splits_by_sequence(tree):
-    train, val = source(tree, "train"), source(tree, "val")
+    from sgf_jax.data.sources import make_source
+    train = source(tree, "train")
+    val = make_source("ho3d_v3", "valid", root=tree["root"], mano_path=tree["mano"] + "/MANO_RIGHT.pkl",
+                      cache_dir=tree["cache"], valid_every=2)  # as configs pass it
+    assert isinstance(val, Ho3dSource) and val.settings.version == 3
     assert [q for q, _ in train.items] == ["ABF10", "ABF10"] and [q for q, _ in val.items] == ["MC1", "MC1"]
     named = source(tree, "valid", valid_sequences=("ABF10",))
     assert {q for q, _ in named.items} == {"ABF10"}

@@ -130,7 +130,7 @@ def test_jax_layer_equals_numpy_reference(mano_dir, side, pose_type, flat, use_j
         if pose_type == "pca":
             full = np.r_[full[:3], full[3:] @ a["hands_components"][: n - 3]]
         full = full + np.r_[np.zeros(3), np.zeros(45) if flat else a["hands_mean"]]
-        rv, rj, rt = reference_lbs(a, full, betas[b], trans[b] / 1000.0, model.tip_ids)
+        rv, rj, rt = reference_lbs(a, full, betas[b], trans[b] / 1000.0, model.tip_vertex_ids)
         np.testing.assert_allclose(verts[b] / 1000.0, rv, atol=1e-5)  # metres: 0.01 mm
         np.testing.assert_allclose(verts_np[b] / 1000.0, rv, atol=1e-5)
         from sgf_jax.hands.joints import mano16_to_canonical
@@ -142,6 +142,7 @@ def test_hand_model_interface_and_registry(mano_dir, monkeypatch):
     monkeypatch.setenv(M.ENV_VAR, mano_dir)
     from sgf_jax.hands import get_hand_model
     model = get_hand_model("mano")
+    assert get_hand_model("mano", mano_path=mano_dir + "/MANO_RIGHT.pkl").path == model.path
     assert model.name == "mano" and model.num_verts == 778 and model.num_betas == 10
     assert model.faces.shape == (1538, 3) and model.faces.dtype == np.int32
     assert model.joint_regressor.shape == (16, 778)
@@ -159,7 +160,7 @@ def test_plain_numpy_pickle_with_modern_sparse_loads(tmp_path):
     write_fake_mano(str(tmp_path), sides=("right",))
     model = M.ManoModel(mano_dir=str(tmp_path), fingertips="manopth")
     np.testing.assert_allclose(model.joint_regressor, fake_mano_arrays()["J_regressor"], atol=1e-7)
-    assert model.tip_ids.tolist() == [745, 317, 444, 556, 673]
+    assert model.tip_vertex_ids.tolist() == [745, 317, 444, 556, 673]
 
 
 def test_missing_file_says_where_to_get_mano(tmp_path, monkeypatch):
