@@ -8,13 +8,18 @@
     measured in the same run (geometry.voxelize at G and at g, np.packbits, every face sampled on
     its own barycentric grid: the obvious numpy implementation);
 (c) the loader end to end from shards (batching included), 0 workers.
-Medians over `repeats` passes over the frames. Multiply by cores for a node's rate (workers scale
+Medians over `repeats` passes over the frames, wall time and this process's CPU time (examples
+per CPU-second = per core; on a loaded shared machine the wall figure mostly measures the queue). Multiply by cores for a node's rate (workers scale
 close to linearly: each example is independent).
 """
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # one core: no BLAS threads behind our back
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 import argparse
-import functools
 import statistics
 import tempfile
 import time
@@ -48,21 +53,27 @@ def baseline_example(crop, cfg, hand_faces, obj_faces, rng):
 
 
 def per_example_ms(fn, n, repeats):
-    """Median over repeats of the mean ms per call of fn(i), i in range(n) (one warm-up pass)."""
+    """(wall, cpu) medians over repeats of the mean ms per call of fn(i), i < n (after a warm-up pass).
+
+    cpu = this process's CPU time (time.process_time): on a shared, loaded machine it measures the
+    work done, i.e. examples per core-second, where wall time also counts waiting for the core.
+    """
     for i in range(n):
         fn(i)
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for i in range(n):
             fn(i)
-        times.append((time.perf_counter() - t0) / n * 1e3)
-    return statistics.median(times)
+        wall.append((time.perf_counter() - t0) / n * 1e3)
+        cpu.append((time.process_time() - c0) / n * 1e3)
+    return np.array([statistics.median(wall), statistics.median(cpu)])
 
 
 def row(name, ms, base_ms=None):
-    ratio = f"  {base_ms / ms:5.2f}x vs baseline" if base_ms else ""
-    print(f"  {name:58s} {ms:8.3f} ms/example  {1e3 / ms:8.0f} examples/s/core{ratio}")
+    """ms = (wall, cpu) per example; the ratio is against the baseline's CPU time."""
+    ratio = f"  {base_ms[1] / ms[1]:5.1f}x vs baseline" if base_ms is not None else ""
+    print(f"  {name:56s} wall {ms[0]:8.3f} ms  cpu {ms[1]:8.3f} ms  {1e3 / ms[1]:7.0f} ex/s/core{ratio}")
 
 
 def main(argv=None):
@@ -106,10 +117,10 @@ def main(argv=None):
             row("    shard read + decode alone", read_ms)
             row("(b) from shards: read + decode + make_example", read_ms + ex_ms, read_ms + base_ms)
             dcfg = pipeline.DataConfig(source="shards", split="train", source_kwargs={"path": f"{tmp}/shards"},
-                                       batch_size=8, shard_by_process=False)
+                                       batch_size=8, shard_by_process=False, read_threads=1)
             with pipeline.make_iterator(dcfg, cfg) as it:
                 loader_ms = per_example_ms(lambda i: next(it), max(1, n // 8), args.repeats) / 8
-            row("(c) loader from shards, 0 workers, batch 8 (per example)", loader_ms)
+            row("(c) loader from shards, 0 workers, 1 thread, batch 8", loader_ms)
 
 
 if __name__ == "__main__":

@@ -38,6 +38,9 @@ class DataConfig:
     shuffle, seed: a fresh permutation per epoch from the seed; the seed also drives augmentation.
     num_epochs: None = repeat forever (training); 1 for one pass (evaluation, prepare).
     num_workers: grain worker processes (0 = in-process); worker_buffer_size: per worker.
+    read_threads / read_buffer: grain's threads (and element buffer) per process that read and
+      transform records (grain's default 16 / 500 oversubscribes small machines; numpy releases
+      the GIL in its large array operations, so 2 threads per worker keep a core busy).
     drop_remainder: drop a last partial batch (training); False keeps it (evaluation).
     shard_by_process: each JAX process reads its own slice of the records (multi-host).
     """
@@ -50,6 +53,8 @@ class DataConfig:
     num_epochs: int | None = None
     num_workers: int = 0
     worker_buffer_size: int = 4
+    read_threads: int = 2
+    read_buffer: int = 64
     drop_remainder: bool = True
     shard_by_process: bool = True
 
@@ -58,6 +63,9 @@ class DataConfig:
             raise ValueError(f"DataConfig.batch_size: expected > 0, got {self.batch_size}")
         if self.num_workers < 0:
             raise ValueError(f"DataConfig.num_workers: expected >= 0, got {self.num_workers}")
+        if self.read_threads <= 0 or self.read_buffer <= 0:
+            raise ValueError(f"DataConfig.read_threads / read_buffer: expected > 0, got "
+                             f"{self.read_threads} / {self.read_buffer}")
         if self.num_epochs is not None and self.num_epochs <= 0:
             raise ValueError(f"DataConfig.num_epochs: expected None or > 0, got {self.num_epochs}")
 
@@ -106,6 +114,8 @@ class Loader:
                                        operations=[TransformOp(self.transform)],
                                        worker_count=cfg.num_workers,
                                        worker_buffer_size=cfg.worker_buffer_size,
+                                       read_options=grain.ReadOptions(num_threads=cfg.read_threads,
+                                                                      prefetch_buffer_size=cfg.read_buffer),
                                        shard_options=self.shard_options)
 
     def __iter__(self) -> "BatchIterator":

@@ -98,3 +98,23 @@ def test_expand_batch_matches_numpy_dense():
         np.testing.assert_array_equal(out["vox"][b, ..., 1], voxels.unpack_bits(batch["vox_obj"][b], g))
     with pytest.raises(ValueError, match="vd_pose"):
         expand_batch(batch, 32, 16)
+
+
+def test_orbax_checkpoint_manager_round_trip(tmp_path):
+    """The recipe in docs/data.md: train state + iterator in one CheckpointManager."""
+    import grain.python as grain
+    import orbax.checkpoint as ocp
+    mngr = ocp.CheckpointManager(tmp_path / "ckpt", options=ocp.CheckpointManagerOptions(max_to_keep=2),
+                                 item_handlers={"state": ocp.StandardCheckpointHandler(),
+                                                "data": grain.PyGrainCheckpointHandler()})
+    with pipeline.make_iterator(_cfg(), TCFG) as it:
+        next(it)
+        mngr.save(1, args=ocp.args.Composite(state=ocp.args.StandardSave({"w": np.arange(3.0)}),
+                                             data=grain.PyGrainCheckpointSave(it)))
+        mngr.wait_until_finished()
+        expect = next(it)
+    with pipeline.make_iterator(_cfg(), TCFG) as fresh:
+        got = mngr.restore(1, args=ocp.args.Composite(state=ocp.args.StandardRestore({"w": np.zeros(3)}),
+                                                      data=grain.PyGrainCheckpointRestore(fresh)))
+        np.testing.assert_array_equal(got["state"]["w"], np.arange(3.0))
+        assert _equal(next(fresh), expect) and fresh.stats["examples"] == 8
