@@ -1,0 +1,121 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+
+from sgf_jax.geometry.icosphere import icosphere
+from sgf_jax.objects import approximation as ap
+
+FAST = ap.RegisterSettings(num_samples=1500, eval_samples=3000)
+
+
+def test_laplacian_and_normal_terms_equal_numpy_references():
+    verts, faces = icosphere(1)
+    verts = verts + np.random.default_rng(0).normal(scale=0.05, size=verts.shape).astype(np.float32)
+    tmpl = ap.make_template(verts, faces)
+    # uniform Laplacian: mean over vertices of |mean of neighbours - v|
+    nbrs = [set() for _ in verts]
+    for a, b, c in faces:
+        for i, j in ((a, b), (b, c), (c, a)):
+            nbrs[i].add(j)
+            nbrs[j].add(i)
+    lap_ref = np.mean([np.linalg.norm(verts[sorted(n)].mean(0) - v) for n, v in zip(nbrs, verts)])
+    lap = ap.laplacian_loss(verts, tmpl.nbrs, tmpl.nbr_w)
+    np.testing.assert_allclose(float(lap), lap_ref, rtol=1e-5)
+    # normal consistency: mean over edges of 1 - cos between the normals of its two faces
+    edge_faces = {}
+    for fi, (a, b, c) in enumerate(faces):
+        for i, j in ((a, b), (b, c), (c, a)):
+            edge_faces.setdefault((min(i, j), max(i, j)), []).append(fi)
+    normals = [np.cross(verts[b] - verts[a], verts[c] - verts[a]) for a, b, c in faces]
+    nc_ref = np.mean([1 - normals[f0] @ normals[f1] / np.linalg.norm(normals[f0])
+                      / np.linalg.norm(normals[f1]) for f0, f1 in edge_faces.values()])
+    nc = ap.normal_consistency_loss(verts, faces, tmpl.face_pairs)
+    np.testing.assert_allclose(float(nc), nc_ref, rtol=1e-5)
+    assert len(tmpl.face_pairs) == len(edge_faces)
+    # edge length: mean squared length over unique edges
+    e_ref = np.mean([np.sum((verts[i] - verts[j]) ** 2) for i, j in edge_faces])
+    np.testing.assert_allclose(float(ap.edge_loss(verts, tmpl.edges)), e_ref, rtol=1e-5)
+
+
+def test_chamfer_nn_methods_agree_and_gradient_flows():
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.normal(size=(300, 3)), jnp.float32)
+    y = jnp.asarray(rng.normal(size=(200, 3)), jnp.float32)
+    d = np.linalg.norm(np.asarray(x)[:, None] - np.asarray(y)[None], axis=-1) ** 2
+    ref = d.min(1).mean() + d.min(0).mean()
+    for method in ("dense", "kdtree"):
+        np.testing.assert_allclose(float(jax.jit(ap.chamfer_loss, static_argnums=2)(x, y, method)),
+                                   ref, rtol=1e-5)
+    g = jax.grad(ap.chamfer_loss)(x, y)
+    assert np.all(np.isfinite(np.asarray(g))) and np.abs(np.asarray(g)).sum() > 0
+    batched = jax.vmap(lambda a, b: ap.chamfer_loss(a, b, "kdtree"))(jnp.stack([x, x]),
+                                                                      jnp.stack([y, y]))
+    np.testing.assert_allclose(np.asarray(batched), ref, rtol=1e-5)
+
+
+SPHERE_R = 60.0
+
+
+@pytest.fixture(scope="module")
+def registered():
+    """One batched registration (one compiled program) of a sphere, a box, a cylinder and an open
+    (non-watertight) box at level 3."""
+    sv, sf = icosphere(3)
+    box = trimesh.creation.box((100.0, 150.0, 60.0))
+    cyl = trimesh.creation.cylinder(radius=35.0, height=150.0, sections=48)
+    open_box = trimesh.creation.box((80.0, 80.0, 80.0))
+    meshes = {"sphere": (sv * SPHERE_R + 5.0, sf), "box": (box.vertices, box.faces),
+              "cylinder": (cyl.vertices, cyl.faces),
+              "open_box": (open_box.vertices, open_box.faces[2:])}  # one side removed
+    res = ap.register(list(meshes.values()), level=3, iters=120, settings=FAST,
+                      names=list(meshes))
+    return dict(zip(meshes, res)), meshes
+
+
+def test_sphere_registers_to_itself_with_near_zero_displacement(registered):
+    res, meshes = registered
+    r = res["sphere"]
+    disp = np.linalg.norm(r.verts - meshes["sphere"][0], axis=-1)
+    # the edge-length term shrinks a sphere by about (edge length)^2 / 2 of its radius at
+    # equilibrium (1% at level 3, 0.3% at level 4): "near zero" means below 2% of the radius
+    assert disp.mean() < 0.02 * SPHERE_R, disp.mean()
+    assert r.chamfer_mm < 1.5 and abs(r.scale - SPHERE_R) < 1e-3
+
+
+def test_box_and_cylinder_reach_two_mm(registered):
+    res, _ = registered
+    for name in ("box", "cylinder"):
+        r = res[name]
+        assert r.verts.shape == (642, 3) and r.verts.dtype == np.float32
+        assert r.chamfer_mm <= 2.0, (name, r.chamfer_mm)
+        assert r.p95_mm < 8.0, (name, r.p95_mm)
+
+
+def test_non_watertight_mesh_registers(registered):
+    res, _ = registered
+    r = res["open_box"]
+    assert np.all(np.isfinite(r.verts)) and r.chamfer_mm < 5.0
+
+
+@pytest.mark.parametrize("verts, faces, match", [
+    (np.zeros((0, 3)), np.zeros((0, 3), int), "no vertices|V > 0"),
+    (np.eye(3), np.zeros((0, 3), int), "no faces"),
+    (np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0.0]]), np.array([[0, 1, 2]]), "degenerate"),
+    (np.eye(3), np.array([[0, 1, 3]]), "face indices"),
+    (np.array([[0, 0, 0], [1, 0, 0], [np.nan, 1, 0]]), np.array([[0, 1, 2]]), "NaN"),
+])
+def test_bad_inputs_raise_naming_the_mesh(verts, faces, match):
+    with pytest.raises(ValueError, match=match) as err:
+        ap.register([(verts, faces)], level=1, iters=1, names=["bad_mug"])
+    assert "bad_mug" in str(err.value)
+
+
+def test_fit_quality_is_exact_for_identical_and_offset_meshes():
+    box = trimesh.creation.box((50.0, 50.0, 50.0))
+    ch, p95 = ap.fit_quality(box.vertices, box.faces, box.vertices, box.faces, n=2000)
+    assert ch < 1e-3 and p95 < 1e-3
+    big = trimesh.creation.box((54.0, 54.0, 54.0))  # every face 2 mm further out
+    ch, p95 = ap.fit_quality(box.vertices, box.faces, big.vertices, big.faces, n=2000)
+    assert 1.9 < ch < 2.3 and 1.9 < p95 < 3.0
