@@ -12,7 +12,11 @@ Ground truth in sphere topology: `sphere_vertices(name, level)`.
 """
 import dataclasses
 import functools
+import hashlib
 import itertools
+import os
+import pathlib
+import warnings
 
 import numpy as np
 import trimesh
@@ -299,22 +303,51 @@ def _project_sphere(obj, level):
     return out.astype(np.float32)
 
 
-def _registered(names, level, iters):
-    """Deformed icospheres from sgf_jax.objects.approximation (SPEC 5), or None if unavailable."""
+def cache_dir():
+    """Where registered sphere shapes are kept: $SGF_CACHE_DIR/objects (default ~/.cache/sgf_jax)."""
+    root = os.environ.get("SGF_CACHE_DIR", os.path.join("~", ".cache", "sgf_jax"))
+    return pathlib.Path(root).expanduser() / "objects"
+
+
+def _cache_path(name, level, iters):
+    mesh = get_object(name).mesh
+    digest = hashlib.sha1(np.ascontiguousarray(mesh.vertices, np.float64).tobytes()
+                          + np.ascontiguousarray(mesh.faces, np.int64).tobytes()).hexdigest()
+    return cache_dir() / f"{name}-{digest[:12]}-level{level}-iters{iters}.npy"
+
+
+def _registered(names, level, iters, progress=False):
+    """Deformed icospheres from sgf_jax.objects.approximation (SPEC 5), or None if unavailable.
+
+    Results are cached on disk (`cache_dir()`), keyed by object, mesh hash, level and iterations,
+    so only the first process that needs an object pays for its registration.
+    """
     try:
         from sgf_jax.objects import approximation
     except ImportError:
         return None
-    meshes = [get_object(n).mesh for n in names]
-    cached = getattr(approximation, "register_cached", None)
-    if cached is not None:
-        result = cached(meshes=[(m.vertices, m.faces) for m in meshes], names=list(names),
-                        level=level, iters=iters)
-    else:
-        result = approximation.register([(np.asarray(m.vertices), np.asarray(m.faces))
-                                         for m in meshes], level=level, iters=iters,
-                                        names=list(names))
-    return [np.asarray(r.verts, np.float32) for r in result]
+    out = {}
+    for n in names:
+        path = _cache_path(n, level, iters)
+        if path.exists():
+            out[n] = np.load(path)
+    todo = [n for n in names if n not in out]
+    if todo:
+        meshes = [(np.asarray(get_object(n).mesh.vertices), np.asarray(get_object(n).mesh.faces))
+                  for n in todo]
+        result = approximation.register(meshes, level=level, iters=iters, names=todo,
+                                        progress=progress)
+        for n, r in zip(todo, result):
+            out[n] = np.asarray(r.verts, np.float32)
+            path = _cache_path(n, level, iters)
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_suffix(f".{os.getpid()}.tmp.npy")
+                np.save(tmp, out[n])
+                os.replace(tmp, path)  # atomic: concurrent workers never see half a file
+            except OSError as e:
+                warnings.warn(f"could not cache the sphere shape of {n} in {path}: {e}")
+    return [out[n] for n in names]
 
 
 _SPHERE_CACHE = {}
@@ -340,10 +373,37 @@ def sphere_vertices(names, level=4, iters=2000, method="register"):
         verts = _registered(todo, level, iters) if method == "register" else None
         if verts is None:
             if method == "register":
-                import warnings
                 warnings.warn("sgf_jax.objects.approximation unavailable: using the INTERIM "
                               "ray-projection sphere mapping for object ground truth")
             verts = [_project_sphere(get_object(n), level) for n in todo]
         for n, v in zip(todo, verts):
             _SPHERE_CACHE[(n, level, iters, method)] = v
     return [_SPHERE_CACHE[(n, level, iters, method)] for n in names]
+
+
+def main(argv=None):
+    """`python -m sgf_jax.objects.library [--level 4] [--iters 2000] [--split all]`: print the
+    object table and register (or load from the cache) every object's sphere shape, so that
+    training processes find them cached."""
+    import argparse
+    ap = argparse.ArgumentParser(description=main.__doc__.splitlines()[0])
+    ap.add_argument("--level", type=int, default=4)
+    ap.add_argument("--iters", type=int, default=2000)
+    ap.add_argument("--split", default="all", choices=["seen", "unseen", "all"])
+    args = ap.parse_args(argv)
+    names = [OBJECT_NAMES[i] for i in split_object_ids(args.split)]
+    print(f"{'id':>3} {'name':18s} {'split':7s} {'extents mm':>22s}  surface dist mm (mean / max)")
+    verts = _registered(names, args.level, args.iters, progress=True)
+    if verts is None:
+        raise SystemExit("sgf_jax.objects.approximation is not available")
+    for n, v in zip(names, verts):
+        obj = get_object(n)
+        d = np.abs(obj.sdf(v))
+        ext = " x ".join(f"{e:.0f}" for e in obj.extents)
+        split = "unseen" if n in UNSEEN_OBJECTS else "seen"
+        print(f"{obj.object_id:3d} {n:18s} {split:7s} {ext:>22s}  {d.mean():6.2f} / {d.max():6.2f}")
+    print(f"cached in {cache_dir()}")
+
+
+if __name__ == "__main__":
+    main()

@@ -58,3 +58,22 @@ def test_interim_sphere_mapping_lies_on_the_surface():
         assert np.abs(get_object(name).sdf(v)).max() < 1.0
     with pytest.raises(ValueError, match="sphere method"):
         sphere_vertices(["mug"], method="guess")
+
+
+def test_registered_sphere_shapes_are_cached_on_disk(tmp_path, monkeypatch):
+    from sgf_jax.objects import library
+    monkeypatch.setenv("SGF_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(library, "_SPHERE_CACHE", {})
+    (first,) = sphere_vertices(["orange"], level=1, iters=3, method="register")
+    files = list((tmp_path / "objects").glob("orange-*-level1-iters3.npy"))
+    assert len(files) == 1 and first.shape == (42, 3)
+    assert np.abs(get_object("orange").sdf(first)).mean() < 15.0  # 3 iterations: rough
+    monkeypatch.setattr(library, "_SPHERE_CACHE", {})
+    from sgf_jax.objects import approximation
+
+    def no_register(*args, **kwargs):
+        raise AssertionError("registered again instead of reading the cache")
+
+    monkeypatch.setattr(approximation, "register", no_register)
+    (again,) = sphere_vertices(["orange"], level=1, iters=3, method="register")
+    np.testing.assert_array_equal(first, again)
