@@ -115,6 +115,18 @@ def main(argv=None):
             row("    baseline: straightforward example from a crop", base_ms)
             row("    shipped: make_example from a crop", ex_ms, base_ms)
             row("    shard read + decode alone", read_ms)
+            aff = lambda c, grid: c["points_q"].astype(np.float32) * np.float32(grid / 2 / T.QUANT) + grid / 2
+            vd_ms = per_example_ms(lambda i: (T.occupancy_packed(aff(crops[i], G), G),
+                                              T.occupancy_packed(aff(crops[i], G) * 0.5, G // 2)), n, args.repeats)
+            sp = cfg.surface_spacing * 2 / cfg.g
+            surf_ms = per_example_ms(lambda i: (
+                T.occupancy_packed((tf.hand_sampler(crops[i]["hand_verts"], sp) + 1) * (cfg.g / 2), cfg.g),
+                T.occupancy_packed((tf.obj_sampler(crops[i]["obj_verts"], sp) + 1) * (cfg.g / 2), cfg.g)),
+                n, args.repeats)
+            n_surf = np.median([len(tf.hand_sampler(c["hand_verts"], sp)) + len(tf.obj_sampler(c["obj_verts"], sp))
+                                for c in crops])
+            row("      of which V_D at G and g", vd_ms)
+            row(f"      of which surface targets ({int(n_surf)} samples)", surf_ms)
             row("(b) from shards: read + decode + make_example", read_ms + ex_ms, read_ms + base_ms)
             dcfg = pipeline.DataConfig(source="shards", split="train", source_kwargs={"path": f"{tmp}/shards"},
                                        batch_size=8, shard_by_process=False, read_threads=1)

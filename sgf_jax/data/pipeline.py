@@ -178,9 +178,7 @@ class BatchIterator:
 
     def close(self) -> None:
         """Stop the worker processes and free their shared-memory buffers (also on `with` exit)."""
-        inner = getattr(self._it, "_iterator", None)
-        if inner is not None and hasattr(inner, "close"):
-            inner.close()
+        close_grain_iterator(self._it)
         self._it = None  # collected now, not during interpreter shutdown (grain's __del__ is noisy then)
 
     def __enter__(self):
@@ -193,6 +191,13 @@ class BatchIterator:
         """Start the grain workers early (called by grain's checkpoint handler after restore)."""
         if hasattr(self._it, "start_prefetch"):
             self._it.start_prefetch()
+
+
+def close_grain_iterator(it) -> None:
+    """Stop a grain DataLoaderIterator's workers and threads and release its shared memory."""
+    inner = getattr(it, "_iterator", None)
+    if inner is not None and hasattr(inner, "close"):
+        inner.close()
 
 
 def make_loader(cfg: DataConfig, tcfg: TransformConfig, source=None, shard=None) -> Loader:

@@ -22,6 +22,7 @@ import grain.python as grain
 from tqdm import tqdm
 
 from sgf_jax.data import shards, sources
+from sgf_jax.data.pipeline import close_grain_iterator
 from sgf_jax.data.transforms import EmptyCropError, TransformConfig, crop_frame, skip_marker
 
 
@@ -76,8 +77,9 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
     loader = grain.DataLoader(data_source=_Prefix(source, n), sampler=sampler, operations=[CropOp(cfg)],
                               worker_count=num_workers, shard_options=grain.NoSharding())
     skipped, reasons, nan_frames = 0, [], 0
+    it = iter(loader)
     with shards.ShardWriter(out_dir, n, records_per_shard) as writer:
-        bar = tqdm(loader, total=n, desc=f"prepare {out_dir}", unit="frame", disable=not progress)
+        bar = tqdm(it, total=n, desc=f"prepare {out_dir}", unit="frame", disable=not progress)
         for record in bar:
             if "_skipped" in record:
                 skipped += 1
@@ -90,6 +92,7 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
                     skipped=skipped, skip_reasons=reasons, nan_frames=nan_frames, num_frames_read=n,
                     hand_model_name=getattr(source, "hand_model_name", "unknown"))
         writer.close(info, source.hand_faces, source.obj_faces)
+    close_grain_iterator(it)
     return shards.read_meta(out_dir)[0]
 
 
