@@ -1,8 +1,8 @@
 """Grasp sampler: a hand placed palm-first on an object, fingers closed until contact.
 
 Everything here runs in the object's frame (mm). Procedure (GraspIt-style auto-grasp):
-1. Pick a surface point by area whose normal faces the camera (not from behind the object); the
-   palm faces it, fingers roughly across the object's long axis, at a small gap.
+1. Pick a surface point by area whose normal faces the camera (not from behind the object), the
+   most central of three candidates (any point after repeated failures); the palm faces it, fingers roughly across the object's long axis, at a small gap.
 2. Pre-shape: fingers slightly flexed, thumb opposed. Back the hand off until palm and fingers
    are clear of the object (or try another point).
 3. Close in steps: every free joint flexes by its rate; when a link of a finger enters the object
@@ -66,6 +66,22 @@ def _surface_point(rng, obj):
     tri = mesh.vertices[mesh.faces[f]]
     p = tri[0] + a * (tri[1] - tri[0]) + b * (tri[2] - tri[0])
     return p, np.asarray(mesh.face_normals[f], np.float64)
+
+
+def _palm_target(rng, obj, cam_dir, candidates=3, any_side=False):
+    """Of a few area-sampled surface points whose normal does not face away from the camera,
+    the one nearest the object's centre line along its normal (palms land on the middle of a
+    face rather than hang over an edge). any_side: accept any normal (a last resort).
+    -> (point, normal) or (None, None)."""
+    best, best_off = (None, None), np.inf
+    for _ in range(candidates):
+        p, n = _surface_point(rng, obj)
+        if n @ cam_dir < -0.2 and not any_side:
+            continue
+        off = np.linalg.norm(p - (p @ n) * n)  # distance from the centre in the tangent plane
+        if off < best_off:
+            best, best_off = (p, n), off
+    return best
 
 
 def _hand_rotation(rng, normal, long_axis):
@@ -174,21 +190,29 @@ def sample_grasp(rng, hand, obj, cam_dir, cfg, max_tries=12):
     rest = hand.shaped(shape)
     band = palm & (rest[:, 1] > 40) & (rest[:, 1] < 70)
     palm_point = np.array([5.0, 55.0, rest[band, 2].max()])
-    for _ in range(max_tries):
-        p, n = _surface_point(rng, obj)
-        if n @ cam_dir < -0.2:
+    for attempt in range(max_tries):
+        # central targets first; if those keep failing (concave objects), any surface point
+        p, n = _palm_target(rng, obj, cam_dir, candidates=3 if attempt < max_tries // 2 else 1,
+                            any_side=attempt == max_tries - 1)
+        if p is None:
             continue
         rot = _hand_rotation(rng, n, long_axis)
         local = _preshape(rng)
         gap = rng.uniform(*cfg.palm_gap_mm)
         trans = p + n * gap - rot @ palm_point
-        for _ in range(4):  # back off until the whole hand is clear
+        for _ in range(6):  # back off until the whole hand is clear
             sd = obj.sdf(hand_verts_in_object(hand, local, shape, rot, trans))
             if sd.min() >= -cfg.contact_tol_mm:
                 break
             trans = trans + n * (cfg.contact_tol_mm - sd.min())
         if sd.min() >= -cfg.contact_tol_mm and sd[palm].min() < 25.0:
             break
+    else:  # no clean placement (deeply concave spots): back off further, contact or not
+        for _ in range(30):
+            sd = obj.sdf(hand_verts_in_object(hand, local, shape, rot, trans))
+            if sd.min() >= -cfg.contact_tol_mm:
+                break
+            trans = trans + n * (cfg.contact_tol_mm - sd.min() + 1.0)
     local = _close(hand, obj, local, shape, rot, trans, cfg, links)
     contact = True
     if rng.random() < cfg.loose_fraction:
