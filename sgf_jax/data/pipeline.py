@@ -24,7 +24,7 @@ import grain.python as grain
 import numpy as np
 
 from sgf_jax.data import sources as sources_lib
-from sgf_jax.data.transforms import Transform, TransformConfig
+from sgf_jax.data.transforms import STAT_KEYS, Transform, TransformConfig
 
 log = logging.getLogger(__name__)
 
@@ -152,7 +152,9 @@ class BatchIterator:
             if "_skipped" in ex:
                 self._count_skip(ex)
                 continue
-            nan = int(ex.pop("_nan_pixels", 0))
+            nan = int(ex.get("_nan_pixels", 0))
+            for key in STAT_KEYS:
+                ex.pop(key, None)
             self.stats["nan_frames"] += nan > 0
             self.stats["nan_pixels"] += nan
             examples.append(ex)

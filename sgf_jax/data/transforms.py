@@ -11,7 +11,7 @@ Two stages, so the expensive, augmentation-independent part can be stored in sha
    map applied to the points and to every target), V_D at the PoseNet grid G and the VoxelNet grid g,
    separable heatmap factors at g, hand / object surface-voxel targets at g from dense surface
    samples of the full meshes (occluded parts included). Output schema: docs/interfaces.md
-   ("examples"); extra `_stats` keys are popped by the pipeline (see `STAT_KEYS`).
+   ("examples") plus `_nan_pixels`, a counter the pipeline pops (`STAT_KEYS`).
 
 `Transform` composes both for a grain map; a frame that cannot become an example (too few points
 in the crop: `EmptyCropError`; NaN depth under `on_nan='raise'`: `FrameError`) raises, or (too few
@@ -29,8 +29,6 @@ from sgf_jax.geometry import camera, heatmaps, voxels
 
 QUANT = 32767.0  # cube-frame points travel as int16: p_norm * QUANT (0.003 mm at cube 200 mm)
 STAT_KEYS = ("_skipped", "_reason", "_nan_pixels")
-CROP_KEYS = ("points_q", "hand_verts", "obj_verts", "joints", "corners", "center", "cube",
-             "obj_id", "frame_id", "has_hand", "_nan_pixels")
 
 
 class FrameError(ValueError):
@@ -176,17 +174,13 @@ def sample_augmentation(cfg: TransformConfig, rng: np.random.Generator):
     return (s * R).astype(np.float32), t.astype(np.float32)
 
 
-def _occupancy(coords, grid):
-    """(N, 3) float grid coordinates -> (grid, grid, grid) uint8 {0, 1}, voxel i = [i, i + 1).
-
-    Points outside [0, grid) are dropped: clipped into a one-voxel border of a padded buffer that is
-    cut off (cheaper than a per-point bounds mask).
-    """
-    return _occupancy_buffer(coords, grid)[..., :grid]
-
-
 def _occupancy_buffer(coords, grid):
-    """(grid, grid, 8 * ceil(grid / 8)) uint8 view: the occupancy, z zero-padded to whole bytes."""
+    """(N, 3) float grid coordinates -> (grid, grid, 8 * ceil(grid / 8)) uint8 {0, 1} view.
+
+    Voxel i spans [i, i + 1) (voxels.to_grid); z is zero-padded to whole bytes. Points outside
+    [0, grid) are dropped by clipping them into a one-voxel border of a padded buffer that is cut
+    off (cheaper than a per-point bounds mask).
+    """
     zb = 8 * ((grid + 7) // 8)
     f = np.floor(coords)
     np.clip(f, -1, grid, out=f)  # out of range -> -1 or grid: border cells, cut off or zeroed
