@@ -1,0 +1,136 @@
+"""PoseNet and VoxelNet forward+backward: XLA's native conv3d vs the project's lowering vs PyTorch.
+
+    python benchmarks/networks.py                       # paper (88^3 / 44^3, batch 1) and tiny (32 / 16, batch 8)
+    python benchmarks/networks.py --configs tiny --impls stacked2d,torch --reps 5
+
+One training-mode step per repetition: BatchNorm on batch statistics, loss = mean of squared
+outputs, gradients of all parameters (not of the input). Compilation is done ahead of time and not
+timed, so the slow XLA-native baseline runs only --xla-reps times (1 by default at the paper size).
+Prints the median seconds per step, examples/s, and ratios against 'xla' and 'torch' measured in
+this same run.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sgf_jax.models.posenet import PoseNet, PoseNetConfig
+from sgf_jax.models.voxelnet import VoxelNet, VoxelNetConfig
+
+CONFIGS = {  # name -> {net: (grid, batch)}
+    "paper": {"posenet": (88, 1), "voxelnet": (44, 1)},
+    "tiny": {"posenet": (32, 8), "voxelnet": (16, 8)},
+}
+
+
+def _inputs(net: str, grid: int, batch: int, seed: int = 0) -> np.ndarray:
+    """Channel-last float32 input: sparse binary V_D for PoseNet, V_D + 29 heatmaps for VoxelNet."""
+    rng = np.random.default_rng(seed)
+    vd = (rng.random((batch, grid, grid, grid, 1)) < 0.03).astype(np.float32)
+    if net == "posenet":
+        return vd
+    return np.concatenate([vd, rng.random((batch, grid, grid, grid, 29), np.float32)], -1)
+
+
+def _timed(fn, reps: int) -> list[float]:
+    out = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def jax_step(net: str, grid: int, batch: int, impl: str, reps: int) -> tuple[float, list[float]]:
+    """(compile seconds, step seconds) of one jitted fwd+bwd of the sgf_jax network."""
+    if net == "posenet":
+        model = PoseNet(PoseNetConfig(grid=grid, conv_impl=impl))
+    else:
+        model = VoxelNet(VoxelNetConfig(grid=grid, conv_impl=impl))
+    x = jnp.asarray(_inputs(net, grid, batch))
+    variables = model.init(jax.random.PRNGKey(0), x[:1])
+
+    def loss(params, batch_stats, x):
+        outs, _ = model.apply({"params": params, "batch_stats": batch_stats}, x, train=True,
+                              mutable=["batch_stats"])
+        out = outs[0] if net == "voxelnet" else outs  # VoxelNet: logits (F_V feeds the next stage)
+        return sum(jnp.mean(jnp.square(o)) for o in jax.tree.leaves(out))
+
+    step = jax.jit(jax.grad(loss))
+    t = time.perf_counter()
+    compiled = step.lower(variables["params"], variables["batch_stats"], x).compile()
+    compile_s = time.perf_counter() - t
+    args = (variables["params"], variables["batch_stats"], x)
+    return compile_s, _timed(lambda: jax.block_until_ready(compiled(*args)), reps)
+
+
+def torch_step(net: str, grid: int, batch: int, reps: int) -> tuple[float, list[float]]:
+    """(warm-up seconds, step seconds) of the PyTorch peer (benchmarks/torch_v2v.py), eager."""
+    import torch
+
+    sys.path.insert(0, os.path.dirname(__file__))
+    import torch_v2v
+
+    model = torch_v2v.V2VPoseNet() if net == "posenet" else torch_v2v.VoxelNet()
+    model.train()
+    x = torch.from_numpy(np.ascontiguousarray(np.moveaxis(_inputs(net, grid, batch), -1, 1)))
+
+    def step():
+        model.zero_grad(set_to_none=True)
+        outs = model(x)
+        outs = outs[:1] if net == "voxelnet" else outs
+        sum(torch.mean(o * o) for o in outs).backward()
+
+    t = time.perf_counter()
+    step()
+    return time.perf_counter() - t, _timed(step, reps)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--nets", default="posenet,voxelnet")
+    p.add_argument("--configs", default="paper,tiny")
+    p.add_argument("--impls", default="xla,stacked2d,torch",
+                   help="Conv3D impls (xla = native baseline) and/or 'torch'")
+    p.add_argument("--reps", type=int, default=3, help="timed steps per fast entry")
+    p.add_argument("--xla-reps", type=int, default=1, help="timed steps of the native-XLA baseline")
+    args = p.parse_args(argv)
+    impls = args.impls.split(",")
+    if "torch" in impls:
+        try:
+            import torch  # noqa: F401
+        except ImportError:
+            print("torch not importable: skipping the PyTorch peer (pip install -e '.[bench]')")
+            impls.remove("torch")
+    print(f"jax {jax.__version__} backend {jax.default_backend()}, {os.cpu_count()} CPUs, "
+          f"load average {os.getloadavg()[0]:.2f} at start")
+    rows = []
+    for cfg in args.configs.split(","):
+        for net in args.nets.split(","):
+            grid, batch = CONFIGS[cfg][net]
+            med = {}
+            for impl in impls:
+                if impl == "torch":
+                    setup, ts = torch_step(net, grid, batch, args.reps)
+                else:
+                    setup, ts = jax_step(net, grid, batch, impl, args.xla_reps if impl == "xla" else args.reps)
+                med[impl] = statistics.median(ts)
+                line = (f"{net:8s} {cfg:5s} {grid:3d}^3 b{batch}  {impl:10s} setup {setup:6.1f} s  "
+                        f"fwd+bwd median {med[impl]:7.3f} s ({len(ts)} reps)  {batch / med[impl]:6.2f} ex/s")
+                for base in ("xla", "torch"):
+                    if base in med and base != impl:
+                        line += f"  {med[base] / med[impl]:5.2f}x vs {base}"
+                print(line, f" [load {os.getloadavg()[0]:.1f}]", flush=True)
+            rows.append((net, cfg, med))
+    print(f"load average {os.getloadavg()[0]:.2f} at end")
+
+
+if __name__ == "__main__":
+    main()
