@@ -347,6 +347,10 @@ class ProceduralHand:
         for field, a, n in (("pose", pose, 48), ("shape", shape, NUM_BETAS), ("trans", trans, 3)):
             if a.shape[-1:] != (n,):
                 raise ValueError(f"ProceduralHand: {field} expected (..., {n}), got {a.shape}")
+        batch = xp.broadcast_shapes(pose.shape[:-1], shape.shape[:-1], trans.shape[:-1])
+        pose = xp.broadcast_to(pose, batch + (48,))
+        shape = xp.broadcast_to(shape, batch + (NUM_BETAS,))
+        trans = xp.broadcast_to(trans, batch + (3,))
         v_shaped = self.shaped(shape)
         j_rest = xp.einsum("jv,...vi->...ji", xp.asarray(self.joint_regressor, v_shaped.dtype),
                            v_shaped)

@@ -119,3 +119,25 @@ def test_mean_penetration_is_small(train):
     stats = penetration_stats(train, range(12))
     assert stats["mean_max_mm"] < 1.5, stats  # measured ~0.14 mm over 100 frames
     assert stats["frac_contact_2mm"] > 0.6, stats
+
+
+def test_render_is_exact_on_a_known_plane():
+    from sgf_jax.data.synth.render import LABEL_OBJECT, render_depth
+    K = CFG.intrinsics().astype(np.float64)
+    quad = np.array([[-80.0, -60.0, 500.0], [80.0, -60.0, 500.0], [80.0, 60.0, 560.0],
+                     [-80.0, 60.0, 560.0]])  # a plane tilted about x
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    out = render_depth([(quad, faces, LABEL_OBJECT)], K, 120, 160)
+    hit = out.depth > 0
+    assert hit.sum() > 1000 and (out.label[hit] == LABEL_OBJECT).all()
+    pts = depth_to_points(out.depth, K).astype(np.float64)
+    normal = np.cross(quad[1] - quad[0], quad[2] - quad[0])
+    normal /= np.linalg.norm(normal)
+    np.testing.assert_allclose((pts - quad[0]) @ normal, 0.0, atol=1e-3)  # on the plane, mm
+    table = render_depth([(quad, faces, LABEL_OBJECT)], K, 120, 160,
+                         table=(np.array([0.0, -1.0, 0.0]), -100.0))  # the plane y = 100
+    below = table.depth[-1] > 0
+    assert below.all() and (table.label[-1] == 3).all()
+    last_row = np.zeros_like(table.depth)
+    last_row[-1] = table.depth[-1]
+    np.testing.assert_allclose(depth_to_points(last_row, K)[:, 1], 100.0, atol=1e-2)

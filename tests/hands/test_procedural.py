@@ -116,3 +116,12 @@ def test_registry_errors():
         get_hand_model("no_such_hand")
     with pytest.raises(ValueError, match="pose expected"):
         get_hand_model("procedural")(np.zeros(45), np.zeros(3), np.zeros(3))
+
+
+def test_leading_dimensions_broadcast(hand):
+    rng = np.random.default_rng(3)
+    pose = random_poses(rng, 4)
+    verts, joints = hand(pose[0], rng.normal(size=(2, 3)), np.zeros(3))
+    assert verts.shape == (2, 780, 3) and joints.shape == (2, 21, 3)
+    verts, _ = hand(pose, np.zeros(3), np.zeros((4, 3)))
+    np.testing.assert_allclose(verts[1], hand(pose[1], np.zeros(3), np.zeros(3))[0], atol=1e-9)
