@@ -3,7 +3,8 @@
 A bad frame is one with None / invalid labels (HO-3D failed frames, DexYCB joint_3d = -1), a corrupt
 or truncated file, or a wrong-size image. Under on_bad_frame='skip' the source returns the transform
 chain's skip marker (`sgf_jax.data.transforms.skip_marker`), which the pipeline counts and drops, and
-counts the reason itself (`source.skipped`, per process); under 'raise' the error propagates.
+counts the reason itself (`source.skipped`, per process, every time the frame is met); a warning
+names each bad frame once per process (log_skips); under 'raise' the error propagates.
 A pickle naming a forbidden class (UnsafePickleError) always raises: that is tampering, not noise.
 """
 from __future__ import annotations
@@ -44,6 +45,7 @@ class BadFrames:
             raise ValueError(f"{source_name}.on_bad_frame: expected 'skip' or 'raise', got {on_bad_frame!r}")
         self.source_name, self.on_bad_frame, self.log_skips = source_name, on_bad_frame, log_skips
         self.counts: collections.Counter = collections.Counter()
+        self._logged: set[int] = set()  # frames already warned about (each epoch meets them again)
 
     def guard(self, read, frame_id: int, *args) -> dict:
         try:
@@ -55,7 +57,8 @@ class BadFrames:
                 raise
             reason = getattr(e, "reason", type(e).__name__)
             self.counts[reason] += 1
-            if self.log_skips:
+            if self.log_skips and frame_id not in self._logged:
+                self._logged.add(frame_id)
                 log.warning("%s: skipping frame %d (%s; %d skipped so far in this process): %s",
                             self.source_name, frame_id, reason, sum(self.counts.values()), e)
             return skip_marker(np.int64(frame_id), f"{self.source_name}: {reason}: {e}")
