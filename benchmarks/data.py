@@ -129,10 +129,10 @@ def main(argv=None):
             row(f"      of which surface targets ({int(n_surf)} samples)", surf_ms)
             row("(b) from shards: read + decode + make_example", read_ms + ex_ms, read_ms + base_ms)
             dcfg = pipeline.DataConfig(source="shards", split="train", source_kwargs={"path": f"{tmp}/shards"},
-                                       batch_size=8, shard_by_process=False, read_threads=1)
+                                       batch_size=8, shard_by_process=False, read_threads=0)
             with pipeline.make_iterator(dcfg, cfg) as it:
                 loader_ms = per_example_ms(lambda i: next(it), max(1, n // 8), args.repeats) / 8
-            row("(c) loader from shards, 0 workers, 1 thread, batch 8", loader_ms)
+            row("(c) loader from shards, 0 workers, 0 threads, batch 8", loader_ms)
 
 
 if __name__ == "__main__":

@@ -38,9 +38,10 @@ class DataConfig:
     shuffle, seed: a fresh permutation per epoch from the seed; the seed also drives augmentation.
     num_epochs: None = repeat forever (training); 1 for one pass (evaluation, prepare).
     num_workers: grain worker processes (0 = in-process); worker_buffer_size: per worker.
-    read_threads / read_buffer: grain's threads (and element buffer) per process that read and
-      transform records (grain's default 16 / 500 oversubscribes small machines; numpy releases
-      the GIL in its large array operations, so 2 threads per worker keep a core busy).
+    read_threads / read_buffer: grain's threads (and their element buffer) per process that read
+      and transform records. 0 = synchronous, in the worker (or the caller when num_workers = 0):
+      best for this CPU-bound numpy chain, where threads only contend for the GIL (measured: 1.4x
+      less CPU per example than 1 thread, in-process); threads help I/O-bound sources.
     drop_remainder: drop a last partial batch (training); False keeps it (evaluation).
     shard_by_process: each JAX process reads its own slice of the records (multi-host).
     """
@@ -53,7 +54,7 @@ class DataConfig:
     num_epochs: int | None = None
     num_workers: int = 0
     worker_buffer_size: int = 4
-    read_threads: int = 2
+    read_threads: int = 0
     read_buffer: int = 64
     drop_remainder: bool = True
     shard_by_process: bool = True
@@ -63,8 +64,8 @@ class DataConfig:
             raise ValueError(f"DataConfig.batch_size: expected > 0, got {self.batch_size}")
         if self.num_workers < 0:
             raise ValueError(f"DataConfig.num_workers: expected >= 0, got {self.num_workers}")
-        if self.read_threads <= 0 or self.read_buffer <= 0:
-            raise ValueError(f"DataConfig.read_threads / read_buffer: expected > 0, got "
+        if self.read_threads < 0 or self.read_buffer < 0:
+            raise ValueError(f"DataConfig.read_threads / read_buffer: expected >= 0, got "
                              f"{self.read_threads} / {self.read_buffer}")
         if self.num_epochs is not None and self.num_epochs <= 0:
             raise ValueError(f"DataConfig.num_epochs: expected None or > 0, got {self.num_epochs}")
@@ -114,8 +115,9 @@ class Loader:
                                        operations=[TransformOp(self.transform)],
                                        worker_count=cfg.num_workers,
                                        worker_buffer_size=cfg.worker_buffer_size,
-                                       read_options=grain.ReadOptions(num_threads=cfg.read_threads,
-                                                                      prefetch_buffer_size=cfg.read_buffer),
+                                       read_options=grain.ReadOptions(
+                                           num_threads=cfg.read_threads,
+                                           prefetch_buffer_size=cfg.read_buffer if cfg.read_threads else 0),
                                        shard_options=self.shard_options)
 
     def __iter__(self) -> "BatchIterator":
