@@ -12,10 +12,7 @@ Ground truth in sphere topology: `sphere_vertices(name, level)`.
 """
 import dataclasses
 import functools
-import hashlib
 import itertools
-import os
-import pathlib
 import warnings
 
 import numpy as np
@@ -304,50 +301,33 @@ def _project_sphere(obj, level):
 
 
 def cache_dir():
-    """Where registered sphere shapes are kept: $SGF_CACHE_DIR/objects (default ~/.cache/sgf_jax)."""
-    root = os.environ.get("SGF_CACHE_DIR", os.path.join("~", ".cache", "sgf_jax"))
-    return pathlib.Path(root).expanduser() / "objects"
-
-
-def _cache_path(name, level, iters):
-    mesh = get_object(name).mesh
-    digest = hashlib.sha1(np.ascontiguousarray(mesh.vertices, np.float64).tobytes()
-                          + np.ascontiguousarray(mesh.faces, np.int64).tobytes()).hexdigest()
-    return cache_dir() / f"{name}-{digest[:12]}-level{level}-iters{iters}.npy"
+    """Where registered sphere shapes are cached: sgf_jax.objects.approximation's cache
+    ($SGF_JAX_CACHE/objects, default ~/.cache/sgf_jax/objects)."""
+    from sgf_jax.objects import approximation
+    return approximation.cache_root() / "objects"
 
 
 def _registered(names, level, iters, progress=False):
     """Deformed icospheres from sgf_jax.objects.approximation (SPEC 5), or None if unavailable.
 
-    Results are cached on disk (`cache_dir()`), keyed by object, mesh hash, level and iterations,
-    so only the first process that needs an object pays for its registration.
+    Uses its on-disk cache (keyed by mesh and settings), so only the first process that needs an
+    object pays for the registration; objects not yet cached register together in one batch.
     """
     try:
         from sgf_jax.objects import approximation
     except ImportError:
         return None
-    out = {}
-    for n in names:
-        path = _cache_path(n, level, iters)
-        if path.exists():
-            out[n] = np.load(path)
-    todo = [n for n in names if n not in out]
-    if todo:
-        meshes = [(np.asarray(get_object(n).mesh.vertices), np.asarray(get_object(n).mesh.faces))
-                  for n in todo]
-        result = approximation.register(meshes, level=level, iters=iters, names=todo,
-                                        progress=progress)
-        for n, r in zip(todo, result):
-            out[n] = np.asarray(r.verts, np.float32)
-            path = _cache_path(n, level, iters)
-            try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(f".{os.getpid()}.tmp.npy")
-                np.save(tmp, out[n])
-                os.replace(tmp, path)  # atomic: concurrent workers never see half a file
-            except OSError as e:
-                warnings.warn(f"could not cache the sphere shape of {n} in {path}: {e}")
-    return [out[n] for n in names]
+    meshes = {n: (np.asarray(get_object(n).mesh.vertices), np.asarray(get_object(n).mesh.faces))
+              for n in names}
+    cached = getattr(approximation, "approximate_cached_many", None)
+    if cached is None:
+        warnings.warn("sgf_jax.objects.approximation has no approximate_cached_many: registering "
+                      "in this process without an on-disk cache")
+        result = approximation.register(list(meshes.values()), level=level, iters=iters,
+                                        names=list(meshes), progress=progress)
+        return [np.asarray(r.verts, np.float32) for r in result]
+    result = cached(meshes, level=level, iters=iters, progress=progress)
+    return [np.asarray(result[n].verts, np.float32) for n in names]
 
 
 _SPHERE_CACHE = {}
