@@ -140,8 +140,9 @@ def test_jax_layer_equals_numpy_reference(mano_dir, side, pose_type, flat, use_j
 
 def test_hand_model_interface_and_registry(mano_dir, monkeypatch):
     monkeypatch.setenv(M.ENV_VAR, mano_dir)
-    from sgf_jax.hands import get_hand_model
+    from sgf_jax.hands import HandModel, get_hand_model
     model = get_hand_model("mano")
+    assert isinstance(model, HandModel)
     assert get_hand_model("mano", mano_path=mano_dir + "/MANO_RIGHT.pkl").path == model.path
     assert model.name == "mano" and model.num_verts == 778 and model.num_betas == 10
     assert model.faces.shape == (1538, 3) and model.faces.dtype == np.int32

@@ -97,3 +97,22 @@ def test_truncated_pickle_names_the_file(tmp_path):
     path.write_bytes(pickle.dumps({"a": np.zeros(100)}, protocol=2)[:50])
     with pytest.raises(pickles.PickleFormatError, match="cut.pkl: corrupt or truncated"):
         pickles.load_meta_pickle(path)
+
+
+def test_chumpy_expressions_evaluate_to_arrays():
+    def op(module, name, **state):
+        obj = pickles._CHUMPY_STAND_INS[(module, name)].__new__(pickles._CHUMPY_STAND_INS[(module, name)])
+        obj.__setstate__(state)
+        return obj
+    x = np.arange(6.0).reshape(2, 3)
+    ch = op("chumpy.ch", "Ch", x=x, _dirty_vars=set(), _itr=None)
+    t = op("chumpy.reordering", "transpose", a=ch, axes=None)
+    np.testing.assert_array_equal(pickles.to_numpy(t), x.T)
+    s = op("chumpy.ch_ops", "add", a=ch, b=op("chumpy.ch", "Ch", x=np.ones((2, 3))))
+    np.testing.assert_array_equal(pickles.to_numpy(s), x + 1)
+    c = op("chumpy.reordering", "Concatenate", m0=ch, m1=s, axis=0, dterms=["m0", "m1"])
+    np.testing.assert_array_equal(pickles.to_numpy(c), np.concatenate([x, x + 1]))
+    sel = op("chumpy.reordering", "Select", a=ch, idxs=np.array([5, 0]))
+    np.testing.assert_array_equal(pickles.to_numpy(sel), [5.0, 0.0])
+    with pytest.raises(pickles.PickleFormatError, match="lacks its term 'x'"):
+        pickles.to_numpy(op("chumpy.ch", "Ch", a=1))
