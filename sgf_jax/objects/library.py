@@ -281,8 +281,9 @@ def _project_sphere(obj, level):
     """INTERIM mapping (used only when the registration is unavailable or not asked for): cast a
     ray from the object's centre along each unit-sphere vertex direction and keep the farthest
     surface hit; a ray that hits nothing (concave or off-centre shapes) takes the surface point
-    closest to the sphere vertex scaled to the bounding radius (`project_to_surface`). Not the paper's deformation: the
-    vertices do not spread evenly over concave parts (mug and bowl cavities, the banana's inside)."""
+    closest to the sphere vertex scaled to the bounding radius (`project_to_surface`). Not the
+    paper's deformation: the vertices do not spread evenly over concave parts (mug and bowl
+    cavities, the banana's inside)."""
     from sgf_jax.geometry.icosphere import icosphere
     dirs, _ = icosphere(level)
     dirs = dirs.astype(np.float64)

@@ -2,7 +2,8 @@
 
 Everything here runs in the object's frame (mm). Procedure (GraspIt-style auto-grasp):
 1. Pick a surface point by area whose normal faces the camera (not from behind the object), the
-   most central of three candidates (any point after repeated failures); the palm faces it, fingers roughly across the object's long axis, at a small gap.
+   most central of three candidates (any point after repeated failures); the palm faces it,
+   fingers roughly across the object's long axis, at a small gap.
 2. Pre-shape: fingers slightly flexed, thumb opposed. Back the hand off until palm and fingers
    are clear of the object (or try another point).
 3. Close in steps: every free joint flexes by its rate; when a link of a finger enters the object
