@@ -99,7 +99,8 @@ def read_betas(root: str, calib: str) -> np.ndarray:
 
 
 class DexYcbSource:
-    """DexYCB S1 frames; `len`, `[i] -> frame`, `hand_faces`, `obj_faces`, `skipped`, `excluded`."""
+    """DexYCB S1 frames; `len`, `[i] -> frame`, `hand_faces`, `obj_faces`, `skipped`, `excluded`,
+    `hand` (the right ManoModel), `mano` {side: ManoModel}."""
 
     kind = "frame"
     hand_model_name = "mano"
@@ -157,7 +158,8 @@ class DexYcbSource:
         sides = sorted({q["side"] for q in self.sequences} | {"right"})
         self.mano = {side: ManoModel(mano_dir=s.mano_dir, side=side, fingertips="manopth",
                                      flat_hand_mean=False, num_pca_comps=45) for side in sides}
-        self.hand_faces = self.mano["right"].faces
+        self.hand = self.mano["right"]  # the network's hand template (left hands are mirrored)
+        self.hand_faces = self.hand.faces
         self.objects = YcbObjects(YcbSettings(models_dir=s.models_dir or os.path.join(root, "models"),
                                               cache_dir=s.cache_dir, level=s.obj_level, iters=s.obj_iters))
         self.objects.prepare({q["obj_name"] for q in self.sequences})

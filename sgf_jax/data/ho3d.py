@@ -112,7 +112,8 @@ def _field(meta: dict, key: str, shape, path: str) -> np.ndarray:
 
 
 class Ho3dSource:
-    """HO-3D frames; `len`, `[i] -> frame`, `hand_faces`, `obj_faces`, `hand_model_name`, `skipped`."""
+    """HO-3D frames; `len`, `[i] -> frame`, `hand_faces`, `obj_faces`, `hand_model_name`, `skipped`,
+    `hand` (the ManoModel)."""
 
     kind = "frame"
     hand_model_name = "mano"
@@ -140,6 +141,7 @@ class Ho3dSource:
         self.items = items
         from sgf_jax.hands.mano import ManoModel
         self.mano = ManoModel(mano_dir=s.mano_dir, side="right", fingertips="ho3d", flat_hand_mean=True)
+        self.hand = self.mano  # the network's hand template
         self.hand_faces = self.mano.faces
         models_dir = s.models_dir or os.path.join(os.path.dirname(os.path.abspath(root)),
                                                   "YCB_Video_Models", "models")

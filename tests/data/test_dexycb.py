@@ -38,6 +38,7 @@ def test_s1_split_by_subject(tree):
     for split, n in (("train", 8), ("val", 2), ("test", 2)):  # 2 frames for subjects 0 and 6
         src = source(tree, split)
         assert isinstance(src, DexYcbSource) and len(src) == n
+        assert src.hand.side == "right" and src.hand.tip_vertex_ids.shape == (5,)
         subjects = {os.path.basename(os.path.dirname(q["dir"])) for q in src.sequences}
         assert subjects == {SUBJECTS[i] for i in S1_SUBJECTS[split]}
 
