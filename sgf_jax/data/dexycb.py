@@ -22,7 +22,6 @@ counted (sgf_jax.data.bad_frames) or raise, by `on_bad_frame`.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import os
 import zipfile
 
