@@ -103,9 +103,9 @@ class ManoSettings:
 def find_mano_file(side: str = "right", mano_dir: str | None = None) -> str:
     """Path of MANO_{RIGHT,LEFT}.pkl; raises ManoFileError saying where to get and put it."""
     name = f"MANO_{side.upper()}.pkl"
-    root = mano_dir if mano_dir is not None else os.environ.get(ENV_VAR)
+    root = mano_dir_from_path(mano_dir if mano_dir is not None else os.environ.get(ENV_VAR))
     if root is None:
-        raise ManoFileError(f"{name}: no MANO folder given (mano_dir is None and ${ENV_VAR} is unset). "
+        raise ManoFileError(f"{name}: no MANO folder given (mano_dir is unset and so is ${ENV_VAR}). "
                             + _WHERE_TO_GET)
     candidates = [os.path.join(root, name), os.path.join(root, "models", name)]
     for c in candidates:
