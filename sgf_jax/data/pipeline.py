@@ -87,6 +87,30 @@ class TransformOp(grain.RandomMapTransform):
         return self.transform(element, rng)
 
 
+class _StableRepr:
+    """A source with a deterministic repr, for sources that lack one (grain compares the source's
+    repr when a saved state is restored; object.__repr__ holds a memory address)."""
+
+    def __init__(self, source, name: str):
+        self.source, self.name = source, name
+
+    def __len__(self):
+        return len(self.source)
+
+    def __getitem__(self, index):
+        return self.source[index]
+
+    def __repr__(self):
+        return self.name
+
+
+def _with_stable_repr(source, cfg: DataConfig):
+    if type(source).__repr__ is not object.__repr__:
+        return source
+    kwargs = ", ".join(f"{k}={v!r}" for k, v in sorted(dict(cfg.source_kwargs).items()))
+    return _StableRepr(source, f"{type(source).__name__}(split={cfg.split!r}, len={len(source)}, {kwargs})")
+
+
 class Loader:
     """An iterable over batches; `iter(loader)` starts a fresh `BatchIterator` at the beginning."""
 
@@ -111,7 +135,7 @@ class Loader:
                                    kind=getattr(self.source, "kind", "frame"))
         sampler = grain.IndexSampler(num_records=len(self.source), shard_options=self.shard_options,
                                      shuffle=cfg.shuffle, num_epochs=cfg.num_epochs, seed=cfg.seed)
-        self._grain = grain.DataLoader(data_source=self.source, sampler=sampler,
+        self._grain = grain.DataLoader(data_source=_with_stable_repr(self.source, cfg), sampler=sampler,
                                        operations=[TransformOp(self.transform)],
                                        worker_count=cfg.num_workers,
                                        worker_buffer_size=cfg.worker_buffer_size,

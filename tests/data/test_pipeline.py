@@ -45,6 +45,31 @@ def test_restored_iterator_yields_same_next_batch():
         assert fresh.stats["examples"] == 12
 
 
+class _NoRepr:
+    """A source without __repr__ (object's repr holds an address): resume must still work."""
+    kind = "frame"
+
+    def __init__(self):
+        self.inner = SpheresSource("train", num_frames=12, width=64, height=48)
+        self.hand_faces, self.obj_faces = self.inner.hand_faces, self.inner.obj_faces
+
+    def __len__(self):
+        return len(self.inner)
+
+    def __getitem__(self, i):
+        return self.inner[i]
+
+
+def test_resume_with_a_source_without_repr():
+    with pipeline.make_iterator(_cfg(), TCFG, source=_NoRepr()) as it:
+        next(it)
+        state = it.get_state()
+        expect = next(it)
+    with pipeline.make_iterator(_cfg(), TCFG, source=_NoRepr()) as fresh:
+        fresh.set_state(state)
+        assert _equal(next(fresh), expect)
+
+
 def test_shards_by_process_are_disjoint_and_cover():
     ids = []
     for index in range(2):
