@@ -20,6 +20,7 @@ A batch of objects registers in one jit'd program: `vmap` over objects whose tar
 padded to common sizes with zero-area faces (never sampled).
 """
 import dataclasses
+import functools
 from typing import NamedTuple, Sequence
 
 import jax
@@ -257,13 +258,13 @@ def chamfer_loss(x, y, method: str = "dense"):
 # The optimisation (one jit'd, vmapped program for a batch)
 
 
-class _Target(NamedTuple):
+class Target(NamedTuple):
     verts: jax.Array  # (Vt, 3) normalised, zero-padded
     faces: jax.Array  # (Ft, 3) padded with [0, 0, 0] (zero area)
     areas: jax.Array  # (Ft,) 0 for padding
 
 
-def _loss_terms(disp, key, tmpl: Template, target: _Target, s: RegisterSettings, nn: str):
+def _loss_terms(disp, key, tmpl: Template, target: Target, s: RegisterSettings, nn: str):
     v = jnp.asarray(tmpl.verts) + disp
     k_src, k_tgt = jax.random.split(key)
     src = sample_surface(k_src, v, tmpl.faces, s.num_samples)
@@ -277,7 +278,7 @@ def _loss_terms(disp, key, tmpl: Template, target: _Target, s: RegisterSettings,
     return total, terms
 
 
-def _make_runner(tmpl: Template, s: RegisterSettings, nn: str):
+def make_runner(tmpl: Template, s: RegisterSettings, nn: str):
     """jit'd (disp (B,V,3), opt_state, keys (B,T), active (B,T) bool, target) -> (disp, opt_state,
     terms {name: (B,T)}); inactive steps leave the state unchanged."""
     tmpl = Template(*[jnp.asarray(a) for a in tmpl])
@@ -300,7 +301,15 @@ def _make_runner(tmpl: Template, s: RegisterSettings, nn: str):
     return opt, jax.jit(jax.vmap(run_one))
 
 
-def _pad_targets(normed: Sequence[tuple], bucket: int = 256) -> _Target:
+@functools.lru_cache(maxsize=8)
+def _cached_runner(s: RegisterSettings, nn: str):
+    """(template, optimiser, jit'd runner) per optimisation setting, so repeated calls in one
+    process reuse the compiled program."""
+    tmpl = make_template(*icosphere(s.level))
+    return (tmpl, *make_runner(tmpl, s, nn))
+
+
+def pad_targets(normed: Sequence[tuple], bucket: int = 256) -> Target:
     """Stack normalised (verts, faces) to common sizes (rounded up to `bucket`)."""
     nv = -(-max(len(v) for v, _ in normed) // bucket) * bucket
     nf = -(-max(len(f) for _, f in normed) // bucket) * bucket
@@ -310,7 +319,7 @@ def _pad_targets(normed: Sequence[tuple], bucket: int = 256) -> _Target:
     for i, (v, f) in enumerate(normed):
         verts[i, :len(v)], faces[i, :len(f)] = v, f
         areas[i, :len(f)] = face_areas(v, f)
-    return _Target(jnp.asarray(verts), jnp.asarray(faces), jnp.asarray(areas))
+    return Target(jnp.asarray(verts), jnp.asarray(faces), jnp.asarray(areas))
 
 
 def resolve_nn(method: str) -> str:
@@ -348,9 +357,9 @@ def register(meshes, level: int = 4, iters: int = 2000, seed: int = 0, names=Non
 
 def fit_displacements(normed, s: RegisterSettings, progress: bool = False, chunk: int = 50):
     """Normalised targets [(verts, faces)] -> displacements (B, V, 3) float32 of the unit icosphere."""
-    tmpl = make_template(*icosphere(s.level))
-    opt, run = _make_runner(tmpl, s, resolve_nn(s.nn))
-    target = _pad_targets(normed)
+    tmpl, opt, run = _cached_runner(dataclasses.replace(s, iters=0, seed=0, eval_samples=0),
+                                    resolve_nn(s.nn))
+    target = pad_targets(normed)
     b = len(normed)
     disp = jnp.zeros((b, len(tmpl.verts), 3), jnp.float32)
     opt_state = jax.vmap(opt.init)(disp)
@@ -384,30 +393,37 @@ def fit_displacements(normed, s: RegisterSettings, progress: bool = False, chunk
 # Fit quality (exact point-to-surface distances)
 
 
-def point_triangle_distance(p, tri):
-    """Exact distances (P,) from points p (P, 3) to the nearest of triangles tri (F, 3, 3) (jnp).
+def _point_triangle_d2(q, a, b, c, xp):
+    """Squared distance from points q to triangles (a, b, c), all broadcastable (..., 3) -> (...).
 
-    Zero-area triangles count only through their edges, so degenerate faces are harmless.
+    The plane distance where the projection falls inside the triangle, else the nearest of the
+    three edge segments; zero-area triangles count only through their edges.
     """
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]  # (F, 3)
-    n = jnp.cross(b - a, c - a)
-    nn = jnp.sum(n * n, -1)  # (F,)
+    n = xp.cross(b - a, c - a)
+    nn = xp.sum(n * n, -1)
+    h = xp.sum((q - a) * n, -1)  # scaled signed plane distance
+    ok = nn > 1e-30
+    safe_nn = xp.where(ok, nn, 1.0)
+    proj = q - (h / safe_nn)[..., None] * n
+    inside = ok
+    for u, v in ((a, b), (b, c), (c, a)):
+        inside = inside & (xp.sum(xp.cross(v - u, proj - u) * n, -1) >= 0)
+    d2 = xp.where(inside, h * h / safe_nn, xp.inf)
+    for u, v in ((a, b), (b, c), (c, a)):
+        e = v - u
+        t = xp.clip(xp.sum((q - u) * e, -1) / xp.maximum(xp.sum(e * e, -1), 1e-30), 0.0, 1.0)
+        r = q - (u + t[..., None] * e)
+        d2 = xp.minimum(d2, xp.sum(r * r, -1))
+    return d2
 
-    def one_chunk(q):  # q (C, 3) -> (C,)
-        pa = q[:, None] - a  # (C, F, 3)
-        h = jnp.sum(pa * n, -1)  # (C, F) scaled plane distance
-        proj = q[:, None] - (h / jnp.maximum(nn, 1e-30))[..., None] * n
-        inside = nn > 1e-30
-        for u, v in ((a, b), (b, c), (c, a)):
-            inside &= jnp.sum(jnp.cross(v - u, proj - u) * n, -1) >= 0
-        d2 = jnp.where(inside, h * h / jnp.maximum(nn, 1e-30), jnp.inf)
-        for u, v in ((a, b), (b, c), (c, a)):
-            e = v - u
-            t = jnp.clip(jnp.sum((q[:, None] - u) * e, -1) / jnp.maximum(jnp.sum(e * e, -1), 1e-30),
-                         0.0, 1.0)
-            r = q[:, None] - (u + t[..., None] * e)
-            d2 = jnp.minimum(d2, jnp.sum(r * r, -1))
-        return jnp.sqrt(jnp.min(d2, axis=1))
+
+def point_triangle_distance(p, tri):
+    """Exact distances (P,) from points p (P, 3) to the nearest of triangles tri (F, 3, 3) (jnp,
+    brute force over all triangles, in chunks of 128 points)."""
+    a, b, c = tri[None, :, 0], tri[None, :, 1], tri[None, :, 2]  # (1, F, 3)
+
+    def one_chunk(q):  # (C, 3) -> (C,)
+        return jnp.sqrt(jnp.min(_point_triangle_d2(q[:, None], a, b, c, jnp), axis=1))
 
     size = 128
     pad = (-len(p)) % size
@@ -416,6 +432,47 @@ def point_triangle_distance(p, tri):
 
 
 _point_triangle_distance = jax.jit(point_triangle_distance)
+
+
+@jax.jit
+def _candidate_distance(p, tri, cand):
+    """Distances (P,) from p (P, 3) to the nearest of its candidate triangles tri[cand] (P, K)."""
+    t = tri[cand]  # (P, K, 3, 3)
+    d2 = _point_triangle_d2(p[:, None], t[..., 0, :], t[..., 1, :], t[..., 2, :], jnp)
+    return jnp.sqrt(jnp.min(d2, axis=1))
+
+
+def point_mesh_distance(points, tri, k: int = 32, num_big: int = 64):
+    """Exact distances (P,) from points (P, 3) to a triangle soup tri (F, 3, 3) (float32 math).
+
+    Candidates per point: the `num_big` largest triangles and, of the others, the k with the
+    nearest centroids (cKDTree). A point for which an unchecked triangle could still be nearer
+    (k-th centroid distance - largest unchecked-triangle radius < the distance found) falls back to
+    the brute-force search over all triangles.
+    """
+    points, tri = np.asarray(points, np.float64), np.asarray(tri, np.float64)
+    c = tri.reshape(-1, 3).mean(0)  # work about the mesh centre: float32 keeps mm precision
+    points, tri = points - c, tri - c
+    cen = tri.mean(1)  # (F, 3)
+    rad = np.linalg.norm(tri - cen[:, None], axis=-1).max(1)  # (F,) centroid-vertex radius
+    order = np.argsort(-rad)
+    nb = min(num_big, len(tri) // 4)
+    big, small = order[:nb], order[nb:]
+    k = min(k, len(small))
+    dk, idx = cKDTree(cen[small]).query(points, k=k)  # (P, k)
+    dk, idx = dk.reshape(len(points), k), small[idx.reshape(len(points), k)]
+    big = np.resize(big, num_big) if nb else np.zeros(0, int)  # fixed width (repeats are harmless)
+    cand = np.concatenate([idx, np.broadcast_to(big, (len(points), len(big)))], 1)
+    tri32 = jnp.asarray(tri, jnp.float32)
+    d = np.asarray(_candidate_distance(jnp.asarray(points, jnp.float32), tri32,
+                                       jnp.asarray(cand, jnp.int32)), np.float64)
+    unsure = (k < len(small)) & (dk[:, -1] - rad[small].max() < d)
+    if unsure.any():
+        nf = -(-len(tri) // 256) * 256  # bucket face counts to limit recompilation
+        soup = np.concatenate([tri, np.broadcast_to(tri[:1], (nf - len(tri), 3, 3))])
+        d[unsure] = np.asarray(_point_triangle_distance(
+            jnp.asarray(points[unsure], jnp.float32), jnp.asarray(soup, jnp.float32)))
+    return d
 
 
 def fit_quality(verts_a, faces_a, verts_b, faces_b, n: int = 10000, seed: int = 0):
@@ -429,14 +486,7 @@ def fit_quality(verts_a, faces_a, verts_b, faces_b, n: int = 10000, seed: int = 
     for (vs, fs), (vt, ft) in (((verts_a, faces_a), (verts_b, faces_b)),
                                ((verts_b, faces_b), (verts_a, faces_a))):
         pts = _sample_np(rng, np.asarray(vs, np.float64), np.asarray(fs), n)
-        tri = np.asarray(vt, np.float64)[np.asarray(ft)]
-        nf = -(-len(tri) // 256) * 256  # bucket face counts to limit recompilation
-        tri = np.concatenate([tri, np.broadcast_to(tri[:1], (nf - len(tri), 3, 3))])
-        # distances in float32 about the target's centre keep precision for mm-scale objects
-        c = tri.reshape(-1, 3).mean(0)
-        d = _point_triangle_distance(jnp.asarray(pts - c, jnp.float32),
-                                     jnp.asarray(tri - c, jnp.float32))
-        dists.append(np.asarray(d, np.float64))
+        dists.append(point_mesh_distance(pts, np.asarray(vt, np.float64)[np.asarray(ft)]))
     return float(0.5 * (dists[0].mean() + dists[1].mean())), float(np.percentile(
         np.concatenate(dists), 95))
 
@@ -449,3 +499,66 @@ def _sample_np(rng, verts, faces, n):
     s = np.sqrt(r[:, :1])
     w = np.concatenate([1 - s, s * (1 - r[:, 1:]), s * r[:, 1:]], -1)
     return np.einsum("nk,nkc->nc", w, verts[faces[f]])
+
+
+# ---------------------------------------------------------------------------------------------
+# On-disk cache
+
+CACHE_VERSION = 1  # bump when the optimisation changes its results
+
+
+def cache_root():
+    """$SGF_JAX_CACHE, else ~/.cache/sgf_jax."""
+    import os
+    import pathlib
+    return pathlib.Path(os.environ.get("SGF_JAX_CACHE", "~/.cache/sgf_jax")).expanduser()
+
+
+def cache_key(verts, faces, settings: RegisterSettings) -> str:
+    """Hex digest of the mesh (float64 vertices, int64 faces) and every setting."""
+    import hashlib
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(verts, np.float64).tobytes())
+    h.update(np.ascontiguousarray(faces, np.int64).tobytes())
+    h.update(repr((CACHE_VERSION, dataclasses.astuple(settings))).encode())
+    return h.hexdigest()[:20]
+
+
+def approximate_cached(name: str, verts, faces, level: int = 4, iters: int = 2000,
+                       cache_dir=None, settings: RegisterSettings | None = None,
+                       progress: bool = False) -> Approximation:
+    """`register` one mesh, or load its result from `cache_dir` (default `cache_root()/objects`).
+
+    The file is `<name>-<cache_key>.npz`, keyed by the mesh and all settings, written atomically
+    (concurrent processes never read half a file).
+    """
+    return approximate_cached_many({name: (verts, faces)}, level, iters, cache_dir, settings,
+                                   progress)[name]
+
+
+def approximate_cached_many(meshes: dict, level: int = 4, iters: int = 2000, cache_dir=None,
+                            settings: RegisterSettings | None = None,
+                            progress: bool = False) -> dict:
+    """{name: (verts, faces)} -> {name: Approximation}; the uncached ones register in one batch."""
+    import os
+    import pathlib
+    s = dataclasses.replace(settings or RegisterSettings(), level=level, iters=iters)
+    root = pathlib.Path(cache_dir).expanduser() if cache_dir else cache_root() / "objects"
+    paths = {n: root / f"{n}-{cache_key(v, f, s)}.npz" for n, (v, f) in meshes.items()}
+    out = {}
+    for n, p in paths.items():
+        if p.exists():
+            with np.load(p) as z:
+                out[n] = Approximation(z["verts"], float(z["scale"]), z["translation"],
+                                       float(z["chamfer_mm"]), float(z["p95_mm"]))
+    todo = [n for n in meshes if n not in out]
+    if todo:
+        res = register([meshes[n] for n in todo], level, iters, s.seed, names=todo, settings=s,
+                       progress=progress)
+        root.mkdir(parents=True, exist_ok=True)
+        for n, r in zip(todo, res):
+            out[n] = r
+            tmp = paths[n].with_name(f".{paths[n].stem}.{os.getpid()}.npz")
+            np.savez(tmp, **r._asdict())
+            os.replace(tmp, paths[n])
+    return {n: out[n] for n in meshes}

@@ -46,8 +46,7 @@ def test_chamfer_nn_methods_agree_and_gradient_flows():
     d = np.linalg.norm(np.asarray(x)[:, None] - np.asarray(y)[None], axis=-1) ** 2
     ref = d.min(1).mean() + d.min(0).mean()
     for method in ("dense", "kdtree"):
-        np.testing.assert_allclose(float(jax.jit(ap.chamfer_loss, static_argnums=2)(x, y, method)),
-                                   ref, rtol=1e-5)
+        np.testing.assert_allclose(float(ap.chamfer_loss(x, y, method)), ref, rtol=1e-5)
     g = jax.grad(ap.chamfer_loss)(x, y)
     assert np.all(np.isfinite(np.asarray(g))) and np.abs(np.asarray(g)).sum() > 0
     batched = jax.vmap(lambda a, b: ap.chamfer_loss(a, b, "kdtree"))(jnp.stack([x, x]),
@@ -119,3 +118,17 @@ def test_fit_quality_is_exact_for_identical_and_offset_meshes():
     big = trimesh.creation.box((54.0, 54.0, 54.0))  # every face 2 mm further out
     ch, p95 = ap.fit_quality(box.vertices, box.faces, big.vertices, big.faces, n=2000)
     assert 1.9 < ch < 2.3 and 1.9 < p95 < 3.0
+
+
+def test_approximate_cached_writes_then_reads(tmp_path, monkeypatch):
+    monkeypatch.setenv("SGF_JAX_CACHE", str(tmp_path))
+    box = trimesh.creation.box((40.0, 50.0, 60.0))
+    s = ap.RegisterSettings(num_samples=300, eval_samples=500)
+    first = ap.approximate_cached("tiny_box", box.vertices, box.faces, level=0, iters=3, settings=s)
+    files = list((tmp_path / "objects").glob("tiny_box-*.npz"))
+    assert len(files) == 1
+    again = ap.approximate_cached("tiny_box", box.vertices, box.faces, level=0, iters=3, settings=s)
+    np.testing.assert_array_equal(again.verts, first.verts)
+    assert again.chamfer_mm == first.chamfer_mm
+    ap.approximate_cached("tiny_box", box.vertices, box.faces, level=0, iters=4, settings=s)
+    assert len(list((tmp_path / "objects").glob("tiny_box-*.npz"))) == 2  # settings are keyed
