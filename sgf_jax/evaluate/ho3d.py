@@ -75,9 +75,11 @@ def ho3d_scores(gt_xyz, gt_verts, pred_xyz, pred_verts) -> dict[str, float]:
         out["mesh_mean3d"], out["mesh_auc3d"] = -100.0, -1.0
         out["mesh_al_mean3d"], out["mesh_al_auc3d"] = -100.0, -1.0
 
+    d = [metrics.nearest_distances(g, p) for g, p in zip(gt_verts, pred_verts)]
+    da = [metrics.nearest_distances(g, p) for g, p in zip(gt_verts, verts_al)]
     for t in F_THRESHOLDS_M:
-        f = [metrics.fscore(g, p, t)[0] for g, p in zip(gt_verts, pred_verts)]
-        fa = [metrics.fscore(g, p, t)[0] for g, p in zip(gt_verts, verts_al)]
+        f = [metrics.fscore(g, p, t, dist)[0] for g, p, dist in zip(gt_verts, pred_verts, d)]
+        fa = [metrics.fscore(g, p, t, dist)[0] for g, p, dist in zip(gt_verts, verts_al, da)]
         out[f"f_score_{round(t * 1000)}"] = float(np.mean(f))
         out[f"f_al_score_{round(t * 1000)}"] = float(np.mean(fa))
     return {k: float(out[k]) for k in SCORE_KEYS}

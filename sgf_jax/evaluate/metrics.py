@@ -147,18 +147,23 @@ def align_scale_translation(gt: np.ndarray, pred: np.ndarray, root: int = 0, sca
     return p - p[..., root:root + 1, :] + gt[..., root:root + 1, :]
 
 
-def fscore(gt: np.ndarray, pred: np.ndarray, threshold: float) -> tuple[float, float, float]:
+def nearest_distances(gt: np.ndarray, pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(distance of each gt point to its nearest prediction (M,), of each prediction to gt (N,))."""
+    gt, pred = np.asarray(gt, np.float64), np.asarray(pred, np.float64)
+    return cKDTree(pred).query(gt)[0], cKDTree(gt).query(pred)[0]
+
+
+def fscore(gt: np.ndarray, pred: np.ndarray, threshold: float, distances=None) -> tuple[float, float, float]:
     """F-score of two point sets (M, 3), (N, 3) at a distance threshold (strict <, official).
 
     Returns (f, precision, recall) with the official script's naming: precision = share of gt
     points with a prediction closer than the threshold, recall = share of predicted points with
-    a gt point closer than it. Empty sets score 0.
+    a gt point closer than it. Empty sets score 0. distances: nearest_distances(gt, pred), to
+    reuse them across thresholds.
     """
-    gt, pred = np.asarray(gt, np.float64), np.asarray(pred, np.float64)
     if len(gt) == 0 or len(pred) == 0:
         return 0.0, 0.0, 0.0
-    d_gt = cKDTree(pred).query(gt)[0]    # each gt point -> nearest prediction
-    d_pred = cKDTree(gt).query(pred)[0]  # each prediction -> nearest gt point
+    d_gt, d_pred = nearest_distances(gt, pred) if distances is None else distances
     precision = float((d_gt < threshold).mean())
     recall = float((d_pred < threshold).mean())
     f = 2 * recall * precision / (recall + precision) if recall + precision > 0 else 0.0
