@@ -25,11 +25,15 @@ def depth_to_points(depth_mm, K):
     K = np.asarray(K, np.float64)
     if K.shape != (3, 3):
         raise ValueError(f"K: expected (3, 3), got shape {K.shape}")
-    v, u = np.nonzero(np.isfinite(depth) & (depth > 0))  # (N,), (N,) row, column
-    z = depth[v, u].astype(np.float64)
-    x = (u - K[0, 2]) * z / K[0, 0]
-    y = (v - K[1, 2]) * z / K[1, 1]
-    return np.stack([x, y, z], axis=-1).astype(np.float32)
+    valid = depth > 0  # NaN compares False
+    valid &= np.isfinite(depth)
+    v, u = np.nonzero(valid)  # (N,), (N,) row, column
+    out = np.empty((len(u), 3), np.float32)
+    z = out[:, 2]
+    z[:] = depth[valid]
+    out[:, 0] = (u.astype(np.float32) - np.float32(K[0, 2])) * (z * np.float32(1.0 / K[0, 0]))
+    out[:, 1] = (v.astype(np.float32) - np.float32(K[1, 2])) * (z * np.float32(1.0 / K[1, 1]))
+    return out
 
 
 def project(points, K):
