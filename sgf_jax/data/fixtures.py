@@ -417,7 +417,7 @@ def main(argv=None) -> None:
     mano = os.path.join(a.out, "mano")
     write_fake_mano(mano)
     write_ho3d_tree(os.path.join(a.out, "HO3D_v3"), mano)
-    write_dexycb_tree(os.path.join(a.out, "DexYCB"), mano)
+    write_dexycb_tree(os.path.join(a.out, "DexYCB"), mano, serials=tuple(range(8)))  # all 8 cameras
     cache = os.path.join(a.out, "cache", "ycb")  # = default_cache_dir() with SGF_JAX_CACHE=OUT/cache
     store_box_approximation(os.path.join(a.out, "YCB_Video_Models", "models"), cache)
     store_box_approximation(os.path.join(a.out, "DexYCB", "models"), cache)
