@@ -110,8 +110,10 @@ def quality(names, meshes, s, checkpoints, chunk=50):
             d = np.asarray(disp, np.float64)
             curve[done] = [ap.fit_quality(sc * (tmpl_v + d[i]) + t, tmpl_f, *checked[i], n=n,
                                           seed=i) for i, (sc, t) in enumerate(frames)]
-            print(f"  after {done:5d} iterations: mean Chamfer "
-                  f"{np.mean([c for c, _ in curve[done]]):.3f} mm", flush=True)
+            print(f"  after {done:5d} iterations ({time.perf_counter() - t_start:.0f} s): mean "
+                  f"Chamfer {np.mean([c for c, _ in curve[done]]):.3f} mm; per object: "
+                  + ", ".join(f"{nm} {c:.2f}/{q:.1f}" for nm, (c, q) in zip(names, curve[done])),
+                  flush=True)
     return curve, time.perf_counter() - t_start, opt_time
 
 

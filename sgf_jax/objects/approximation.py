@@ -241,9 +241,10 @@ def _kdtree_nn(x, y):
     lead = x.shape[:-2]
     xs, ys = x.reshape(-1, *x.shape[-2:]), y.reshape(-1, *y.shape[-2:])
     ixy, iyx = [], []
+    fast = dict(balanced_tree=False, compact_nodes=False)  # quicker to build, same answers
     for a, b in zip(xs, ys):
-        ixy.append(cKDTree(b).query(a)[1])
-        iyx.append(cKDTree(a).query(b)[1])
+        ixy.append(cKDTree(b, **fast).query(a)[1])
+        iyx.append(cKDTree(a, **fast).query(b)[1])
     return (np.stack(ixy).astype(np.int32).reshape(*lead, x.shape[-2]),
             np.stack(iyx).astype(np.int32).reshape(*lead, y.shape[-2]))
 
