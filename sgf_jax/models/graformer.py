@@ -97,7 +97,9 @@ class ChebConv(nn.Module):
             return v - graph_ops.propagate(v, w, tables, self.impl)
 
         if cin > self.features:
-            y = jnp.einsum("bnc,kcf->kbnf", x, kernel)  # (K+1, B, N, Cout)
+            k1, f = self.k + 1, self.features
+            y = x @ kernel.transpose(1, 0, 2).reshape(cin, k1 * f)  # (B, N, (K+1) Cout)
+            y = [y[..., i * f:(i + 1) * f] for i in range(k1)]  # y_k = X W_k, (B, N, Cout)
             b1 = b2 = jnp.zeros_like(y[0])
             for k in range(self.k, 0, -1):  # Clenshaw: b_k = y_k + 2 L b_{k+1} - b_{k+2}
                 b1, b2 = y[k] + 2.0 * lap(b1) - b2, b1
@@ -108,7 +110,8 @@ class ChebConv(nn.Module):
                 terms.append(lap(x))
             for _ in range(2, self.k + 1):
                 terms.append(2.0 * lap(terms[-1]) - terms[-2])
-            out = jnp.einsum("kbnc,kcf->bnf", jnp.stack(terms), kernel)
+            basis = jnp.concatenate(terms, axis=-1)  # (B, N, (K+1) Cin): [T0 X, T1 X, ...]
+            out = basis @ kernel.reshape(-1, self.features)
         return out + bias.astype(self.dtype)
 
 

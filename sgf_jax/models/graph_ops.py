@@ -8,10 +8,12 @@ A_hat = D^-1/2 (A + I) D^-1/2. Every form computes the same y = A x; they differ
 - 'segment_sum': gather the senders' rows, scale, `jax.ops.segment_sum` over receivers.
 - 'sorted_segment': the same with edges sorted by receiver (`indices_are_sorted=True`).
 - 'gather': padded-neighbour tables. Mesh degrees are small, so every node's incoming edges are
-  padded to the maximum in-degree D and y[i] = sum_d W[i, d] x[nbr[i, d]]: D row gathers and a
-  weighted sum, no scatter. Its transpose (the backward pass) is again a gather, through the
-  reverse table (edges grouped by sender), in a custom_vjp. The edge weights may be traced (e.g.
-  learned per-edge adjacency); their gradient is the per-edge dot product <g[r_e], x[s_e]>.
+  laid out in a table of width D (the typical degree, chosen per graph) and
+  y[i] = sum_d W[i, d] x[nbr[i, d]]: D row gathers and a weighted sum, no scatter. The few edges
+  of rare high-degree vertices (fan poles) that do not fit go to a short overflow list, added by
+  a small scatter. The transpose (backward pass) is again a gather, through the reverse table (edges
+  grouped by sender), in a custom_vjp. The edge weights may be traced (learned per-edge
+  adjacency); their gradient is the per-edge dot product <g[r_e], x[s_e]>.
 'auto' picks 'gather' (fastest on CPU in benchmarks/chebconv.py).
 
 Feature layout: x is (B, N, F) (batch, node, feature); the node axis is axis 1.
@@ -35,9 +37,10 @@ class EdgeTables(NamedTuple):
     order: (E,) int32 permutation sorting the edges by receiver (for 'sorted_segment').
     fwd_src: (N, Df) int32 sender of the d-th incoming edge of node i (0 where padded).
     fwd_edge: (N, Df) int32 its edge id (E where padded: points at an appended zero weight).
+    fwd_over: (Eo,) int32 ids of the incoming edges that did not fit the table (slot >= Df).
     rev_dst: (N, Dr) int32 receiver of the d-th outgoing edge of node j (0 where padded).
     rev_edge: (N, Dr) int32 its edge id (E where padded).
-    fwd_pos: (E,) int32 flat index into (N * Df) of each edge's slot in the forward table.
+    rev_over: (Er,) int32 ids of the outgoing edges that did not fit.
     num_nodes: N.
     """
     senders: np.ndarray
@@ -45,24 +48,37 @@ class EdgeTables(NamedTuple):
     order: np.ndarray
     fwd_src: np.ndarray
     fwd_edge: np.ndarray
+    fwd_over: np.ndarray
     rev_dst: np.ndarray
     rev_edge: np.ndarray
-    fwd_pos: np.ndarray
+    rev_over: np.ndarray
     num_nodes: int
 
 
+def _table_width(counts: np.ndarray, overflow_cost: float = 4.0) -> int:
+    """Width D minimising N * D + overflow_cost * (edges beyond D): the typical degree."""
+    best, best_cost = 1, None
+    for d in range(1, int(counts.max(initial=1)) + 1):
+        cost = counts.size * d + overflow_cost * np.maximum(counts - d, 0).sum()
+        if best_cost is None or cost < best_cost:
+            best, best_cost = d, cost
+    return best
+
+
 def _pad_table(group: np.ndarray, other: np.ndarray, num_nodes: int, num_edges: int):
-    """Groups edge ids by `group` node: (N, D) tables of the other endpoint and the edge id."""
+    """Groups edge ids by `group` node: (N, D) tables of the other endpoint and the edge id, and
+    the ids of the edges beyond slot D (the overflow)."""
     order = np.argsort(group, kind="stable")
     counts = np.bincount(group, minlength=num_nodes)
-    width = max(int(counts.max(initial=0)), 1)
+    width = _table_width(counts)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     slot = np.arange(num_edges) - np.repeat(starts, counts)  # position within its group
+    fits = slot < width
     edge = np.full((num_nodes, width), num_edges, np.int32)
     node = np.zeros((num_nodes, width), np.int32)
-    edge[group[order], slot] = order
-    node[group[order], slot] = other[order]
-    return node, edge
+    edge[group[order][fits], slot[fits]] = order[fits]
+    node[group[order][fits], slot[fits]] = other[order][fits]
+    return node, edge, np.sort(order[~fits]).astype(np.int32)
 
 
 def edge_tables(senders, receivers, num_nodes: int) -> EdgeTables:
@@ -75,15 +91,11 @@ def edge_tables(senders, receivers, num_nodes: int) -> EdgeTables:
                          or max(senders.max(), receivers.max()) >= num_nodes):
         raise ValueError(f"edge indices must lie in [0, {num_nodes})")
     num_edges = senders.size
-    fwd_src, fwd_edge = _pad_table(receivers, senders, num_nodes, num_edges)
-    rev_dst, rev_edge = _pad_table(senders, receivers, num_nodes, num_edges)
+    fwd_src, fwd_edge, fwd_over = _pad_table(receivers, senders, num_nodes, num_edges)
+    rev_dst, rev_edge, rev_over = _pad_table(senders, receivers, num_nodes, num_edges)
     order = np.argsort(receivers, kind="stable").astype(np.int32)
-    fwd_pos = np.zeros(num_edges, np.int32)
-    flat = fwd_edge.reshape(-1)
-    real = flat < num_edges
-    fwd_pos[flat[real]] = np.nonzero(real)[0]
-    return EdgeTables(senders, receivers, order, fwd_src, fwd_edge, rev_dst, rev_edge, fwd_pos,
-                      int(num_nodes))
+    return EdgeTables(senders, receivers, order, fwd_src, fwd_edge, fwd_over, rev_dst, rev_edge,
+                      rev_over, int(num_nodes))
 
 
 @functools.lru_cache(maxsize=64)
@@ -116,19 +128,31 @@ def _segment(x, w, t: EdgeTables, sort: bool):
     return jnp.swapaxes(y, 0, 1)  # (B, N, F)
 
 
-def _gather_apply(x, w_pad, src):
-    """y[:, i] = sum_d w_pad[i, d] x[:, src[i, d]];  x (B, N, F), w_pad/src (N, D)."""
+def _gather_apply(x, w_ext, src, edge, over, over_src, over_dst):
+    """y[:, i] = sum_d w[edge[i, d]] x[:, src[i, d]] + overflow edges;  x (B, N, F), tables (N, D).
+
+    over: (Eo,) edge ids beyond the table, from over_src[e] to over_dst[e] (scatter-added)."""
+    # A barrier keeps XLA from fusing x's producer into each of the D gathers (recomputing it D
+    # times, e.g. a previous propagation: D^2 gathers).
+    x = jax.lax.optimization_barrier(x)
+    w_pad = w_ext[edge]  # (N, D), padded slots -> 0
     y = None
     for d in range(src.shape[1]):  # D row gathers, fused into one weighted sum
         term = x[:, src[:, d], :] * w_pad[None, :, d, None]
         y = term if y is None else y + term
+    if over.size:  # the few edges beyond the table: a small scatter-add into y
+        y = y.at[:, over_dst, :].add(x[:, over_src, :] * w_ext[over][None, :, None])  # (B, Eo, F)
     return y
+
+
+def _ext(w, dtype):
+    return jnp.concatenate([w, jnp.zeros((1,), w.dtype)]).astype(dtype)  # (E+1,), pad -> 0
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
 def _gather(x, w, t: EdgeTables):
-    w_ext = jnp.concatenate([w, jnp.zeros((1,), w.dtype)]).astype(x.dtype)  # (E+1,), pad -> 0
-    return _gather_apply(x, w_ext[t.fwd_edge], t.fwd_src)
+    return _gather_apply(x, _ext(w, x.dtype), t.fwd_src, t.fwd_edge, t.fwd_over,
+                         t.senders[t.fwd_over], t.receivers[t.fwd_over])
 
 
 def _gather_fwd(x, w, t):
@@ -137,13 +161,18 @@ def _gather_fwd(x, w, t):
 
 def _gather_bwd(t, res, g):
     x, w = res
-    w_ext = jnp.concatenate([w, jnp.zeros((1,), w.dtype)]).astype(g.dtype)
-    gx = _gather_apply(g, w_ext[t.rev_edge], t.rev_dst)  # A^T g through the reverse table
-    # d loss / d w_e = <g[r_e], x[s_e]>, computed in the forward table's (N, Df) slots, then
-    # read back per edge (a gather of E scalars).
+    # A^T g through the reverse table (edges grouped by sender).
+    gx = _gather_apply(g, _ext(w, g.dtype), t.rev_dst, t.rev_edge, t.rev_over,
+                       t.receivers[t.rev_over], t.senders[t.rev_over])
+    # d loss / d w_e = <g[r_e], x[s_e]>, in the forward table's (N, Df) slots (+ the overflow),
+    # scattered back to edge order (E scalars).
     gw_pad = jnp.stack([jnp.einsum("bnf,bnf->n", g, x[:, t.fwd_src[:, d], :])
                         for d in range(t.fwd_src.shape[1])], axis=1)  # (N, Df)
-    gw = gw_pad.reshape(-1)[t.fwd_pos]  # (E,)
+    gw = jnp.zeros((len(t.senders) + 1,), jnp.float32).at[t.fwd_edge.reshape(-1)].add(
+        gw_pad.reshape(-1).astype(jnp.float32))[:-1]
+    if t.fwd_over.size:
+        o = t.fwd_over
+        gw = gw.at[o].add(jnp.einsum("bef,bef->e", g[:, t.receivers[o], :], x[:, t.senders[o], :]))
     return gx.astype(x.dtype), gw.astype(w.dtype)
 
 

@@ -1,0 +1,117 @@
+"""ChebConv forms side by side: dense vs segment_sum vs sorted segments vs padded-neighbour gather.
+
+    python benchmarks/chebconv.py [--reps 15] [--batch 8] [--features 128]
+
+Graph: the union of the level-4 icosphere (2562 vertices) and the procedural hand (780 vertices,
+the ~778-vertex MANO stand-in) = 3342 nodes, A_hat of geometry.graph. K = 2 (three terms).
+Two measurements per form, each fwd and fwd+bwd (gradient w.r.t. the input), jitted, medians:
+  'basis': the sparse part alone, T1 X = L X and T2 X = 2 L T1 X - X (two propagations);
+  'layer': the whole ChebConv layer F -> F (basis + the (K+1) F x F projections + bias).
+Ratios are against segment_sum and dense measured in the same run; the forms are timed in turns
+(one call of each per round) so a shared machine's changing load hits all of them alike. All forms must agree
+(checked here too, max abs difference printed).
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _graph():
+    from sgf_jax.geometry.graph import mesh_graph, union
+    from sgf_jax.geometry.icosphere import icosphere
+    _, sphere_faces = icosphere(4)
+    sphere = mesh_graph(sphere_faces, 2562)
+    try:
+        from sgf_jax.hands import get_hand_model
+        hand = get_hand_model("procedural")
+        hand_graph, what = mesh_graph(hand.faces, hand.num_verts), f"procedural hand ({hand.num_verts} v)"
+    except Exception as e:  # pragma: no cover - the hands package is part of the project
+        _, f3 = icosphere(3)
+        hand_graph, what = mesh_graph(f3, 642), f"icosphere 3 (642 v; hand unavailable: {e})"
+    return union(hand_graph, sphere), what
+
+
+def _round_robin(fns: dict, x, reps: int) -> dict:
+    """Median ms of each jitted fn, timed in turns (one call of each per round), so that a shared,
+    fluctuating machine load hits every form alike."""
+    for fn in fns.values():
+        jax.block_until_ready(fn(x))  # compile + warm up
+    times = {k: [] for k in fns}
+    for _ in range(reps):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(x))
+            times[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) * 1e3 for k, v in times.items()}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--reps", type=int, default=15)
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--features", type=int, default=128)
+    ap.add_argument("--forms", default="dense,segment_sum,sorted_segment,gather")
+    args = ap.parse_args()
+
+    from sgf_jax.models import graph_ops
+    from sgf_jax.models.graformer import ChebConv
+
+    graph, what = _graph()
+    tables = graph_ops.tables_of(graph)
+    n, f, b = graph.num_nodes, args.features, args.batch
+    print(f"jax {jax.__version__} backend {jax.default_backend()} ({jax.devices()[0].device_kind}); "
+          f"graph: {what} + icosphere 4 -> N={n}, E={len(graph.senders)}, max in-degree "
+          f"{tables.fwd_src.shape[1]}; F={f}, batch {b}, K=2; median of {args.reps}")
+    x = jax.random.normal(jax.random.PRNGKey(0), (b, n, f), jnp.float32)
+    w = graph.weights
+
+    def basis(impl):
+        def fn(x):
+            lap = lambda v: v - graph_ops.propagate(v, w, tables, impl)
+            t1 = lap(x)
+            return jnp.stack([t1, 2.0 * lap(t1) - x])
+        return fn
+
+    forms = args.forms.split(",")
+    fns, outs = {}, {}
+    for impl in forms:
+        conv = ChebConv(f, graph, 2, impl)
+        params = conv.init(jax.random.PRNGKey(1), x[:1])
+        layer = lambda x, conv=conv, params=params: conv.apply(params, x)
+        for kind, fn in (("basis", basis(impl)), ("layer", layer)):
+            fwd = jax.jit(fn)
+            bwd = jax.jit(jax.grad(lambda x, fn=fn: jnp.sum(jnp.square(fn(x)))))
+            outs[impl, kind] = (np.asarray(fwd(x)), np.asarray(bwd(x)))
+            fns[impl, kind, "fwd"], fns[impl, kind, "bwd"] = fwd, bwd
+    med = _round_robin(fns, x, args.reps)
+    results = {(i, k): (med[i, k, "fwd"], med[i, k, "bwd"]) for i in forms for k in ("basis", "layer")}
+    for (impl, kind), (tf, tb) in results.items():
+        print(f"  {impl:15s} {kind}: fwd {tf:8.1f} ms   fwd+bwd {tb:8.1f} ms")
+
+    ref = forms[0]
+    print(f"\nagreement with {ref} (max abs diff, fwd / grad):")
+    for impl in forms[1:]:
+        for kind in ("basis", "layer"):
+            (a, ga), (c, gc) = outs[ref, kind], outs[impl, kind]
+            print(f"  {impl:15s} {kind}: {np.abs(a - c).max():.2e} / {np.abs(ga - gc).max():.2e} "
+                  f"(scale {np.abs(a).max():.1e} / {np.abs(ga).max():.1e})")
+    print("\nspeed-up of each form (fwd / fwd+bwd):")
+    for base in ("segment_sum", "dense"):
+        if base not in forms:
+            continue
+        for impl in forms:
+            if impl == base:
+                continue
+            for kind in ("basis", "layer"):
+                (bf, bb), (tf, tb) = results[base, kind], results[impl, kind]
+                print(f"  {impl:15s} vs {base:11s} {kind}: {bf / tf:5.1f}x / {bb / tb:5.1f}x")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,60 @@
+"""Losses against small numpy references."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sgf_jax.geometry.icosphere import icosphere
+from sgf_jax.models import losses
+
+rng = np.random.default_rng(0)
+
+
+def test_heatmap_mse_and_mask():
+    p, t = rng.normal(size=(3, 4, 4, 4, 2)), rng.normal(size=(3, 4, 4, 4, 2))
+    np.testing.assert_allclose(losses.heatmap_mse(p, t), np.mean((p - t) ** 2), rtol=1e-5)
+    m = np.array([1.0, 0.0, 1.0])
+    per = ((p - t) ** 2).reshape(3, -1).mean(-1)
+    np.testing.assert_allclose(losses.heatmap_mse(p, t, m), (per[0] + per[2]) / 2, rtol=1e-5)
+
+
+def test_voxel_bce_matches_reference_and_is_stable():
+    x = rng.normal(size=(2, 3, 3, 3, 2)) * 4
+    y = (rng.uniform(size=x.shape) > 0.7).astype(np.float64)
+    s = 1 / (1 + np.exp(-x))
+    ref = np.mean(-(5.0 * y * np.log(s) + (1 - y) * np.log(1 - s)))
+    np.testing.assert_allclose(losses.voxel_bce(x, y, pos_weight=5.0), ref, rtol=1e-5)
+    big = jnp.array([[-200.0, 200.0]])
+    val, grad = jax.value_and_grad(lambda z: losses.voxel_bce(z, jnp.array([[1.0, 0.0]]), 3.0))(big)
+    assert np.isfinite(val) and np.all(np.isfinite(grad))
+    np.testing.assert_allclose(val, (3.0 * 200 + 200) / 2, rtol=1e-5)
+
+
+def test_vertex_mse_and_shape_loss():
+    p, t = rng.normal(size=(2, 7, 3)), rng.normal(size=(2, 7, 3))
+    ref = np.mean(np.sum((p - t) ** 2, -1).sum(-1) / 7)
+    np.testing.assert_allclose(losses.vertex_mse(p, t), ref, rtol=1e-5)
+    q, u = rng.normal(size=(2, 5, 3)), rng.normal(size=(2, 5, 3))
+    out = {"hand_verts": p, "hand_verts_refined": p * 0.5, "obj_verts": q, "obj_verts_refined": q}
+    total, parts = losses.shape_loss(out, t, u)
+    assert set(parts) == {"hand", "hand_refined", "obj", "obj_refined"}
+    np.testing.assert_allclose(total, ref + losses.vertex_mse(p * 0.5, t) + 2 * losses.vertex_mse(q, u),
+                               rtol=1e-5)
+
+
+def test_contact_loss_reference():
+    v, f = icosphere(2)
+    obj = jnp.asarray(v[None] * 0.5)  # sphere of radius 0.5
+    n = jax.jit(lambda o: losses.vertex_normals(o, f))(obj)
+    np.testing.assert_allclose(np.sum(np.asarray(n) * v[None], -1), 1.0, atol=1e-2)  # outward
+    # hand: 2 points inside (radius 0.3 and 0.45), 1 outside near (0.55), 1 far (2.0)
+    dirs = v[[0, 5, 9, 20]]
+    radii = np.array([0.3, 0.45, 0.55, 2.0])
+    hand = jnp.asarray((dirs * radii[:, None])[None].astype(np.float32))
+    contact = jax.jit(lambda h, o: losses.contact_loss(h, o, f, tip_ids=[1, 2, 3], contact_thresh=0.1))
+    att, rep = contact(hand, obj)
+    # numpy reference: nearest object vertex distances
+    d2 = ((np.asarray(hand)[0][:, None] - np.asarray(obj)[0][None]) ** 2).sum(-1).min(-1)
+    np.testing.assert_allclose(rep, (d2[0] + d2[1]) / 4, rtol=1e-5)
+    np.testing.assert_allclose(att, (d2[1] + d2[2]) / 3, rtol=1e-5)  # tip 3 is too far
+    g = jax.jit(jax.grad(lambda h: sum(contact(h, obj))))(hand)
+    assert np.all(np.isfinite(g)) and np.abs(g[0, 0]).sum() > 0
