@@ -189,7 +189,7 @@ def evaluate_batches(predict, variables, batches: Iterable[dict], pose_grid: int
     for i, host in enumerate(batches):
         if max_batches is not None and i >= max_batches:
             break
-        dev = expand_batch({k: jnp.asarray(v) for k, v in host.items() if not isinstance(v, str)},
+        dev = expand_batch({k: jnp.asarray(v) for k, v in host.items() if np.asarray(v).dtype.kind in "biuf"},
                            pose_grid, shape_grid)
         pred = jax.tree.map(np.asarray, jitted(variables, dev["vd_pose"], dev["vd_shape"]))
         batch = dict(host, vox=np.asarray(dev["vox"]))

@@ -58,7 +58,8 @@ def verify(task, variables, out_dir: str, batch: int) -> float:
     it = task.val_iterator(batch, 0, 1)
     host = next(it)
     it.close()
-    dev = expand_batch({k: jnp.asarray(v) for k, v in host.items()}, task.pose_grid, task.shape_grid)
+    dev = expand_batch({k: jnp.asarray(v) for k, v in host.items() if np.asarray(v).dtype.kind in "biuf"},
+                       task.pose_grid, task.shape_grid)
     want = jax.jit(exporter.camera_function(make_infer(task.model)))(
         exporter.flatten_variables(variables),
         {"vd_pose": dev["vd_pose"][..., 0].astype(jnp.uint8), "vd_shape": dev["vd_shape"][..., 0].astype(jnp.uint8),
