@@ -5,12 +5,15 @@ through faster primitives. ``impl``:
   'xla'        lax.conv_general_dilated in 3D (the reference; cuDNN on GPU).
   'stacked2d'  kernel depth folded into channels: kx shifted copies of the input stacked as channels,
                X folded into the batch, one 2D (ky, kz) convolution; 1^3 kernels are a plain matmul.
-  'auto'       'xla' on GPU/TPU, 'stacked2d' on CPU.
+  'auto'       'stacked2d' on CPU, 'xla' elsewhere, chosen at lowering time by
+               lax.platform_dependent, so a function exported for several platforms (jax.export)
+               runs the right lowering on each.
 Parameters are named like flax.linen.Conv: 'kernel' (kx, ky, kz, Cin, Cout) and 'bias' (Cout,).
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, Sequence
 
 import flax.linen as nn
@@ -33,13 +36,25 @@ def _triple(v: int | Sequence[int], name: str) -> tuple[int, int, int]:
     return v  # type: ignore[return-value]
 
 
-def resolve_impl(impl: str) -> str:
-    """'auto' -> the fastest lowering for jax.default_backend(); other names are checked."""
+CPU_IMPL = "stacked2d"  # what 'auto' runs on CPU; every other platform runs 'xla' (cuDNN on GPU)
+
+
+def resolve_impl(impl: str, platform: str | None = None) -> str:
+    """The lowering ``impl`` runs on ``platform`` (default: jax.default_backend()); names are checked."""
     if impl not in IMPLS:
         raise ValueError(f"conv3d impl must be one of {IMPLS}, got {impl!r}")
     if impl == "auto":
-        return "stacked2d" if jax.default_backend() == "cpu" else "xla"
+        return CPU_IMPL if (platform or jax.default_backend()) == "cpu" else "xla"
     return impl
+
+
+def _dispatch(table: dict, impl: str, *args):
+    """table[impl](*args); for 'auto', per platform at lowering time (never a runtime branch)."""
+    if impl not in IMPLS:
+        raise ValueError(f"conv3d impl must be one of {IMPLS}, got {impl!r}")
+    if impl != "auto":
+        return table[impl](*args)
+    return lax.platform_dependent(*args, cpu=table[CPU_IMPL], default=table["xla"])
 
 
 def _pads(padding: Padding, kernel: tuple[int, int, int]) -> tuple[tuple[int, int], ...]:
@@ -109,7 +124,8 @@ def conv3d(x: Array, kernel: Array, strides=1, padding: Padding = "SAME", impl: 
         pads = tuple(_same_pads_strided(n, k, s) for n, k, s in zip(x.shape[1:4], ks, strides))
     else:
         pads = _pads(padding, ks)
-    return _CONV[resolve_impl(impl)](x, kernel, strides, pads)
+    conv = {k: functools.partial(f, strides=strides, pads=pads) for k, f in _CONV.items()}
+    return _dispatch(conv, impl, x, kernel)
 
 
 def conv_transpose3d(x: Array, kernel: Array, strides=2, impl: str = "auto") -> Array:
@@ -124,9 +140,17 @@ def conv_transpose3d(x: Array, kernel: Array, strides=2, impl: str = "auto") -> 
     ks = tuple(kernel.shape[:3])
     if ks != strides:
         raise ValueError(f"conv_transpose3d supports kernel_size == strides only, got {ks} vs {strides}")
-    if resolve_impl(impl) == "xla":
-        return lax.conv_transpose(x, kernel, strides, "VALID",
-                                  dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
+    fns = {"xla": functools.partial(conv_transpose3d_xla, strides=strides),
+           "stacked2d": conv_transpose3d_matmul}
+    return _dispatch(fns, impl, x, kernel)
+
+
+def conv_transpose3d_xla(x: Array, kernel: Array, strides) -> Array:
+    return lax.conv_transpose(x, kernel, strides, "VALID", dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
+
+
+def conv_transpose3d_matmul(x: Array, kernel: Array) -> Array:
+    """kernel == stride: one matmul to the k^3 sub-grids, interleaved by a reshape."""
     b, nx, ny, nz, _ = x.shape
     kx, ky, kz, _, cout = kernel.shape
     y = jnp.einsum("nxyzc,aefco->nxayezfo", x, kernel[::-1, ::-1, ::-1])  # (B,X,kx,Y,ky,Z,kz,Cout)

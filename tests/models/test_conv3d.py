@@ -101,8 +101,22 @@ def test_module_dtype_and_no_bias():
     assert jax.eval_shape(mod.apply, v, x).dtype == jnp.bfloat16
 
 
-def test_auto_resolves_per_backend_and_bad_input_is_named():
-    assert c3.resolve_impl("auto") == ("stacked2d" if jax.default_backend() == "cpu" else "xla")
+def test_auto_is_chosen_per_platform_at_lowering():
+    """'auto' lowers to the CPU form alone on CPU (no runtime branch), and an export for CPU and
+    CUDA carries both forms, picked by the platform it is compiled for."""
+    assert c3.resolve_impl("auto", "cpu") == c3.CPU_IMPL and c3.resolve_impl("auto", "cuda") == "xla"
+    x, w = jnp.ones((1, 4, 4, 4, 2)), jnp.ones((3, 3, 3, 2, 3))
+    f = lambda i: jax.jit(lambda x, w: c3.conv3d(x, w, 1, "SAME", i))
+    hlo = lambda i: f(i).lower(x, w).compile().as_text()
+    assert "conditional" not in hlo("auto")
+    assert "b01f_01io->b01f" in hlo("auto")  # the 2D convolution of the stacked form
+    exp = jax.export.export(f("auto"), platforms=("cpu", "cuda"))(x, w)
+    assert exp.platforms == ("cpu", "cuda")
+    assert "stablehlo.case" in exp.mlir_module()  # resolved when compiled for one platform
+    _close(exp.call(x, w), c3.conv3d(x, w, 1, "SAME", "xla"))
+
+
+def test_bad_input_is_named():
     with pytest.raises(ValueError, match="impl"):
         c3.resolve_impl("cudnn")
     with pytest.raises(ValueError, match="channels"):
