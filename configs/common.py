@@ -37,6 +37,7 @@ def base(pose_grid: int = 88, shape_grid: int = 44) -> ml_collections.ConfigDict
     c.data.hand_model = "procedural"  # 'procedural' | 'mano'
     c.data.mano_path = ""
     c.data.sphere_level = 4  # object template: icosphere level (4 -> 2562 vertices)
+    c.data.sphere_iters = 2000  # synth: iterations of the sphere-to-object registration (SPEC 5)
     c.data.on_empty = "skip"
 
     c.model = ml_collections.ConfigDict()
@@ -74,6 +75,7 @@ def base(pose_grid: int = 88, shape_grid: int = 44) -> ml_collections.ConfigDict
     c.train.checkpoint_every = 2_000
     c.train.keep_checkpoints = 3
     c.train.async_checkpoint = False
+    c.train.compilation_cache = "~/.cache/sgf_jax/xla"  # '' = off
     c.train.init_from = ""  # another run's workdir: start from its checkpointed modules
     c.train.init_from_modules = ()  # () = every module both models share
 

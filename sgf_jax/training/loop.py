@@ -73,6 +73,16 @@ def setup_logging(level: int = logging.INFO) -> None:
         logging.getLogger(name).setLevel(logging.WARNING)
 
 
+def enable_compilation_cache(path: str) -> None:
+    """XLA's persistent compilation cache: a resumed or repeated run skips the compiles."""
+    if not path:
+        return
+    directory = Path(path).expanduser()
+    directory.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(directory))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+
+
 def _fmt_time(seconds: float) -> str:
     seconds = int(max(0, seconds))
     h, rem = divmod(seconds, 3600)
@@ -122,6 +132,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     checkpoint if any), then validate. Returns the final metrics dict ('status' says how it ended:
     'done' or 'preempted'). Raises NonFiniteLossError on a NaN/inf loss."""
     workdir = Path(workdir)
+    enable_compilation_cache(config.train.compilation_cache)
     is_main = jax.process_index() == 0
     if is_main:
         workdir.mkdir(parents=True, exist_ok=True)
@@ -144,8 +155,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     example = sharding.global_batch(task.example_batch(local_bs))
     rng = jax.random.PRNGKey(config.seed)
     init_rng, state_rng = jax.random.split(rng)
-    init = jax.jit(task.init, out_shardings=sharding.replicated)
     variables_shape = jax.eval_shape(task.init, init_rng, example)
+
+    init = jax.jit(task.init, out_shardings=sharding.replicated)
 
     def optimizer_for(stage_name: str):
         _, first, end = next(s for s in _stage_spans(dur) if s[0] == stage_name)
@@ -174,8 +186,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
                                    tuple(config.train.init_from_modules))
         first_stage = dur.stages[0][0]
         tx0 = optimizer_for(first_stage)
-        state = jax.jit(lambda v, r: create_state(v, tx0, task.trained_modules(first_stage), r),
-                        out_shardings=sharding.replicated)(variables, state_rng)
+        state = sharding.put_replicated(jax.device_get(
+            create_state(jax.device_get(variables), tx0, task.trained_modules(first_stage),
+                         jax.device_get(state_rng))))
         state_stage = first_stage
     if is_main:
         log.info("parameters:\n%s", parameter_overview(
@@ -191,7 +204,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
             trained = task.trained_modules(stage_name)
             if stage_name != state_stage:  # stage change: new optimizer over the new subset
                 trainable, _ = split_params(state.params, trained)
-                state = state.replace(opt_state=jax.jit(tx.init, out_shardings=sharding.replicated)(trainable))
+                state = state.replace(opt_state=sharding.put_replicated(
+                    jax.device_get(tx.init(jax.device_get(trainable)))))
                 state_stage = stage_name
                 log.info("stage %s: training %s, frozen %s", stage_name, ", ".join(trained),
                          ", ".join(sorted(set(state.params) - set(trained))) or "-")
@@ -275,6 +289,7 @@ def validate(config, task, state: TrainState, sharding, stage: str, workdir: Pat
     eval_fn = None
     per_example: dict[str, list[np.ndarray]] = {}
     val_batches = []
+    first_pred = None
     for _ in range(config.eval.num_batches):
         try:
             local = next(val_iter)
@@ -285,7 +300,9 @@ def validate(config, task, state: TrainState, sharding, stage: str, workdir: Pat
         if eval_fn is None:
             eval_fn = jax.jit(lambda v, b: task.evaluate(v, b, stage),
                               out_shardings=sharding.batch)
-        out = eval_fn(variables, batch)
+        out, pred = eval_fn(variables, batch)
+        if first_pred is None:  # the picture's prediction: this process's share of batch 1
+            first_pred = {k: np.asarray(v.addressable_data(0)) for k, v in pred.items()}
         for k, v in out.items():
             per_example.setdefault(k, []).append(np.asarray(
                 multihost_utils.process_allgather(v, tiled=True)))
@@ -306,8 +323,7 @@ def validate(config, task, state: TrainState, sharding, stage: str, workdir: Pat
             log.info("  %-22s %9.2f%s", k, v,
                      f"   (mean-prediction baseline {base:.2f})" if base is not None else "")
         if val_batches:
-            host_vars = jax.device_get(variables)
-            path = task.picture(host_vars, val_batches[0], stage, workdir / "val_prediction.png")
+            path = task.picture(first_pred, val_batches[0], stage, workdir / "val_prediction.png")
             if path:
                 log.info("picture: %s", path)
         (workdir / "val_metrics.json").write_text(json.dumps({"step": step, **results}, indent=2))

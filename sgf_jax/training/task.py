@@ -5,9 +5,9 @@ A task provides (all the loop calls; a stand-in in tests/training has the same m
   train_iterator(batch, shard, count) / val_iterator(...) -> grain-checkpointable batch iterators
   example_batch(batch) -> one host batch (numpy) for shapes
   init(rng, batch) -> variables;  loss(variables, batch, rng, stage) -> (loss, (metrics, batch_stats))
-  evaluate(variables, batch, stage) -> per-example errors (B,) in mm
+  evaluate(variables, batch, stage) -> (per-example errors (B,) in mm, predictions (B, ...))
   baseline(val_batches, stage) -> the same errors of the mean training prediction
-  picture(host_variables, host_batch, stage, path) -> path of a PNG (or None)
+  picture(predictions, host_batch, stage, path) -> path of a PNG (or None), from evaluate's output
 Typed views: the ConfigDict sections become PoseNetConfig, VoxelNetConfig, ShapeGraFormerConfig,
 DataConfig and TransformConfig here, and nowhere else.
 """
@@ -57,11 +57,9 @@ def source_kwargs(config: ml_collections.ConfigDict, split: str) -> dict:
         if cfg_cls is None:
             return {}
         fields = {f.name for f in dataclasses.fields(cfg_cls)}
-        wanted = {"image_height": d.image_height, "image_width": d.image_width,
-                  "height": d.image_height, "width": d.image_width,
-                  "sphere_level": d.sphere_level, "hand_model": d.hand_model,
-                  "num_frames": d.num_train if split == "train" else d.num_val,
-                  "seed": config.seed}
+        wanted = {"height": d.image_height, "width": d.image_width, "seed": config.seed,
+                  "sphere_level": d.sphere_level, "sphere_iters": d.sphere_iters,
+                  "hand_model": d.hand_model, "num_train": d.num_train, "num_val": d.num_val}
         return {"synth_config": cfg_cls(**{k: v for k, v in wanted.items() if k in fields})}
     if d.source == "spheres":
         return {"num_frames": d.num_train if split == "train" else d.num_val,
@@ -88,8 +86,9 @@ def data_configs(config, split: str, batch: int, train: bool):
     return dcfg, tcfg
 
 
-def _templates(source, hand_model: str, sphere_faces: np.ndarray):
-    """(hand template (Vh,3), hand faces, object template (Vo,3), object faces, (21,Vh) regressor)."""
+def _templates(source, hand_model: str):
+    """(hand template (Vh,3), hand faces, object template (Vo,3), object faces, (21,Vh) regressor
+    or None, fingertip vertex ids or None) of a source."""
     from sgf_jax.geometry.icosphere import icosphere
     from sgf_jax.models.pipeline import joint_regressor_21
 
@@ -100,14 +99,16 @@ def _templates(source, hand_model: str, sphere_faces: np.ndarray):
         raise ValueError(f"object faces ({len(obj_faces)}) are not an icosphere's")
     obj_template, _ = icosphere(level)
     name = getattr(source, "hand_model_name", hand_model)
-    if name in ("procedural", "mano"):
+    if name in ("procedural", "mano") or name.startswith("mano"):
         from sgf_jax.hands import get_hand_model
-        hand = get_hand_model(name) if name == "procedural" else get_hand_model(name)
-        regressor = joint_regressor_21(hand.joint_regressor, hand.tip_vertex_ids)
-        return hand.template_verts, hand_faces, obj_template, obj_faces, regressor
+        hand = (getattr(source, "hand", None) or getattr(source, "mano", None)
+                or getattr(getattr(source, "frames", None), "hand", None) or get_hand_model(name))
+        tips = np.asarray(hand.tip_vertex_ids)
+        regressor = joint_regressor_21(hand.joint_regressor, tips)
+        return hand.template_verts, hand_faces, obj_template, obj_faces, regressor, tips
     nverts = int(hand_faces.max()) + 1  # a sphere stand-in hand (spheres source): no joints
     hlevel = {42: 1, 162: 2, 642: 3, 2562: 4}.get(nverts)
-    return icosphere(hlevel)[0], hand_faces, obj_template, obj_faces, None
+    return icosphere(hlevel)[0], hand_faces, obj_template, obj_faces, None, None
 
 
 class HandObjectTask:
@@ -125,8 +126,8 @@ class HandObjectTask:
                                                 **source_kwargs(config, "train"))
         self.val_source = sources.make_source(config.data.source, config.data.val_split,
                                               **source_kwargs(config, "val"))
-        hand_t, hand_f, obj_t, obj_f, reg = _templates(self.train_source, config.data.hand_model,
-                                                       None)
+        hand_t, hand_f, obj_t, obj_f, reg, self.tip_ids = _templates(self.train_source,
+                                                                     config.data.hand_model)
         self.hand_faces, self.obj_faces = hand_f, obj_f
         self.cfg = model_config(config)
         self.model = HandObjectNet(self.cfg, hand_t, hand_f, obj_t, obj_f, reg)
@@ -167,7 +168,8 @@ class HandObjectTask:
         from sgf_jax.models import pipeline
         b = self._device(batch)
         out, stats = pipeline.apply(self.model, variables, b, train=True, stage=stage, rng=rng)
-        terms = stage_losses(out, b, stage, self.loss_cfg, self.cfg.shape)
+        terms = stage_losses(out, b, stage, self.loss_cfg, self.cfg.shape, self.obj_faces,
+                             self.tip_ids)
         total = sum(w * v for w, v in terms.values())
         return total, ({k: v for k, (_, v) in terms.items()}, stats)
 
@@ -182,8 +184,9 @@ class HandObjectTask:
 
         if stage == "pose":
             out, _ = pipeline.apply(self.model, variables, b, train=False, stage="pose")
-            return {"posenet_j_err_mm": err(decode(out["hm_hand"]), b["joints"]),
-                    "obj_corner_err_mm": err(decode(out["hm_obj"]), b["corners"])}
+            pred = {"hand_joints_posenet": decode(out["hm_hand"]), "obj_corners": decode(out["hm_obj"])}
+            return {"posenet_j_err_mm": err(pred["hand_joints_posenet"], b["joints"]),
+                    "obj_corner_err_mm": err(pred["obj_corners"], b["corners"])}, pred
         pred = self.model.apply(variables, b["vd_pose"], b["vd_shape"], method=type(self.model).infer)
         res = {"posenet_j_err_mm": err(pred["hand_joints_posenet"], b["joints"]),
                "obj_corner_err_mm": err(pred["obj_corners"], b["corners"]),
@@ -192,7 +195,7 @@ class HandObjectTask:
             res["hand_j_err_mm"] = err(pred["hand_joints"], b["joints"])
         if "obj_verts" in pred:
             res["obj_v_err_mm"] = err(pred["obj_verts"], b["obj_verts"])
-        return res
+        return res, pred
 
     def baseline(self, val_batches, stage):
         """Errors (mm) of predicting the mean training shape / pose (cube frame) for every frame."""
@@ -216,41 +219,46 @@ class HandObjectTask:
                 out[name] = float(errs.mean())
         return out
 
-    def picture(self, variables, batch, stage, path):
+    def picture(self, pred, batch, stage, path):
+        """PNG of the first example: ``pred`` = evaluate's predictions for ``batch`` (host arrays)."""
         from sgf_jax.training.pictures import prediction_figure
-        one = {k: v[:1] for k, v in batch.items()}
-        b = self._device(jax.tree.map(jnp.asarray, one))
-        if stage == "pose":
-            from sgf_jax.geometry.heatmaps import decode
-            from sgf_jax.models import pipeline
-            out, _ = pipeline.apply(self.model, variables, b, train=False, stage="pose")
-            pred = {"hand_joints_posenet": decode(out["hm_hand"]), "obj_corners": decode(out["hm_obj"])}
-        else:
-            pred = self.model.apply(variables, b["vd_pose"], b["vd_shape"],
-                                    method=type(self.model).infer)
-        pred = jax.tree.map(lambda x: np.asarray(x[0], np.float32), pred)
-        gt = {k: np.asarray(one[k][0]) for k in ("joints", "corners", "hand_verts", "obj_verts")}
-        vd = np.asarray(b["vd_shape"][0, ..., 0])
+        from sgf_jax.geometry.voxels import unpack_bits
+        pred = {k: np.asarray(v[0], np.float32) for k, v in pred.items()}
+        gt = {k: np.asarray(batch[k][0]) for k in ("joints", "corners", "hand_verts", "obj_verts")}
+        vd = np.asarray(unpack_bits(np.asarray(batch["vd_shape"][0]), self.shape_grid))
         return prediction_figure(pred, gt, vd, self.hand_faces, self.obj_faces, Path(path))
 
 
-def stage_losses(out: dict, b: dict, stage: str, w: ml_collections.ConfigDict, shape_cfg) -> dict:
-    """{name: (weight, value)} of one stage's loss terms (paper Sec. III-F)."""
+def stage_losses(out: dict, b: dict, stage: str, w: ml_collections.ConfigDict, shape_cfg,
+                 obj_faces=None, tip_ids=None) -> dict:
+    """{name: (weight, value)} of one stage's loss terms (paper Sec. III-F, SPEC 6).
+
+    pose: heatmap MSE (hand + object). shape: weighted voxel BCE, per-part vertex MSE of the
+    first-stage and refined vertices (hand terms masked by 'has_hand'), optional contact loss.
+    """
     from sgf_jax.models import losses
 
     if stage == "pose":
         return {"heatmap": (w.heatmap, losses.heatmap_mse(out["hm_hand"], b["hm_hand"])
                             + losses.heatmap_mse(out["hm_obj"], b["hm_obj"]))}
+    hand_mask = b.get("has_hand")
     terms = {"voxel": (w.voxel, losses.voxel_bce(out["voxel_logits"], b["vox"], w.voxel_pos_weight))}
-    parts = [("hand", "hand_verts")] + ([] if shape_cfg.hand_only else [("obj", "obj_verts")])
-    for part, key in parts:
-        terms[f"{part}_verts"] = (w.vertex, losses.vertex_mse(out[key], b[key]))
-        if shape_cfg.refine:
-            terms[f"{part}_verts_refined"] = (w.vertex, losses.vertex_mse(out[key + "_refined"], b[key]))
+    for suffix in ("", "_refined"):
+        if "hand_verts" + suffix in out:
+            terms["hand" + suffix] = (w.vertex, losses.vertex_mse(out["hand_verts" + suffix],
+                                                                  b["hand_verts"], hand_mask))
+        if "obj_verts" + suffix in out and not shape_cfg.hand_only:
+            terms["obj" + suffix] = (w.vertex, losses.vertex_mse(out["obj_verts" + suffix],
+                                                                 b["obj_verts"]))
     if w.contact > 0 and not shape_cfg.hand_only:
-        suffix = "_refined" if shape_cfg.refine else ""
-        terms["contact"] = (w.contact, losses.contact_loss(out["hand_verts" + suffix],
-                                                           out["obj_verts" + suffix]))
+        if tip_ids is None:
+            raise ValueError("loss.contact > 0 needs a hand model with fingertip vertex ids")
+        suffix = "_refined" if "hand_verts_refined" in out else ""
+        attraction, repulsion = losses.contact_loss(out["hand_verts" + suffix],
+                                                    out["obj_verts" + suffix], obj_faces, tip_ids,
+                                                    mask=hand_mask)
+        terms["contact_attraction"] = (w.contact, attraction)
+        terms["contact_repulsion"] = (w.contact, repulsion)
     return terms
 
 

@@ -110,7 +110,7 @@ class StandInTask:
 
     def evaluate(self, variables, batch, stage):
         p1, p2 = self.net.apply(variables, batch["vox"], False, stage)
-        return {"err": jnp.linalg.norm(p2 - batch["target"], axis=-1) * 100.0}
+        return {"err": jnp.linalg.norm(p2 - batch["target"], axis=-1) * 100.0}, {"pred": p2}
 
     def baseline(self, val_batches, stage):
         it = self.train_iterator(4, 0, 1)
@@ -118,7 +118,8 @@ class StandInTask:
         val = np.concatenate([b["target"] for b in val_batches])
         return {"err": float(np.linalg.norm(val - mean, axis=-1).mean() * 100.0)}
 
-    def picture(self, variables, batch, stage, path):
+    def picture(self, pred, batch, stage, path):
+        assert pred["pred"].shape[1:] == (3,)
         return None
 
 

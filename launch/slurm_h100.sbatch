@@ -1,0 +1,27 @@
+#!/bin/bash
+# ShapeGraFormer training on N nodes x 8 H100 GPUs: ONE PROCESS PER GPU (8 tasks per node).
+# Each process sees one GPU (CUDA_VISIBLE_DEVICES=SLURM_LOCALID); jax.distributed.initialize()
+# auto-detects SLURM (SLURM_PROCID / SLURM_NTASKS, coordinator on the first node).
+#
+#   sbatch --nodes=2 launch/slurm_h100.sbatch configs/ho3d_v3.py --config.model.dtype=bfloat16
+#
+# SIGTERM (sent 120 s before the time limit) -> checkpoint + clean exit; resubmit to resume.
+#SBATCH --job-name=sgf_jax
+#SBATCH --nodes=1
+#SBATCH --ntasks-per-node=8
+#SBATCH --gpus-per-node=8
+#SBATCH --cpus-per-task=8
+#SBATCH --time=24:00:00
+#SBATCH --signal=TERM@120
+#SBATCH --output=%x-%j.out
+set -euo pipefail
+
+CONFIG="${1:-configs/ho3d_v3.py}"
+shift || true
+WORKDIR="${WORKDIR:-runs/$(basename "${CONFIG%%:*}" .py)}"
+PYTHON="${PYTHON:-python}"
+
+cd "${SLURM_SUBMIT_DIR:-$(dirname "$0")/..}"
+srun --kill-on-bad-exit=1 bash -c "export CUDA_VISIBLE_DEVICES=\${SLURM_LOCALID}; exec ${PYTHON} \
+  -m sgf_jax.train --config '${CONFIG}' --workdir '${WORKDIR}' $* \
+  --config.data.batch_size=\${BATCH:-$((32 * SLURM_NTASKS))}"

@@ -1,0 +1,54 @@
+"""``python -m sgf_jax.train [--config configs/FILE.py[:variant]] [--config.KEY=VALUE ...]
+[--workdir DIR] [--coordinator HOST:PORT --num_processes N --process_id I] [--cpu_collectives gloo]``
+
+Parses flags and calls ``sgf_jax.training.loop.train_and_evaluate(config, workdir)``. Without
+arguments: the synthetic tiny config (configs/synth.py:tiny) in ./workdir/synth_tiny. A workdir
+holding checkpoints resumes by itself. Several hosts: jax.distributed starts from the explicit
+flags, or by itself under SLURM (see launch/).
+"""
+
+from __future__ import annotations
+
+import sys
+
+
+def default_workdir(spec: str) -> str:
+    """'configs/synth.py:tiny' -> './workdir/synth_tiny'."""
+    path, _, variant = spec.partition(":")
+    stem = path.rsplit("/", 1)[-1].removesuffix(".py")
+    return f"./workdir/{stem}_{variant.replace(',', '_')}" if variant else f"./workdir/{stem}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    from sgf_jax import config as config_lib
+    from sgf_jax.training import loop, sharding
+
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help") for a in argv):
+        print(__doc__)
+        return 0
+    loop.setup_logging()
+    try:
+        config, flags = config_lib.parse_argv(argv)
+    except config_lib.ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    known = {"workdir", "coordinator", "num_processes", "process_id", "cpu_collectives"}
+    unknown = sorted(set(flags) - known)
+    if unknown:
+        print(f"error: unknown flag(s) {unknown}; valid: --config, --config.KEY=VALUE, "
+              + ", ".join(f"--{k}" for k in sorted(known)), file=sys.stderr)
+        return 2
+    sharding.initialize_distributed(flags.get("coordinator", ""), int(flags.get("num_processes", 0)),
+                                    int(flags.get("process_id", -1)), flags.get("cpu_collectives", ""))
+    workdir = flags.get("workdir") or default_workdir(config.config_spec or config_lib.DEFAULT_CONFIG)
+    try:
+        result = loop.train_and_evaluate(config, workdir)
+    except loop.NonFiniteLossError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    return 0 if result["status"] in ("done", "preempted") else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
