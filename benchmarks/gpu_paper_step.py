@@ -1,0 +1,89 @@
+"""GPU: the paper config's stage-1 (PoseNet) and stage-2 (VoxelNet + ShapeGraFormer) train steps in
+float32 and bfloat16: examples/s, peak device memory and model FLOP utilisation (issue 8 item 4).
+
+    python benchmarks/gpu_paper_step.py --out /tmp/gpu_step.jsonl          # about 5-8 minutes
+    python benchmarks/gpu_paper_step.py --batch 16 --steps 5 --peak-tflops 989
+
+Each (stage, dtype) runs benchmarks/train_step.py in its own process (so each peak-memory figure
+is that step's own), with conv_impl 'auto' (cuDNN's native 3D convolution on GPU) and the paper
+config (configs/synth.py:paper: 88^3 / 44^3 grids, batch 32). FLOPs per step are XLA's count
+(compiled.cost_analysis()), so MFU = FLOPs / step time / the chip's dense peak at that dtype
+(float32 against the TF32 tensor-core peak, which XLA uses for float32 convolutions and matmuls
+by default on Ampere and later; the plain FP32 peak is printed too). A per-process timeout keeps
+the whole run inside a 15-minute device budget.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+# Dense peak TFLOP/s per chip: (bf16, tf32, fp32 non-tensor). SXM parts; NVIDIA data sheets.
+PEAKS = {
+    "H100": (989.0, 494.7, 66.9),
+    "H200": (989.0, 494.7, 66.9),
+    "A100": (312.0, 156.0, 19.5),
+    "L4": (121.0, 60.0, 30.3),
+}
+
+
+def peak_for(kind: str) -> tuple[float, float, float] | None:
+    for name, peaks in PEAKS.items():
+        if name.lower() in kind.lower():
+            return peaks
+    return None
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="/tmp/gpu_paper_step.jsonl")
+    p.add_argument("--config", default="configs/synth.py:paper")
+    p.add_argument("--batch", type=int, default=0, help="global batch (0: the config's, 32)")
+    p.add_argument("--steps", type=int, default=5)
+    p.add_argument("--stages", default="pose,shape")
+    p.add_argument("--dtypes", default="bfloat16,float32")
+    p.add_argument("--peak-tflops", type=float, default=0.0,
+                   help="override the chip's dense peak (TFLOP/s) used for every dtype")
+    p.add_argument("--timeout", type=int, default=170, help="seconds per (stage, dtype) process")
+    args = p.parse_args(argv)
+    here = os.path.dirname(os.path.abspath(__file__))
+    if os.path.exists(args.out):
+        os.remove(args.out)
+    t_all = time.time()
+    for stage in args.stages.split(","):
+        for dtype in args.dtypes.split(","):
+            cmd = [sys.executable, os.path.join(here, "train_step.py"), "--config", args.config,
+                   "--stages", stage, "--impls", "auto", "--dtype", dtype, "--steps", str(args.steps),
+                   "--json", args.out] + (["--batch", str(args.batch)] if args.batch else [])
+            print("$", " ".join(cmd), flush=True)
+            try:
+                subprocess.run(cmd, check=False, timeout=args.timeout, cwd=os.path.dirname(here))
+            except subprocess.TimeoutExpired:
+                print(f"  {stage} {dtype}: over {args.timeout} s, skipped", flush=True)
+    rows = []
+    if os.path.exists(args.out):
+        with open(args.out) as f:
+            rows = [json.loads(line) for line in f if line.strip()]
+    print(f"\n{'stage':6s} {'dtype':9s} {'batch':>5s} {'step s':>8s} {'ex/s':>8s} {'peak GiB':>9s} "
+          f"{'TFLOP/step':>10s} {'TFLOP/s':>8s} {'MFU':>6s}  (device: {rows[0]['device_kind'] if rows else '?'})")
+    for r in rows:
+        peaks = peak_for(r["device_kind"])
+        tflops = (r["flops"] or 0.0) / r["step_s"] / 1e12
+        peak = args.peak_tflops or (peaks and (peaks[0] if r["dtype"] == "bfloat16" else peaks[1]))
+        mfu = f"{100 * tflops / peak / r['num_devices']:5.1f}%" if peak and r["flops"] else "   ?"
+        extra = ""
+        if peaks and r["dtype"] == "float32" and not args.peak_tflops and r["flops"]:
+            extra = f"  ({100 * tflops / peaks[2] / r['num_devices']:.0f}% of plain FP32)"
+        mem = r.get("device_peak") or r.get("xla_bytes") or 0
+        print(f"{r['stage']:6s} {r['dtype']:9s} {r['batch']:5d} {r['step_s']:8.3f} "
+              f"{r['batch'] / r['step_s']:8.1f} {mem / 2**30:9.2f} {(r['flops'] or 0) / 1e12:10.2f} "
+              f"{tflops:8.1f} {mfu:>6s}{extra}")
+    print(f"total {time.time() - t_all:.0f} s; goal (issue 8): >= 40% MFU in bfloat16 at the paper config")
+    return 0 if rows else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

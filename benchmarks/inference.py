@@ -1,0 +1,113 @@
+"""Inference latency of the exported artifact (sgf_jax.export) vs the in-process model.
+
+    python benchmarks/inference.py                                   # tiny config, batch 1 and 8
+    python benchmarks/inference.py --config configs/synth.py:paper --batches 1
+    python benchmarks/inference.py --artifact DIR                    # an artifact exported from a run
+
+Without --artifact, the config's HandObjectNet is initialised (random weights: latency does not
+depend on their values) and exported to a temporary folder with sgf_jax.inference.exporter, for
+this CPU. Then, on identical random voxel inputs, it times (median of --reps calls, after one
+warm-up call that compiles) the loaded artifact (artifact.load(DIR)(vd_pose, vd_shape, center):
+numpy in, numpy out), the in-process jitted HandObjectNet.infer with conv_impl 'auto', and, as
+the baseline, the same with XLA's native conv3d ('xla'; --no-xla to skip), all in this run.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sgf_jax import config as config_lib
+from sgf_jax.inference import artifact as artifact_lib
+
+
+def _median_ms(fn, reps: int) -> float:
+    fn()  # compile / warm up
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return 1e3 * statistics.median(ts)
+
+
+def _inputs(pose_grid: int, shape_grid: int, batch: int, cube: float) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(0)
+    return {"vd_pose": (rng.random((batch,) + (pose_grid,) * 3) < 0.03).astype(np.uint8),
+            "vd_shape": (rng.random((batch,) + (shape_grid,) * 3) < 0.05).astype(np.uint8),
+            "center": rng.normal(0, 50, (batch, 3)).astype(np.float32) + [0, 0, 500],
+            "cube": np.full((batch,), cube, np.float32)}
+
+
+def in_process(task, variables, impl: str):
+    """The jitted camera-frame inference function of ``task`` with conv_impl ``impl``."""
+    from sgf_jax.inference.exporter import camera_function, flatten_variables
+    from sgf_jax.models.pipeline import make_infer
+    from sgf_jax.training.task import build_task
+
+    t = build_task(config_lib.apply_overrides(task.config, [f"model.conv_impl={impl}"]))
+    fn = jax.jit(camera_function(make_infer(t.model)))
+    flat = jax.device_put(flatten_variables(variables))
+    return lambda inputs: jax.block_until_ready(fn(flat, inputs))
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="configs/synth.py:tiny")
+    p.add_argument("--artifact", default="", help="time this artifact folder instead of exporting one")
+    p.add_argument("--batches", default="1,8")
+    p.add_argument("--reps", type=int, default=5)
+    p.add_argument("--no-xla", action="store_true", help="skip the native-conv3d in-process baseline")
+    args = p.parse_args(argv)
+    print(f"jax {jax.__version__} on {jax.devices()[0].device_kind}, load average "
+          f"{os.getloadavg()[0]:.2f} at start")
+    task = variables = None
+    if args.artifact:
+        art_dir = args.artifact
+    else:
+        from sgf_jax.inference.export_run import spec_from_task
+        from sgf_jax.inference.exporter import export_artifact
+        from sgf_jax.models.pipeline import make_infer
+        from sgf_jax.training.task import build_task
+
+        config = config_lib.load_config(args.config)
+        task = build_task(config)
+        example = jax.tree.map(jnp.asarray, task.example_batch(1))
+        variables = jax.jit(task.init)(jax.random.PRNGKey(0), example)
+        art_dir = tempfile.mkdtemp(prefix="sgf_artifact_")
+        t = time.perf_counter()
+        export_artifact(art_dir, make_infer(task.model), variables,
+                        spec_from_task(task, config, (jax.default_backend(),)))
+        print(f"exported {args.config} to {art_dir} in {time.perf_counter() - t:.1f} s")
+    art = artifact_lib.load(art_dir)
+    runs = {"artifact": None}
+    if task is not None:
+        runs["in-process auto"] = in_process(task, variables, "auto")
+        if not args.no_xla:
+            runs["in-process xla"] = in_process(task, variables, "xla")
+    for b in (int(s) for s in args.batches.split(",")):
+        inputs = _inputs(art.pose_grid, art.shape_grid, b, art.cube_mm)
+        res = {}
+        for name in runs:
+            if name == "artifact":
+                fn = lambda: art(inputs["vd_pose"], inputs["vd_shape"], inputs["center"], inputs["cube"])
+            else:
+                fn = lambda f=runs[name]: f({k: jnp.asarray(v) for k, v in inputs.items()})
+            res[name] = _median_ms(fn, args.reps)
+            base = res.get("in-process xla")
+            ratio = f"  {base / res[name]:5.2f}x vs in-process xla" if base and name != "in-process xla" else ""
+            print(f"batch {b:3d}  {name:16s} latency median {res[name]:9.1f} ms  "
+                  f"{1e3 * b / res[name]:7.1f} frames/s{ratio}  [load {os.getloadavg()[0]:.1f}]",
+                  flush=True)
+        if "in-process auto" in res:
+            print(f"batch {b:3d}  artifact / in-process auto = {res['artifact'] / res['in-process auto']:.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,137 @@
+"""The full train step (sgf_jax.training.step), examples/s and memory, per stage and conv lowering.
+
+    python benchmarks/train_step.py                                   # tiny config, both stages
+    python benchmarks/train_step.py --config configs/synth.py:paper --batch 1 --impls stacked2d
+    python benchmarks/train_step.py --config configs/synth.py:paper --batch 1 --impls xla,stacked2d --xla-steps 1
+
+Builds the real task (HandObjectTask on the config's source), one example batch repeated to
+--batch, the TrainState of each stage, and the jitted, donated step the training loop runs
+(compile_train_step). Compiled ahead of time (compile seconds printed, not timed as a step).
+Reports the median step seconds, examples/s, the ratio against the first impl of --impls measured
+in this run, XLA's memory analysis of the compiled step (arguments + outputs + temporaries,
+i.e. its peak working set; aliased/donated buffers counted once), the device's own peak where the
+backend reports it (GPU), and the process's peak RSS so far.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import time
+
+import jax
+import numpy as np
+
+from sgf_jax import config as config_lib
+from sgf_jax.training import optim, sharding as sharding_lib, step as step_lib
+from sgf_jax.training.state import create_state
+from sgf_jax.training.task import build_task
+
+
+def _gib(nbytes: float) -> str:
+    return f"{nbytes / 2**30:.2f} GiB"
+
+
+def compiled_memory(compiled) -> float | None:
+    """Peak bytes of a compiled executable from XLA's memory analysis (None if unavailable)."""
+    try:
+        m = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001 - not every backend implements it
+        return None
+    if m is None:
+        return None
+    return (m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
+            - m.alias_size_in_bytes)
+
+
+def device_peak() -> float | None:
+    stats = jax.local_devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use")
+
+
+def rss_peak() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024.0  # Linux: KiB
+
+
+def measure(config, stage: str, batch: int, steps: int) -> dict:
+    """Build, compile and time ``steps`` train steps of ``stage``; returns the figures."""
+    task = build_task(config)
+    sharding = sharding_lib.Sharding.create()
+    example = sharding.global_batch(task.example_batch(batch))
+    rng = jax.random.PRNGKey(0)
+    variables = jax.jit(task.init)(rng, example)
+    tx = optim.make_optimizer(config_lib.view(optim.OptimConfig, config.optim), 1000)
+    state = jax.jit(lambda v, r: create_state(v, tx, task.trained_modules(stage), r))(variables, rng)
+    step_fn = step_lib.compile_train_step(task, tx, stage, sharding, state, example)
+    t = time.perf_counter()
+    compiled = step_fn.lower(state, example).compile()
+    compile_s = time.perf_counter() - t
+    flops = None
+    try:
+        cost = compiled.cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        flops = float(cost.get("flops", 0.0)) or None
+    except Exception:  # noqa: BLE001
+        pass
+    state, metrics = compiled(state, example)  # warm-up (first-run allocations)
+    jax.block_until_ready(metrics)
+    times = []
+    for _ in range(steps):
+        t = time.perf_counter()
+        state, metrics = compiled(state, example)
+        jax.block_until_ready(metrics)
+        times.append(time.perf_counter() - t)
+    loss = float(jax.device_get(metrics["loss"]))
+    if not np.isfinite(loss):
+        raise RuntimeError(f"stage {stage}: non-finite loss {loss} in the benchmark steps")
+    return {"compile_s": compile_s, "step_s": statistics.median(times), "steps": len(times),
+            "xla_bytes": compiled_memory(compiled), "device_peak": device_peak(),
+            "rss": rss_peak(), "flops": flops, "loss": loss}
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="configs/synth.py:tiny")
+    p.add_argument("--batch", type=int, default=0, help="global batch (0: the config's data.batch_size)")
+    p.add_argument("--stages", default="pose,shape")
+    p.add_argument("--impls", default="xla,stacked2d", help="model.conv_impl values; the first is the baseline")
+    p.add_argument("--dtype", default="", help="model.dtype override (float32 | bfloat16)")
+    p.add_argument("--steps", type=int, default=3)
+    p.add_argument("--xla-steps", type=int, default=1, help="timed steps of the native-XLA baseline")
+    p.add_argument("--json", default="", help="append one JSON line per measurement to this file")
+    p.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. model.posenet.width=1.0")
+    args = p.parse_args(argv)
+    print(f"jax {jax.__version__} on {jax.device_count()} x {jax.devices()[0].device_kind}, "
+          f"config {args.config}, load average {os.getloadavg()[0]:.2f} at start")
+    for stage in args.stages.split(","):
+        base = None
+        for impl in args.impls.split(","):
+            ov = [f"model.conv_impl={impl}"] + list(args.overrides)
+            if args.dtype:
+                ov.append(f"model.dtype={args.dtype}")
+            config = config_lib.apply_overrides(config_lib.load_config(args.config), ov)
+            batch = args.batch or config.data.batch_size
+            if args.batch:
+                config = config_lib.apply_overrides(config, [f"data.batch_size={batch}"])
+            r = measure(config, stage, batch, args.xla_steps if impl == "xla" else args.steps)
+            base = base or r["step_s"]
+            mem = " ".join(f"{k} {_gib(r[key])}" for k, key in
+                           (("xla-peak", "xla_bytes"), ("device-peak", "device_peak"), ("rss", "rss"))
+                           if r[key] is not None)
+            gflop = f" {r['flops'] / 1e9:.0f} GFLOP/step" if r["flops"] else ""
+            print(f"{stage:5s} {impl:10s} b{batch:<3d} compile {r['compile_s']:6.1f} s  step median "
+                  f"{r['step_s']:7.3f} s ({r['steps']} steps)  {batch / r['step_s']:7.2f} ex/s  "
+                  f"{base / r['step_s']:5.2f}x vs {args.impls.split(',')[0]}  {mem}{gflop}  "
+                  f"loss {r['loss']:.4g}  [load {os.getloadavg()[0]:.1f}]", flush=True)
+            if args.json:
+                with open(args.json, "a") as f:
+                    f.write(json.dumps({"config": args.config, "stage": stage, "impl": impl,
+                                        "dtype": config.model.dtype, "batch": batch,
+                                        "device_kind": jax.devices()[0].device_kind,
+                                        "num_devices": jax.device_count(), **r}) + "\n")
+
+
+if __name__ == "__main__":
+    main()
