@@ -114,13 +114,14 @@ class Center(NamedTuple):
 
 
 def estimate_center(depth_mm: np.ndarray, K: np.ndarray, cube_mm: float, near_percentile: float = 1.0,
-                    min_blob: int = 50, push_back_mm: float = 20.0, iterations: int = 2) -> Center:
+                    min_blob: int = 50, push_back_mm: float = 0.0, iterations: int = 2) -> Center:
     """Estimate the crop center from depth alone: the nearest depth blob's robust centroid.
 
     1. z_near = the near_percentile-th percentile of valid depth (robust to a few flying pixels);
     2. the slab z_near .. z_near + cube_mm, split into 8-connected pixel blobs; keep the largest;
-    3. center = per-axis median of its back-projected points, z pushed back by push_back_mm (depth
-       sees only the front surfaces of hand and object);
+    3. center = per-axis median of its back-projected points, z pushed back by push_back_mm
+       (default 0: on a synthetic val frame the plain median was 43 mm from the true center and a
+       20 mm push made z worse; raise it for scenes seen mostly from the front);
     4. `iterations` times: the same median over all points inside the cube around the center.
     """
     valid = np.isfinite(depth_mm) & (depth_mm > 0)
@@ -143,8 +144,8 @@ def estimate_center(depth_mm: np.ndarray, K: np.ndarray, cube_mm: float, near_pe
             break
         c = np.median(all_pts[inside], axis=0) + [0.0, 0.0, push_back_mm]
     how = (f"estimated from depth: median of the largest 8-connected blob within {cube_mm:g} mm behind "
-           f"the {near_percentile:g}th-percentile depth ({z_near:.0f} mm), {iterations} refinement(s) "
-           f"over the points inside the cube, z pushed back {push_back_mm:g} mm")
+           f"the nearest depth (percentile {near_percentile:g}: {z_near:.0f} mm), {iterations} refinement(s) "
+           f"over the points inside the cube" + (f", z pushed back {push_back_mm:g} mm" if push_back_mm else ""))
     return Center(np.asarray(c, np.float32), how)
 
 
