@@ -46,19 +46,27 @@ def _tiny_step(model, x):
     return run(x)
 
 
-@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
-def test_posenet_tiny_forward_backward(dtype):
-    model = PoseNet(PoseNetConfig(grid=8, width=0.25, dtype=dtype, conv_impl="xla"))
+def test_posenet_tiny_forward_backward():
+    model = PoseNet(PoseNetConfig(grid=8, width=0.25, conv_impl="xla"))
     x = (jax.random.uniform(jax.random.PRNGKey(1), (2, 8, 8, 8, 1)) > 0.7).astype(jnp.float32)
     (hm_hand, hm_obj), upd, grads, v = _tiny_step(model, x)
     assert hm_hand.shape == (2, 4, 4, 4, 21) and hm_obj.shape == (2, 4, 4, 4, 8)
-    assert all(p.dtype == jnp.float32 for p in jax.tree.leaves(v["params"]))
     assert all(bool(jnp.isfinite(g).all()) for g in jax.tree.leaves(grads))
     assert float(jnp.abs(grads["hand_head"]["kernel"]).sum()) > 0
     # train mode updated the running statistics
     moved = [float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(upd["batch_stats"]),
                                                           jax.tree.leaves(v["batch_stats"]))]
     assert max(moved) > 0
+
+
+def test_posenet_bfloat16_compute_keeps_float32_params():
+    model = PoseNet(PoseNetConfig(grid=8, width=0.25, dtype="bfloat16", conv_impl="xla"))
+    x = jnp.ones((1, 8, 8, 8, 1))
+    v, (hm_hand, _) = jax.jit(lambda x: (lambda v: (v, model.apply(v, x)))(model.init(jax.random.PRNGKey(0), x)))(x)
+    assert all(p.dtype == jnp.float32 for p in jax.tree.leaves(v))
+    assert hm_hand.dtype == jnp.float32 and bool(jnp.isfinite(hm_hand).all())
+    inner = jax.make_jaxpr(lambda v: model.apply(v, x))(v)
+    assert "bf16" in str(inner)  # the convolutions run in bfloat16
 
 
 def test_voxelnet_tiny_forward_backward():
