@@ -155,7 +155,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     example = sharding.global_batch(task.example_batch(local_bs))
     rng = jax.random.PRNGKey(config.seed)
     init_rng, state_rng = jax.random.split(rng)
-    variables_shape = jax.eval_shape(task.init, init_rng, example)
 
     init = jax.jit(task.init, out_shardings=sharding.replicated)
 
@@ -167,6 +166,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     state, state_stage = None, None
     latest = ckpt.latest_step()
     if latest is not None:
+        variables_shape = jax.eval_shape(task.init, init_rng, example)
+
         def restore(step_no):
             meta = ckpt.read_meta(step_no)
             tx_saved = optimizer_for(meta["stage"])
@@ -239,13 +240,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
                 if step % dur.log_every == 0 or step == end:
                     now = time.time()
                     rate = (step - n_last) / max(now - t_last, 1e-9) if step > n_last else 0.0
-                    eta = (dur.total - step) / rate if rate > 0 else float("nan")
+                    eta = (end - step) / rate if rate > 0 else float("nan")  # this stage
                     summary = _summary(acc)
                     if is_main:
                         shown = " ".join(f"{k}={v:.4g}" for k, v in summary.items()
                                          if k not in ("grad_norm",))
-                        log.info("[%s] step %d/%d  %s  %.2f steps/s  ETA %s", stage_name, step,
-                                 dur.total, shown, rate, _fmt_time(eta) if rate > 0 else "?")
+                        log.info("[%s] step %d/%d  %s  %.2f steps/s  stage ETA %s", stage_name,
+                                 step, dur.total, shown, rate, _fmt_time(eta) if rate > 0 else "?")
                     writer.write(step, {"stage": stage_name, **summary, "steps_per_s": rate})
                     acc, t_last, n_last = {}, now, step
                 stopping = stop.requested()

@@ -28,7 +28,8 @@ def prediction_figure(pred: dict, gt: dict, vd: np.ndarray, hand_faces, obj_face
             ax.scatter(pred["hand_verts"][:, i], pred["hand_verts"][:, j], s=1, c="tab:red",
                        label="pred hand")
         if "obj_verts" in pred:
-            ax.scatter(gt["obj_verts"][:, i], gt["obj_verts"][:, j], s=1, c="0.6", label="GT object")
+            ax.scatter(gt["obj_verts"][:, i], gt["obj_verts"][:, j], s=1, c="tab:green",
+                       label="GT object")
             ax.scatter(pred["obj_verts"][:, i], pred["obj_verts"][:, j], s=1, c="tab:blue",
                        label="pred object")
         ax.set_title(title)
@@ -36,12 +37,14 @@ def prediction_figure(pred: dict, gt: dict, vd: np.ndarray, hand_faces, obj_face
         ax.set_ylim(1, -1) if j == 1 else ax.set_ylim(-1, 1)
         ax.set_aspect("equal")
     ax = axes[2]
-    joints = pred.get("hand_joints", pred.get("hand_joints_posenet"))
     ax.scatter(gt["joints"][:, 0], gt["joints"][:, 1], c="k", s=25, label="GT joints")
-    if joints is not None:
-        ax.scatter(joints[:, 0], joints[:, 1], c="tab:red", s=25, marker="x", label="pred joints")
-        for a, b in zip(gt["joints"], joints):
-            ax.plot([a[0], b[0]], [a[1], b[1]], c="tab:red", lw=0.5)
+    for key, color, label in (("hand_joints_posenet", "tab:red", "PoseNet joints"),
+                              ("hand_joints", "tab:orange", "mesh joints")):
+        if key in pred:
+            j = pred[key]
+            ax.scatter(j[:, 0], j[:, 1], c=color, s=25, marker="x", label=label)
+            for a, b in zip(gt["joints"], j):
+                ax.plot([a[0], b[0]], [a[1], b[1]], c=color, lw=0.5)
     if "obj_corners" in pred:
         ax.scatter(gt["corners"][:, 0], gt["corners"][:, 1], c="0.5", s=25, label="GT corners")
         ax.scatter(pred["obj_corners"][:, 0], pred["obj_corners"][:, 1], c="tab:blue", s=25,
@@ -49,8 +52,8 @@ def prediction_figure(pred: dict, gt: dict, vd: np.ndarray, hand_faces, obj_face
     ax.set_title("keypoints, front view")
     ax.invert_yaxis()
     ax.set_aspect("equal")
-    for a in axes:
-        a.legend(loc="lower right", fontsize=7, markerscale=4)
+    for a, scale in zip(axes, (4, 4, 1)):
+        a.legend(loc="lower right", fontsize=7, markerscale=scale)
     fig.suptitle("validation frame: prediction vs ground truth (cube frame)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -161,8 +161,14 @@ class HandObjectTask:
         return expand_batch(batch, self.pose_grid, self.shape_grid)
 
     def init(self, rng, batch):
+        """All networks' variables; a run without stage 'shape' builds PoseNet's only (a much
+        smaller program to compile; a later shape run takes it over with train.init_from)."""
         from sgf_jax.models import pipeline
-        return dict(pipeline.init(self.model, rng, self._device(batch)))
+        if "shape" in self.config.train.stages:
+            return dict(pipeline.init(self.model, rng, self._device(batch)))
+        p, d = jax.random.split(rng)
+        return dict(self.model.init({"params": p, "dropout": d}, self._device(batch), train=False,
+                                    stage="pose"))
 
     def loss(self, variables, batch, rng, stage):
         from sgf_jax.models import pipeline

@@ -129,7 +129,8 @@ def tiny_config(**overrides):
     config = config_lib.load_config("configs/synth.py:tiny")
     base = {"data.batch_size": "4", "eval.batch_size": "4", "eval.num_batches": "2",
             "eval.baseline_batches": "2", "train.pose_steps": "6", "train.shape_steps": "4",
-            "train.log_every": "2", "train.checkpoint_every": "3"}
+            "train.log_every": "2", "train.checkpoint_every": "3",
+            "train.compilation_cache": ""}  # honest test timings: no persistent XLA cache
     base.update({k: str(v) for k, v in overrides.items()})
     return config_lib.apply_overrides(config, [f"{k}={v}" for k, v in base.items()])
 

@@ -127,6 +127,19 @@ def test_half_written_and_damaged_checkpoints_are_reported_and_skipped(reference
     _assert_bitwise_equal(_params(workdir), _params(reference))
 
 
+def test_stage_two_from_another_runs_checkpoint_keeps_posenet_frozen(reference, tmp_path):
+    result = _run(tmp_path, **{"train.stages": "shape", "train.shape_steps": 2,
+                               "train.init_from": str(reference)})
+    assert result["step"] == 2
+    _, ref = checkpointing.restore_for_inference(reference)
+    _, new = checkpointing.restore_for_inference(tmp_path)
+    for coll in ("params", "batch_stats"):  # PoseNet: taken over, then frozen (BN in eval mode)
+        _assert_bitwise_equal(jax.tree_util.tree_leaves_with_path(new[coll]["posenet"]),
+                              jax.tree_util.tree_leaves_with_path(ref[coll]["posenet"]))
+    assert not np.array_equal(new["params"]["head"]["Dense_1"]["kernel"],
+                              ref["params"]["head"]["Dense_1"]["kernel"])
+
+
 def test_nan_in_a_batch_stops_cleanly_keeping_the_last_good_checkpoint(tmp_path):
     import grain
     # the example at position 4 * 7 (first of the batch of step 8) carries a NaN voxel

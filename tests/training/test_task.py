@@ -1,0 +1,50 @@
+"""The real task (HandObjectNet + grain pipeline) behind the loop: typed views for every config
+variant, and a short pose-stage run on the analytic 'spheres' source at grid 16 / 8."""
+
+import pytest
+
+from sgf_jax import config as config_lib
+from sgf_jax.training import loop, task as task_lib
+from sgf_jax.training.metrics import read_metrics
+
+VARIANTS = ["configs/synth.py", "configs/synth.py:paper"] + [
+    f"configs/ho3d_v3.py:{v}" for v in ("full", "no_vd", "no_fv", "no_voxel_shape", "no_gcn",
+                                         "no_transformer", "hand_only", "no_refine", "contact")]
+
+
+@pytest.mark.parametrize("spec", VARIANTS)
+def test_every_variant_gives_valid_model_and_data_settings(spec):
+    config = config_lib.load_config(spec)
+    cfg = task_lib.model_config(config)
+    assert cfg.posenet.grid == config.data.pose_grid and cfg.shape.grid == config.data.shape_grid
+    assert cfg.posenet.dtype == cfg.shape.graformer.dtype == config.model.dtype
+    dcfg, tcfg = task_lib.data_configs(config, "train", config.data.batch_size, train=True)
+    assert tcfg.augment and dcfg.batch_size == config.data.batch_size
+    if spec.endswith("no_gcn"):
+        assert not cfg.shape.graformer_cfg.use_gcn
+    if spec.endswith("hand_only"):
+        assert cfg.shape.hand_only and not cfg.shape.refine
+
+
+def test_bad_model_setting_names_the_dataclass():
+    config = config_lib.load_config("configs/synth.py")
+    with config.unlocked():
+        config.model.posenet.depth = 3
+    with pytest.raises(config_lib.ConfigError, match="PoseNetConfig: unknown setting.*depth"):
+        task_lib.model_config(config)
+
+
+def test_pose_stage_trains_and_validates_on_spheres(tmp_path):
+    config = config_lib.load_config("configs/synth.py")
+    config_lib.apply_overrides(config, [
+        "data.source=spheres", "data.pose_grid=16", "data.shape_grid=8", "data.batch_size=2",
+        "data.num_train=16", "data.num_val=4", "model.posenet.width=0.25", "train.stages=pose",
+        "model.voxelnet.width=0.25", "model.graformer.hidden=16", "model.shape.fv_features=16",
+        "model.shape.shape_features=8", "model.shape.refine=false",
+        "train.pose_steps=2", "train.log_every=1", "train.checkpoint_every=2", "eval.batch_size=2",
+        "eval.num_batches=1", "eval.baseline_batches=1", "train.compilation_cache="])
+    result = loop.train_and_evaluate(config, tmp_path)
+    assert result["status"] == "done" and result["step"] == 2
+    assert result["posenet_j_err_mm"] > 0 and result["baseline_posenet_j_err_mm"] > 0
+    assert [r["step"] for r in read_metrics(tmp_path) if r["split"] == "train"] == [1, 2]
+    assert (tmp_path / "val_prediction.png").stat().st_size > 10_000
