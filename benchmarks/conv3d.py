@@ -5,8 +5,9 @@
 
 The layers are the representative convolutions of PoseNet (k7 front at 88^3, k3 / k1 at 44^3 to
 11^3, the k2 s2 transposed upsamplings) and VoxelNet (Inception k1 / k3 / k5 at 44^3 and 22^3).
-fwd = y = conv(x, w); fwd+bwd = gradients of sum(y * probe) w.r.t. x and w (w only for the first
-layer, whose input is data, as in the network). Compilation is ahead of time and not timed.
+fwd = y = conv(x, w); fwd+bwd = gradients of sum(y^2 * probe) w.r.t. x and w (w only for the first
+layer, whose input is data, as in the network); the square makes the forward part of the gradient
+program (a linear loss would let XLA skip it, PyTorch would not). Compilation is ahead of time and not timed.
 Prints the median milliseconds and each impl's speed-up over 'xla' and over 'torch', all measured
 in this run.
 """
@@ -60,7 +61,7 @@ def jax_times(layer, batch: int, impl: str, reps: int) -> tuple[float, float]:
     probe = jax.eval_shape(fn, x, w)
     probe = jnp.asarray(rng.standard_normal(probe.shape), jnp.float32)
     fwd = jax.jit(fn).lower(x, w).compile()
-    loss = lambda x, w, probe: jnp.sum(fn(x, w) * probe)  # probe an argument: no constant folding
+    loss = lambda x, w, probe: jnp.sum(jnp.square(fn(x, w)) * probe)  # probe an argument: no constant folding
     bwd = jax.jit(jax.grad(loss, argnums=(0, 1) if grad_x else 1)).lower(x, w, probe).compile()
     return (_median_s(lambda: jax.block_until_ready(fwd(x, w)), reps),
             _median_s(lambda: jax.block_until_ready(bwd(x, w, probe)), reps))
@@ -83,7 +84,7 @@ def torch_times(layer, batch: int, reps: int) -> tuple[float, float]:
 
     def bwd():
         x.grad = w.grad = None
-        (fn() * probe).sum().backward()
+        (fn().square() * probe).sum().backward()
 
     fwd(), bwd()  # warm-up
     return _median_s(fwd, reps), _median_s(bwd, reps)
