@@ -125,7 +125,10 @@ def _fft_size(n: int) -> int:
 
 def kernel_grad_fft(x: Array, g: Array, ks, pads) -> Array:
     """Stride-1 kernel gradient dW[a,b,c,i,o] = sum_{n,x,y,z} xpad[n,x+a,y+b,z+c,i] g[n,x,y,z,o]
-    as one FFT cross-correlation (exact up to float rounding, ~1e-6 relative)."""
+    as one FFT cross-correlation (exact up to float rounding, ~1e-6 relative); computed in float32
+    whatever the compute dtype (FFTs take float32 / float64 only)."""
+    out_dtype = x.dtype
+    x, g = x.astype(jnp.promote_types(x.dtype, jnp.float32)), g.astype(jnp.promote_types(g.dtype, jnp.float32))
     xp = jnp.pad(x, ((0, 0),) + tuple(pads) + ((0, 0),))          # (B, X+kx-1, ..., Cin)
     sizes = tuple(_fft_size(n) for n in xp.shape[1:4])
     axes = (2, 3, 4)
@@ -133,7 +136,7 @@ def kernel_grad_fft(x: Array, g: Array, ks, pads) -> Array:
     gf = jnp.fft.rfftn(jnp.moveaxis(g, -1, 1), s=sizes, axes=axes)   # (B, Cout, ...)
     c = jnp.fft.irfftn(jnp.einsum("nixyz,noxyz->ioxyz", xf, jnp.conj(gf)), s=sizes, axes=axes)
     c = c[:, :, : ks[0], : ks[1], : ks[2]]                           # (Cin, Cout, kx, ky, kz)
-    return jnp.transpose(c, (2, 3, 4, 0, 1)).astype(x.dtype)
+    return jnp.transpose(c, (2, 3, 4, 0, 1)).astype(out_dtype)
 
 
 def _use_fft_kernel_grad(kernel_shape, strides) -> bool:

@@ -93,6 +93,17 @@ def test_modules_match_flax_conv(impl):
         _close(got, want)
 
 
+def test_bfloat16_gradients():
+    """Every path (incl. the FFT kernel gradient of large few-channel kernels) runs in bfloat16."""
+    x = _randn(0, (1, 6, 6, 6, 1)).astype(jnp.bfloat16)
+    w = _randn(1, (5, 5, 5, 1, 2)).astype(jnp.bfloat16)
+    loss = lambda i: lambda x, w: jnp.sum(c3.conv3d(x, w, 1, "SAME", i).astype(jnp.float32) ** 2)
+    got, ref = jax.jit(lambda x, w: [jax.grad(loss(i), argnums=(0, 1))(x, w) for i in ("stacked2d", "xla")])(x, w)
+    for g, r in zip(got, ref):
+        assert g.dtype == jnp.bfloat16
+        np.testing.assert_allclose(np.float32(g), np.float32(r), atol=0.02 * float(jnp.abs(r.astype(jnp.float32)).max()))
+
+
 def test_module_dtype_and_no_bias():
     x = jnp.ones((1, 4, 4, 4, 2))
     mod = c3.Conv3D(3, 3, use_bias=False, dtype=jnp.bfloat16)
