@@ -17,6 +17,10 @@ def base(pose_grid: int = 88, shape_grid: int = 44) -> ml_collections.ConfigDict
     """The paper's settings (SPEC 1-6): 88^3 input, 44^3 heatmaps / shapes, cube 200 mm, Adam 1e-3."""
     c = ml_collections.ConfigDict()
     c.seed = 0
+    # PRNG implementation for every key of the run. 'rbg' (XLA's RngBitGenerator) compiles the
+    # parameter initialisers ~8x faster than 'threefry2x32' on XLA:CPU (tiny PoseNet init: 19 s ->
+    # 2.3 s) and is what large JAX codebases use for training; 'threefry2x32' is JAX's default.
+    c.prng_impl = "rbg"
     c.config_spec = ""  # filled by the loader with 'configs/FILE.py:variant'
 
     c.data = ml_collections.ConfigDict()

@@ -133,6 +133,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     'done' or 'preempted'). Raises NonFiniteLossError on a NaN/inf loss."""
     workdir = Path(workdir)
     enable_compilation_cache(config.train.compilation_cache)
+    jax.config.update("jax_default_prng_impl", config.prng_impl)
     is_main = jax.process_index() == 0
     if is_main:
         workdir.mkdir(parents=True, exist_ok=True)
