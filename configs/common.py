@@ -43,6 +43,12 @@ def base(pose_grid: int = 88, shape_grid: int = 44) -> ml_collections.ConfigDict
     c.data.sphere_level = 4  # object template: icosphere level (4 -> 2562 vertices)
     c.data.sphere_iters = 2000  # synth: iterations of the sphere-to-object registration (SPEC 5)
     c.data.on_empty = "skip"
+    # real datasets (sgf_jax.data.ho3d / dexycb settings; docs/datasets.md)
+    c.data.models_dir = ""  # YCB models; '' -> HO-3D ROOT/../YCB_Video_Models/models, DexYCB ROOT/models
+    c.data.on_bad_frame = "skip"  # 'skip' (counted and logged) | 'raise'
+    c.data.valid_every = 10  # HO-3D: every N-th sorted training sequence is the validation split
+    c.data.valid_sequences = ""  # HO-3D: comma-separated sequences for validation (overrides valid_every)
+    c.data.left_hands = "mirror"  # DexYCB: 'mirror' | 'keep' | 'skip'
 
     c.model = ml_collections.ConfigDict()
     c.model.dtype = "float32"  # compute dtype: 'float32' | 'bfloat16' (parameters stay float32)

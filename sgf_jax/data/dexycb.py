@@ -107,7 +107,8 @@ class DexYcbSource:
     def __init__(self, split: str = "train", root: str | None = None, **kwargs):
         if root is None:
             raise ValueError("DexYCB: data.root is required (the folder holding the subjects and calibration/)")
-        self.settings = s = DexYcbSettings(root=root, **_mano_kwargs(kwargs))
+        from sgf_jax.hands.mano import mano_source_kwargs
+        self.settings = s = DexYcbSettings(root=root, **mano_source_kwargs(kwargs))
         split = SPLIT_ALIASES.get(split, split)
         if split not in S1_SUBJECTS:
             raise ValueError(f"DexYCB S1 split: expected one of {sorted(S1_SUBJECTS)}, got {split!r}")
@@ -236,16 +237,6 @@ def mirror_frame(frame: dict) -> dict:
     for key in ("joints", "hand_verts", "obj_verts", "obj_corners"):
         out[key] = np.asarray(frame[key], np.float64) * flip
     return out
-
-
-def _mano_kwargs(kwargs: dict) -> dict:
-    """Accept a config's `mano_path` (folder or MANO_*.pkl) as mano_dir."""
-    kwargs = dict(kwargs)
-    if "mano_path" in kwargs:
-        from sgf_jax.hands.mano import mano_dir_from_path
-        path = kwargs.pop("mano_path")
-        kwargs["mano_dir"] = mano_dir_from_path(path) or kwargs.get("mano_dir")
-    return kwargs
 
 
 def _register() -> None:

@@ -121,7 +121,8 @@ class Ho3dSource:
     def __init__(self, split: str = "train", root: str | None = None, **kwargs):
         if root is None:
             raise ValueError("HO-3D: data.root is required (the folder holding train/ and train.txt)")
-        self.settings = s = Ho3dSettings(root=root, **_mano_kwargs(kwargs))
+        from sgf_jax.hands.mano import mano_source_kwargs
+        self.settings = s = Ho3dSettings(root=root, **mano_source_kwargs(kwargs))
         split = SPLIT_ALIASES.get(split, split)
         if split not in SPLITS:
             raise ValueError(f"HO-3D split: expected one of {SPLITS}, got {split!r}")
@@ -219,16 +220,6 @@ class Ho3dSource:
         """Read every frame once -> {'frames', 'ok', 'skipped': {reason: n}} (under 'skip')."""
         ok = sum(1 for i in range(len(self)) if not self[i].get("_skipped"))
         return {"frames": len(self), "ok": ok, "skipped": dict(self.skipped)}
-
-
-def _mano_kwargs(kwargs: dict) -> dict:
-    """Accept a config's `mano_path` (folder or MANO_*.pkl) as mano_dir."""
-    kwargs = dict(kwargs)
-    if "mano_path" in kwargs:
-        from sgf_jax.hands.mano import mano_dir_from_path
-        path = kwargs.pop("mano_path")
-        kwargs["mano_dir"] = mano_dir_from_path(path) or kwargs.get("mano_dir")
-    return kwargs
 
 
 def _register() -> None:

@@ -254,3 +254,13 @@ def _register() -> None:
 
 
 _register()
+
+
+def mano_source_kwargs(kwargs: dict) -> dict:
+    """A data source's keyword arguments with a config's `mano_path` (a folder or MANO_*.pkl)
+    turned into `mano_dir`."""
+    kwargs = dict(kwargs)
+    if "mano_path" in kwargs:
+        path = kwargs.pop("mano_path")
+        kwargs["mano_dir"] = mano_dir_from_path(path) or kwargs.get("mano_dir")
+    return kwargs

@@ -69,6 +69,17 @@ def source_kwargs(config: ml_collections.ConfigDict, split: str) -> dict:
     kwargs = {"root": d.root}
     if d.mano_path:
         kwargs["mano_path"] = d.mano_path
+    from sgf_jax.data import dexycb, ho3d
+    settings = {"ho3d_v2": ho3d.Ho3dSettings, "ho3d_v3": ho3d.Ho3dSettings,
+                "dexycb_s1": dexycb.DexYcbSettings}.get(d.source)
+    if settings is not None:  # pass the config's dataset settings that this source has
+        wanted = {"models_dir": d.models_dir or None, "on_bad_frame": d.on_bad_frame,
+                  "valid_every": d.valid_every,
+                  "valid_sequences": tuple(x for x in d.valid_sequences.split(",") if x),
+                  "left_hands": d.left_hands, "obj_level": d.sphere_level,
+                  "obj_iters": d.sphere_iters, "image_hw": (d.image_height, d.image_width)}
+        fields = {f.name for f in dataclasses.fields(settings)}
+        kwargs.update({k: v for k, v in wanted.items() if k in fields})
     return kwargs
 
 
