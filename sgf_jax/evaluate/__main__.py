@@ -46,7 +46,8 @@ def main(argv=None) -> int:
     if "dexycb_s1" in summary:
         for name, r in summary["dexycb_s1"].items():
             print(f"DexYCB S1 {name:<14} MPJPE {r['mpjpe']:8.2f} mm   AUC {r['auc']:.3f}")
-    print(json.dumps({k: v for k, v in summary.items() if k != "obj_v_err_cm_per_object"}))
+    print(json.dumps(runner.json_safe({k: v for k, v in summary.items()
+                                       if k != "obj_v_err_cm_per_object"})))
     return 0
 
 

@@ -137,11 +137,26 @@ LABELS = {
 }
 
 
+def _fmt(v: float) -> str:
+    return "n/a" if np.isnan(v) else f"{v:.3f}"
+
+
+def json_safe(obj):
+    """NaN metrics (e.g. hand errors on a split without hand ground truth) -> null: strict JSON."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, float) and np.isnan(obj):
+        return None
+    return obj
+
+
 def format_table(summary: dict[str, Any]) -> str:
     """A plain-text table of a summary (the printed report)."""
-    rows = [(LABELS[k], f"{summary[k]:.3f}") for k in LABELS if k in summary]
+    rows = [(LABELS[k], _fmt(summary[k])) for k in LABELS if k in summary]
     per = summary.get("obj_v_err_cm_per_object", {})
-    rows += [(f"  object V err, {name} (cm)", f"{v:.3f}") for name, v in sorted(per.items())]
+    rows += [(f"  object V err, {name} (cm)", _fmt(v)) for name, v in sorted(per.items())]
     rows.append(("frames (with a hand mesh)", f"{summary['num_frames']} ({summary['num_frames_with_hand']})"))
     w = max(len(r[0]) for r in rows)
     return "\n".join(f"{a:<{w}}  {b:>10}" for a, b in rows)
@@ -251,7 +266,7 @@ def run(config, workdir: str, settings: EvalSettings = EvalSettings(), step: int
         raise ValueError(f"--dexycb-results needs a DexYCB source, got {config.data.source!r}")
     tag = settings.split.replace("/", "_")
     with open(os.path.join(workdir, f"eval_{tag}.json"), "w") as f:
-        json.dump(summary, f, indent=2)
+        json.dump(json_safe(summary), f, indent=2)
     if samples:
         pictures.prediction_grid(os.path.join(workdir, f"eval_{tag}.png"), samples, settings.picture_rows)
     if settings.ho3d_submission:

@@ -67,3 +67,18 @@ def test_dexycb_image_ids_unmirror_left_hands():
     src.settings.left_hands = "skip"
     with pytest.raises(ValueError, match="toolkit's image id"):
         runner.dexycb_image_joints(src, {})
+
+
+def test_missing_metrics_are_null_in_json_and_na_in_the_table():
+    import json
+
+    from sgf_jax.evaluate import runner
+    summary = {"hand_v_err_cm": float("nan"), "obj_v_err_cm": 2.5,
+               "obj_v_err_cm_per_object": {"mug": float("nan")}, "num_frames": 2,
+               "num_frames_with_hand": 0}
+    text = json.dumps(runner.json_safe(summary), allow_nan=False)  # strict JSON
+    assert json.loads(text) == {"hand_v_err_cm": None, "obj_v_err_cm": 2.5,
+                                "obj_v_err_cm_per_object": {"mug": None}, "num_frames": 2,
+                                "num_frames_with_hand": 0}
+    table = runner.format_table(summary)
+    assert "n/a" in table and "2.500" in table
