@@ -18,8 +18,8 @@ def base(pose_grid: int = 88, shape_grid: int = 44) -> ml_collections.ConfigDict
     c = ml_collections.ConfigDict()
     c.seed = 0
     # PRNG implementation for every key of the run. 'rbg' (XLA's RngBitGenerator) compiles the
-    # parameter initialisers ~8x faster than 'threefry2x32' on XLA:CPU (tiny PoseNet init: 19 s ->
-    # 2.3 s) and is what large JAX codebases use for training; 'threefry2x32' is JAX's default.
+    # parameter initialisers 3-4x faster than 'threefry2x32' on XLA:CPU (tiny PoseNet jit(init):
+    # 9.9 s -> 3.0 s, benchmarks/init_compile.py); 'threefry2x32' is JAX's default.
     c.prng_impl = "rbg"
     c.config_spec = ""  # filled by the loader with 'configs/FILE.py:variant'
 
