@@ -219,6 +219,16 @@ def conv_transpose3d_matmul(x: Array, kernel: Array) -> Array:
     return y.reshape(b, nx * kx, ny * ky, nz * kz, cout)
 
 
+def _params(mod: nn.Module, x: Array):
+    """A Conv3D / ConvTranspose3D's 'kernel' (k,k,k,Cin,Cout) and 'bias', promoted with x to the
+    compute dtype -> (x, kernel, bias or None)."""
+    ks = _triple(mod.kernel_size, "kernel_size")
+    kernel = mod.param("kernel", mod.kernel_init, ks + (x.shape[-1], mod.features), mod.param_dtype)
+    bias = (mod.param("bias", mod.bias_init, (mod.features,), mod.param_dtype)
+            if mod.use_bias else None)
+    return nn.dtypes.promote_dtype(x, kernel, bias, dtype=mod.dtype)
+
+
 class Conv3D(nn.Module):
     """nn.Conv-like 3D convolution: (B,X,Y,Z,Cin) -> (B,X',Y',Z',features)."""
 
@@ -235,12 +245,7 @@ class Conv3D(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        ks = _triple(self.kernel_size, "kernel_size")
-        kernel = self.param("kernel", self.kernel_init, ks + (x.shape[-1], self.features),
-                            self.param_dtype)
-        bias = (self.param("bias", self.bias_init, (self.features,), self.param_dtype)
-                if self.use_bias else None)
-        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        x, kernel, bias = _params(self, x)
         y = conv3d(x, kernel, self.strides, self.padding, self.impl)
         return y if bias is None else y + bias
 
@@ -260,11 +265,6 @@ class ConvTranspose3D(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        ks = _triple(self.kernel_size, "kernel_size")
-        kernel = self.param("kernel", self.kernel_init, ks + (x.shape[-1], self.features),
-                            self.param_dtype)
-        bias = (self.param("bias", self.bias_init, (self.features,), self.param_dtype)
-                if self.use_bias else None)
-        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        x, kernel, bias = _params(self, x)
         y = conv_transpose3d(x, kernel, self.strides, self.impl)
         return y if bias is None else y + bias
