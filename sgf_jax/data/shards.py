@@ -12,6 +12,7 @@ array bytes. `deserialize(serialize(d))` gives arrays equal bit for bit, with dt
 from __future__ import annotations
 
 import json
+import math
 import pathlib
 import struct
 
@@ -50,7 +51,7 @@ def deserialize(data: bytes) -> dict:
             out[name] = spec["str"]
             continue
         dtype, shape, offset, nbytes = spec
-        a = np.frombuffer(data, dtype=np.dtype(dtype), count=int(np.prod(shape, dtype=np.int64)),
+        a = np.frombuffer(data, dtype=np.dtype(dtype), count=math.prod(shape),
                           offset=base + offset)
         out[name] = a.reshape(shape) if shape else a.reshape(())[()]
     return out
@@ -84,8 +85,10 @@ class ShardWriter:
             raise ValueError(f"ShardWriter: more records than the {self.num_shards * self.per_shard} planned")
         if self.count % self.per_shard == 0:
             self._close_writer()
-            # group_size:1 = every record its own chunk: fast random access for the sampler.
-            self._writer = self._writer_cls(str(self.out / self.names[shard]), "group_size:1")
+            # group_size:1 = every record its own chunk: fast random access for the sampler;
+            # uncompressed: the int16 points and float meshes do not compress (same file size), and
+            # decompressing cost 3x the read.
+            self._writer = self._writer_cls(str(self.out / self.names[shard]), "group_size:1,uncompressed")
         self._writer.write(serialize(record))
         self.count += 1
 

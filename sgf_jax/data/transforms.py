@@ -21,10 +21,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import sys
 
 import numpy as np
 
+from sgf_jax.data import raster
 from sgf_jax.geometry import camera, heatmaps, voxels
 
 QUANT = 32767.0  # cube-frame points travel as int16: p_norm * QUANT (0.003 mm at cube 200 mm)
@@ -174,47 +174,6 @@ def sample_augmentation(cfg: TransformConfig, rng: np.random.Generator):
     return (s * R).astype(np.float32), t.astype(np.float32)
 
 
-def _occupancy_buffer(coords, grid):
-    """(N, 3) float grid coordinates -> (grid, grid, 8 * ceil(grid / 8)) uint8 {0, 1} view.
-
-    Voxel i spans [i, i + 1) (voxels.to_grid); z is zero-padded to whole bytes. Points outside
-    [0, grid) are dropped by clipping them into a one-voxel border of a padded buffer that is cut
-    off (cheaper than a per-point bounds mask).
-    """
-    zb = 8 * ((grid + 7) // 8)
-    f = np.floor(coords)
-    np.clip(f, -1, grid, out=f)  # out of range -> -1 or grid: border cells, cut off or zeroed
-    P, Pz = grid + 2, zb + 2
-    lin = (f @ np.array([P * Pz, Pz, 1], np.float32)).astype(np.int32)  # exact: P^2 Pz < 2^24
-    buf = np.zeros(P * P * Pz, np.uint8)
-    buf[lin + (P * Pz + Pz + 1)] = 1
-    vox = buf.reshape(P, P, Pz)[1:-1, 1:-1, 1:-1]  # (grid, grid, zb)
-    vox[..., grid:] = 0  # z = grid landed here when zb > grid
-    return vox
-
-
-def occupancy_packed(coords, grid):
-    """(N, 3) float grid coordinates -> (grid, grid, ceil(grid / 8)) uint8 = pack_bits(occupancy)."""
-    return _pack_whole_bytes(_occupancy_buffer(coords, grid))
-
-
-_PACK_MAGIC = np.uint64(0x8040201008040201)
-
-
-def _pack_whole_bytes(vox):
-    """voxels.pack_bits for z % 8 == 0 (big-endian bits along z), about 4x faster.
-
-    Eight 0/1 bytes read as one little-endian uint64 and multiplied by 0x8040201008040201 carry
-    bit 7 - k of the packed byte in bit 56 + 7 - k, without carries into the top byte for 0/1
-    bytes (checked against np.packbits for all 256 patterns in tests).
-    """
-    if vox.shape[-1] % 8 or sys.byteorder != "little":
-        return voxels.pack_bits(vox)
-    v = np.ascontiguousarray(vox, np.uint8)
-    v = v.reshape(*v.shape[:-1], v.shape[-1] // 8, 8).view(np.uint64)[..., 0]
-    return ((v * _PACK_MAGIC) >> np.uint64(56)).astype(np.uint8)
-
-
 class MeshSampler:
     """Dense surface samples of a fixed-topology triangle mesh (faces (F, 3)), vertices vary.
 
@@ -236,44 +195,12 @@ class MeshSampler:
         self.max_steps = max_steps
 
     def __call__(self, verts, spacing: float) -> np.ndarray:
-        """(V, 3) vertices -> (M, 3) float32 surface samples."""
+        """(V, 3) vertices -> (M, 3) float32 surface samples: the vertices, then the edge points
+        (edge by edge), then the face-interior points (face by face). Compiled: data/raster.py."""
         verts = np.asarray(verts, np.float32)
         if not len(self.edges):
             return verts
-        a = verts[self.edges[:, 0]]  # (E, 3)
-        d = verts[self.edges[:, 1]] - a  # (E, 3) edge vectors
-        steps = np.ceil(np.sqrt(np.einsum("ij,ij->i", d, d)) / np.float32(spacing))
-        steps = np.clip(steps, 1, self.max_steps).astype(np.int64)  # (E,) n_e
-        parts = [verts]
-        extra = steps - 1  # points strictly inside each edge
-        total = int(extra.sum())
-        if total:
-            edge = np.repeat(np.arange(len(steps)), extra)  # (total,)
-            first = np.cumsum(extra) - extra  # (E,) offset of each edge's first point
-            k = np.arange(total) - first[edge] + 1  # 1 .. n_e - 1
-            w = (k / steps[edge]).astype(np.float32)[:, None]
-            parts.append(a[edge] + d[edge] * w)
-        face_steps = steps[self.face_edges].max(axis=1)  # (F,) n_f
-        inner = np.nonzero(face_steps >= 3)[0]  # n_f < 3: no interior points
-        if len(inner):
-            order = inner[np.argsort(face_steps[inner], kind="stable")]  # faces grouped by n_f
-            ns = face_steps[order]
-            flat = verts[self.faces[order]].transpose(1, 0, 2)  # (3 corners, F', 3 xyz)
-            cuts = np.flatnonzero(np.diff(ns)) + 1
-            for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, len(ns)]):
-                # one GEMM (P, 3) @ (3, F_n * 3) per n_f instead of F_n tiny matmuls (3x faster)
-                group = flat[:, lo:hi].reshape(3, -1)
-                parts.append((_interior_barycentric(int(ns[lo])) @ group).reshape(-1, 3))
-        return np.concatenate(parts)
-
-
-@functools.lru_cache(maxsize=32)
-def _interior_barycentric(n: int) -> np.ndarray:
-    """(P, 3) float32 barycentric weights of the strictly interior points of an n-step triangle grid."""
-    i, j = np.meshgrid(np.arange(1, n), np.arange(1, n), indexing="ij")
-    keep = i + j <= n - 1
-    i, j = i[keep], j[keep]
-    return (np.stack([n - i - j, i, j], axis=1) / n).astype(np.float32)
+        return raster.surface_samples(verts, self.edges, self.faces, self.face_edges, spacing, self.max_steps)
 
 
 def _to_grid_affine(A, t, grid, scale=1.0):
@@ -289,21 +216,18 @@ def make_example(crop: dict, cfg: TransformConfig, hand_sampler: MeshSampler,
         raise ValueError("make_example: cfg.augment is on but no rng was passed")
     G, g = cfg.pose_grid, cfg.g
     A, t = sample_augmentation(cfg, rng)
-    q = crop["points_q"].astype(np.float32)  # (N, 3) int16 -> float32, cube frame * QUANT
+    q = crop["points_q"]  # (N, 3) int16: cube frame * QUANT
     M, b = _to_grid_affine(A, t, G, 1.0 / QUANT)
-    coords = q @ M + b  # (N, 3) PoseNet grid units
-    vd_pose = occupancy_packed(coords, G)
     if G == 2 * g:  # the g-grid V_D from the same coordinates (one voxel of g = 2^3 voxels of G)
-        vd_shape = occupancy_packed(coords * np.float32(0.5), g)
+        vd_pose, vd_shape = raster.occupancy_affine(q, M, b, G, half=True)
     else:
-        M, b = _to_grid_affine(A, t, g, 1.0 / QUANT)
-        vd_shape = occupancy_packed(q @ M + b, g)
+        vd_pose = raster.occupancy_affine(q, M, b, G)
+        vd_shape = raster.occupancy_affine(q, *_to_grid_affine(A, t, g, 1.0 / QUANT), g)
     aug = lambda x: (np.asarray(x, np.float32) @ A.T + t).astype(np.float32)
     hand_verts, obj_verts = aug(crop["hand_verts"]), aug(crop["obj_verts"])
     joints, corners = aug(crop["joints"]), aug(crop["corners"])
     spacing = cfg.surface_spacing * 2.0 / g  # cells of g -> cube units
-    half_g = np.float32(g / 2.0)
-    surface = lambda sampler, v: occupancy_packed((sampler(v, spacing) + 1.0) * half_g, g)
+    surface = lambda sampler, v: raster.occupancy_cube(sampler(v, spacing), g)
     vox_obj = surface(obj_sampler, obj_verts)
     if bool(crop["has_hand"]):
         vox_hand = surface(hand_sampler, hand_verts)

@@ -51,12 +51,6 @@ def test_unaugmented_example_matches_geometry_reference(source):
     np.testing.assert_allclose(ex["hm_hand_factors"], heatmaps.gaussian_factors(ex["joints"], G // 2), atol=1e-6)
 
 
-def test_fast_pack_equals_packbits_all_patterns():
-    bits = ((np.arange(256)[:, None] >> (7 - np.arange(8))) & 1).astype(np.uint8)  # (256, 8)
-    vox = np.tile(bits.reshape(256, 1, 8), (1, 1, 2))  # (256, 1, 16)
-    np.testing.assert_array_equal(T._pack_whole_bytes(vox), np.packbits(vox, axis=-1))
-
-
 @pytest.mark.parametrize("augment", [False, True])
 def test_shape_targets_cover_occupied_input_voxels(source, augment):
     """Every occupied V_D voxel (at g) of the scene is on the hand or object surface target.
