@@ -5,13 +5,15 @@
     it = iter(loader)            # a BatchIterator; next(it) -> dict of (B_host, ...) numpy arrays
     state = it.get_state()       # bytes; it.set_state(state) on a fresh iterator resumes exactly
 
-grain's DataLoader (IndexSampler + a RandomMapTransform) reads and transforms single examples in
-`num_workers` processes (0 = in the calling process). Each record's rng is derived by grain from
-(seed, epoch, record index), so an example does not depend on the worker count or on which host
-reads it. Batching happens here, in the consuming process, so that frames the transform skipped
-(too few points in the crop, `on_empty='skip'`) are dropped and *counted* (`it.stats`); batches
-always have `batch_size // process_count` examples, and the saved state is the grain state at a
-batch boundary plus the counters, so a restored iterator yields the same next batch.
+grain's DataLoader (IndexSampler + a RandomMapTransform + Batch) reads, transforms and batches
+examples in `num_workers` processes (0 = in the calling process); batches cross from a worker in
+one shared-memory transfer. Each record's rng is derived by grain from (seed, epoch, record
+index), so an example does not depend on the worker count or on which host reads it (which batch
+holds it does: each worker batches its own records). Frames the transform skipped (too few points
+in the crop, `on_empty='skip'`) travel as blank rows marked `_skipped`; the consumer drops and
+*counts* them (`it.stats`) and refills, so batches always have `batch_size // process_count`
+examples, and the saved state (the grain state before the worker batch being read, plus how many
+of its rows were used, plus the counters) makes a restored iterator yield the same next batch.
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ import grain.python as grain
 import numpy as np
 
 from sgf_jax.data import sources as sources_lib
-from sgf_jax.data.transforms import STAT_KEYS, Transform, TransformConfig
+from sgf_jax.data.transforms import STAT_KEYS, MeshSampler, Transform, TransformConfig, make_example
 
 log = logging.getLogger(__name__)
 
@@ -77,14 +79,54 @@ def process_shard() -> tuple[int, int]:
     return jax.process_index(), jax.process_count()
 
 
-class TransformOp(grain.RandomMapTransform):
-    """The transform chain as a grain random map (module level, so worker processes can unpickle it)."""
+REASON_BYTES = 256  # a skipped frame's reason travels as this many utf-8 bytes
+_NO_REASON = np.zeros(REASON_BYTES, np.uint8)
 
-    def __init__(self, transform: Transform):
-        self.transform = transform
+
+def _reason_bytes(reason: str) -> np.ndarray:
+    b = np.frombuffer(reason.encode("utf-8", "replace")[:REASON_BYTES], np.uint8)
+    return np.concatenate([b, _NO_REASON[len(b):]])
+
+
+def _reason_str(b: np.ndarray) -> str:
+    return bytes(np.asarray(b, np.uint8)).rstrip(b"\0").decode("utf-8", "replace")
+
+
+def blank_example(tcfg: TransformConfig, num_hand_verts: int, num_obj_verts: int) -> dict:
+    """An all-empty example with the structure of real ones (what a skipped frame is batched as)."""
+    z = lambda n: np.zeros((n, 3), np.float32)
+    crop = {"points_q": np.zeros((0, 3), np.int16), "hand_verts": z(num_hand_verts),
+            "obj_verts": z(num_obj_verts), "joints": z(21), "corners": z(8),
+            "center": np.zeros(3, np.float32), "cube": np.float32(tcfg.cube_mm), "obj_id": np.int32(-1),
+            "frame_id": np.int64(-1), "has_hand": np.bool_(False), "_nan_pixels": np.int32(0)}
+    sampler = MeshSampler(np.zeros((0, 3), np.int64))
+    return make_example(crop, dataclasses.replace(tcfg, augment=False), sampler, sampler)
+
+
+class TransformOp(grain.RandomMapTransform):
+    """The transform chain as a grain random map (module level, so worker processes can unpickle it).
+
+    Every output has one structure, so that grain can batch examples inside the worker processes
+    (one shared-memory transfer per batch instead of one pickled dict per example: ~2 ms of CPU
+    per example otherwise): a skipped frame becomes `blank` with `_skipped` = 1 and its reason
+    (utf-8 bytes); the consumer (BatchIterator) drops and counts those rows.
+    """
+
+    def __init__(self, transform: Transform, blank: dict):
+        self.transform, self.blank = transform, blank
 
     def random_map(self, element, rng: np.random.Generator):
-        return self.transform(element, rng)
+        ex = self.transform(element, rng)
+        if "_skipped" in ex:
+            out = dict(self.blank, frame_id=np.int64(ex.get("frame_id", -1)), _skipped=np.int32(1))
+            out["_reason"] = _reason_bytes(str(ex.get("_reason", "skipped")))
+            return out
+        for key in ("hand_verts", "obj_verts"):
+            if ex[key].shape != self.blank[key].shape:
+                raise ValueError(f"frame {ex.get('frame_id')}: {key} has shape {ex[key].shape}, but the "
+                                 f"source's faces give {self.blank[key].shape} (vertices = max face index + 1)")
+        ex["_skipped"], ex["_reason"] = np.int32(0), _NO_REASON
+        return ex
 
 
 class _StableRepr:
@@ -135,8 +177,13 @@ class Loader:
                                    kind=getattr(self.source, "kind", "frame"))
         sampler = grain.IndexSampler(num_records=len(self.source), shard_options=self.shard_options,
                                      shuffle=cfg.shuffle, num_epochs=cfg.num_epochs, seed=cfg.seed)
+        self.blank = blank_example(tcfg, int(np.max(self.source.hand_faces)) + 1,
+                                   int(np.max(self.source.obj_faces)) + 1)
+        # Batches of host_batch are formed in the workers (skipped frames included, as blank rows);
+        # the consumer drops the skipped rows and refills to exactly host_batch examples.
         self._grain = grain.DataLoader(data_source=_with_stable_repr(self.source, cfg), sampler=sampler,
-                                       operations=[TransformOp(self.transform)],
+                                       operations=[TransformOp(self.transform, self.blank),
+                                                   grain.Batch(self.host_batch, drop_remainder=False)],
                                        worker_count=cfg.num_workers,
                                        worker_buffer_size=cfg.worker_buffer_size,
                                        read_options=grain.ReadOptions(
@@ -151,6 +198,10 @@ class Loader:
 class BatchIterator:
     """Batches of examples with exact save / restore; skipped frames counted in `stats`.
 
+    The workers deliver chunks of host_batch rows (skipped frames as blank rows); a batch takes the
+    next host_batch non-skipped rows, across chunks. The state is the grain state before the chunk
+    being read plus the number of its rows already used: on restore that chunk is read again (its
+    examples depend only on (seed, index)) and those rows are passed over.
     get_state() -> bytes and set_state(bytes) (the interface grain's PyGrainCheckpointHandler uses
     for non-dataset iterators, so orbax can store it: see docs/data.md).
     """
@@ -158,38 +209,54 @@ class BatchIterator:
     def __init__(self, loader: Loader):
         self.loader = loader
         self._it = iter(loader._grain)
+        self._chunk, self._row, self._chunk_state = None, 0, None
         self.stats = {"examples": 0, "skipped": 0, "nan_frames": 0, "nan_pixels": 0}
         self.last_skip_reasons: list[str] = []
 
     def __iter__(self):
         return self
 
+    def _read_chunk(self) -> None:
+        state = self._it.get_state()
+        chunk = next(self._it)  # StopIteration at the end of the last epoch
+        # plain ndarray views (a worker's batch arrives in shared memory, as grain's
+        # SharedMemoryArray, whose Python-level __getitem__ costs ~50 us a call)
+        self._chunk = {k: np.asarray(v) for k, v in chunk.items()}
+        self._row, self._chunk_state = 0, state
+
     def __next__(self) -> dict:
         if self._it is None:
             raise RuntimeError("BatchIterator: used after close()")
-        examples = []
-        while len(examples) < self.loader.host_batch:
-            try:
-                ex = next(self._it)
-            except StopIteration:
-                if examples and not self.loader.cfg.drop_remainder:
-                    break
-                raise
-            if "_skipped" in ex:
-                self._count_skip(ex)
-                continue
-            nan = int(ex.get("_nan_pixels", 0))
-            for key in STAT_KEYS:
-                ex.pop(key, None)
-            self.stats["nan_frames"] += nan > 0
-            self.stats["nan_pixels"] += nan
-            examples.append(ex)
-        self.stats["examples"] += len(examples)
-        return {k: np.stack([ex[k] for ex in examples]) for k in examples[0]}
+        parts, need = [], self.loader.host_batch
+        while need:
+            if self._chunk is None or self._row >= len(self._chunk["_skipped"]):
+                try:
+                    self._read_chunk()
+                except StopIteration:
+                    self._chunk = None
+                    if parts and not self.loader.cfg.drop_remainder:
+                        break
+                    raise
+            chunk, start = self._chunk, self._row
+            rows = np.arange(start, len(chunk["_skipped"]))
+            valid = rows[chunk["_skipped"][start:] == 0]
+            end = valid[need - 1] + 1 if len(valid) >= need else rows[-1] + 1 if len(rows) else start
+            use = valid[:need]
+            for r in rows[:end - start]:
+                if chunk["_skipped"][r]:
+                    self._count_skip(_reason_str(chunk["_reason"][r]))
+            nan = chunk["_nan_pixels"][use]
+            self.stats["nan_frames"] += int((nan > 0).sum())
+            self.stats["nan_pixels"] += int(nan.sum())
+            parts.append({k: v[use] for k, v in chunk.items() if k not in STAT_KEYS})
+            need -= len(use)
+            self._row = end
+        batch = parts[0] if len(parts) == 1 else {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        self.stats["examples"] += len(batch["frame_id"])
+        return batch
 
-    def _count_skip(self, marker):
+    def _count_skip(self, reason: str):
         self.stats["skipped"] += 1
-        reason = str(marker.get("_reason", "skipped"))
         self.last_skip_reasons = (self.last_skip_reasons + [reason])[-10:]
         n = self.stats["skipped"]
         if n <= 10 or n % 100 == 0:
@@ -197,11 +264,19 @@ class BatchIterator:
 
     def get_state(self) -> bytes:
         """The position after the last batch returned, plus the counters (JSON bytes)."""
-        return json.dumps({"grain": self._it.get_state().decode(), "stats": self.stats}).encode()
+        if self._chunk is not None and self._row < len(self._chunk["_skipped"]):
+            grain_state, row = self._chunk_state, self._row
+        else:
+            grain_state, row = self._it.get_state(), 0
+        return json.dumps({"grain": grain_state.decode(), "row": int(row), "stats": self.stats}).encode()
 
     def set_state(self, state: bytes) -> None:
         s = json.loads(state.decode() if isinstance(state, (bytes, bytearray)) else state)
         self._it.set_state(s["grain"].encode())
+        self._chunk = None
+        if s.get("row", 0):
+            self._read_chunk()
+            self._row = int(s["row"])
         self.stats = dict(s["stats"])
 
     def close(self) -> None:

@@ -1,5 +1,7 @@
 """The grain pipeline: determinism across worker counts, exact resume, sharding, skip counting,
 and the device-side expansion."""
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,13 +26,27 @@ def _equal(a, b):
     return set(a) == set(b) and all(np.array_equal(a[k], b[k]) and a[k].dtype == b[k].dtype for k in a)
 
 
-def test_same_batches_with_0_and_2_workers():
+def _examples(batches):
+    """The examples of a list of batches, keyed by (frame id, V_D bytes): one key per example."""
+    out = {}
+    for b in batches:
+        for i in range(len(b["frame_id"])):
+            ex = {k: v[i] for k, v in b.items()}
+            out[(int(ex["frame_id"]), ex["vd_pose"].tobytes())] = ex
+    return out
+
+
+def test_same_examples_with_0_and_2_workers():
+    """Each example depends only on (seed, record position): the same examples with 0 and 2
+    workers (the workers batch their own records, so which batch holds an example differs)."""
     with pipeline.make_iterator(_cfg(num_workers=0), TCFG) as it0:
-        ref = [next(it0) for _ in range(4)]  # crosses an epoch boundary (12 records, batch 4)
+        ref = [next(it0) for _ in range(6)]  # 2 epochs (12 records, batch 4)
     with pipeline.make_iterator(_cfg(num_workers=2), TCFG) as it2:
-        got = [next(it2) for _ in range(4)]
-    for a, b in zip(ref, got):
-        assert _equal(a, b)
+        got = [next(it2) for _ in range(6)]
+    a, b = _examples(ref), _examples(got)
+    assert len(a) == 24 and set(a) == set(b)
+    for key in a:
+        assert _equal(a[key], b[key])
     assert not np.array_equal(ref[0]["frame_id"], ref[3]["frame_id"])  # reshuffled per epoch
 
 
@@ -143,3 +159,22 @@ def test_orbax_checkpoint_manager_round_trip(tmp_path):
                                                       data=grain.PyGrainCheckpointRestore(fresh)))
         np.testing.assert_array_equal(got["state"]["w"], np.arange(3.0))
         assert _equal(next(fresh), expect) and fresh.stats["examples"] == 8
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_resume_inside_a_worker_batch_after_skips(workers):
+    """Skipped rows make a batch end inside the workers' next batch: the state records how many
+    of its rows were used, and a restored iterator passes over exactly those."""
+    src = _SomeEmpty("train", num_frames=12, width=64, height=48)
+    cfg = _cfg(num_workers=workers, shuffle=False)
+    skip = TransformConfig(pose_grid=16, on_empty="skip", min_points=8)
+    with pipeline.make_iterator(cfg, skip, source=src) as it:
+        next(it)
+        state = it.get_state()
+        assert json.loads(state)["row"] > 0  # the first batch ended inside a worker batch
+        expect = [next(it), next(it)]
+        stats = dict(it.stats)
+    with pipeline.make_iterator(cfg, skip, source=src) as fresh:
+        fresh.set_state(state)
+        assert _equal(next(fresh), expect[0]) and _equal(next(fresh), expect[1])
+        assert fresh.stats == stats
