@@ -109,7 +109,7 @@ def main(argv=None) -> None:
         except ImportError:
             print("torch not importable: skipping the PyTorch peer (pip install -e '.[bench]')")
             impls.remove("torch")
-    print(f"jax {jax.__version__} backend {jax.default_backend()}, {os.cpu_count()} CPUs, "
+    print(f"jax {jax.__version__} backend {jax.default_backend()}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, {os.cpu_count()} CPUs, "
           f"load average {os.getloadavg()[0]:.2f} at start")
     rows = []
     for cfg in args.configs.split(","):

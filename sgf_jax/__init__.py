@@ -1,3 +1,9 @@
 """sgf_jax: ShapeGraFormer (hand-object meshes from one depth map) in JAX/Flax."""
 
+from sgf_jax import runtime as _runtime
+
 __version__ = "0.1.0"
+
+# XLA:CPU: Eigen instead of YNNPACK for convolutions and dots (1.5x faster voxel CNN steps);
+# must happen before JAX starts its backends. SGF_JAX_XLA_CPU_FLAGS=0 turns it off (runtime.py).
+_runtime.configure_xla_cpu()
