@@ -5,8 +5,9 @@ through faster primitives. ``impl``:
   'xla'        lax.conv_general_dilated in 3D (the reference; cuDNN on GPU).
   'stacked2d'  kernel depth folded into channels: kx shifted copies of the input stacked as channels,
                X folded into the batch, one 2D (ky, kz) convolution; 1^3 kernels are a plain matmul.
-               For large kernels on few input channels (the 7^3 front conv) the kernel gradient
-               is an FFT cross-correlation (custom_vjp): 2x faster than XLA's on CPU.
+               Gradients by autodiff (again 2D convolutions). On XLA:CPU's Eigen kernels, which
+               sgf_jax selects (sgf_jax/runtime.py), this beat every custom form tried, incl. an
+               FFT kernel gradient for the 7^3 front conv (361 vs 210 ms at 88^3).
   'auto'       'stacked2d' on CPU, 'xla' elsewhere, chosen at lowering time by
                lax.platform_dependent, so a function exported for several platforms (jax.export)
                runs the right lowering on each.
@@ -111,67 +112,7 @@ def conv3d_stacked2d(x: Array, kernel: Array, strides, pads) -> Array:
     return y.reshape((b, xo) + y.shape[1:])
 
 
-def _fft_size(n: int) -> int:
-    """Smallest 2^a 3^b 5^c >= n (fast FFT lengths)."""
-    while True:
-        m = n
-        for f in (2, 3, 5):
-            while m % f == 0:
-                m //= f
-        if m == 1:
-            return n
-        n += 1
-
-
-def kernel_grad_fft(x: Array, g: Array, ks, pads) -> Array:
-    """Stride-1 kernel gradient dW[a,b,c,i,o] = sum_{n,x,y,z} xpad[n,x+a,y+b,z+c,i] g[n,x,y,z,o]
-    as one FFT cross-correlation (exact up to float rounding, ~1e-6 relative); computed in float32
-    whatever the compute dtype (FFTs take float32 / float64 only)."""
-    out_dtype = x.dtype
-    x, g = x.astype(jnp.promote_types(x.dtype, jnp.float32)), g.astype(jnp.promote_types(g.dtype, jnp.float32))
-    xp = jnp.pad(x, ((0, 0),) + tuple(pads) + ((0, 0),))          # (B, X+kx-1, ..., Cin)
-    sizes = tuple(_fft_size(n) for n in xp.shape[1:4])
-    axes = (2, 3, 4)
-    xf = jnp.fft.rfftn(jnp.moveaxis(xp, -1, 1), s=sizes, axes=axes)  # (B, Cin, L, L, L/2+1)
-    gf = jnp.fft.rfftn(jnp.moveaxis(g, -1, 1), s=sizes, axes=axes)   # (B, Cout, ...)
-    c = jnp.fft.irfftn(jnp.einsum("nixyz,noxyz->ioxyz", xf, jnp.conj(gf)), s=sizes, axes=axes)
-    c = c[:, :, : ks[0], : ks[1], : ks[2]]                           # (Cin, Cout, kx, ky, kz)
-    return jnp.transpose(c, (2, 3, 4, 0, 1)).astype(out_dtype)
-
-
-def _use_fft_kernel_grad(kernel_shape, strides) -> bool:
-    """FFT kernel gradient for large kernels on few input channels (PoseNet's 1 -> 16 7^3 front):
-    there XLA's 2D-conv kernel gradient is the slowest part of the stacked form (2x slower)."""
-    kx, ky, kz, cin, _ = kernel_shape
-    return tuple(strides) == (1, 1, 1) and kx * ky * kz >= 125 and cin <= 4
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-def _stacked2d_fftgrad(x, kernel, strides, pads):
-    return conv3d_stacked2d(x, kernel, strides, pads)
-
-
-def _stacked2d_fftgrad_fwd(x, kernel, strides, pads):
-    return conv3d_stacked2d(x, kernel, strides, pads), (x, kernel)
-
-
-def _stacked2d_fftgrad_bwd(strides, pads, res, g):
-    x, kernel = res
-    dx = jax.vjp(lambda x: conv3d_stacked2d(x, kernel, strides, pads), x)[1](g)[0]
-    return dx, kernel_grad_fft(x, g, kernel.shape[:3], pads).astype(kernel.dtype)
-
-
-_stacked2d_fftgrad.defvjp(_stacked2d_fftgrad_fwd, _stacked2d_fftgrad_bwd)
-
-
-def conv3d_fast_cpu(x: Array, kernel: Array, strides, pads) -> Array:
-    """'stacked2d', with the FFT kernel gradient where that is faster (see _use_fft_kernel_grad)."""
-    if _use_fft_kernel_grad(kernel.shape, strides):
-        return _stacked2d_fftgrad(x, kernel, tuple(strides), tuple(tuple(p) for p in pads))
-    return conv3d_stacked2d(x, kernel, strides, pads)
-
-
-_CONV = {"xla": conv3d_xla, "stacked2d": conv3d_fast_cpu}
+_CONV = {"xla": conv3d_xla, "stacked2d": conv3d_stacked2d}
 
 
 def conv3d(x: Array, kernel: Array, strides=1, padding: Padding = "SAME", impl: str = "auto") -> Array:
