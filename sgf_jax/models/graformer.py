@@ -151,11 +151,14 @@ class MultiHeadAttention(nn.Module):
         b, n, d = x.shape
         h = self.num_heads
         dense = lambda name: nn.Dense(d, kernel_init=dense_init, dtype=self.dtype, name=name)
-        q, k, v = (dense(nm)(x).reshape(b, n, h, d // h) for nm in ("query", "key", "value"))
-        logits = jnp.einsum("bqhc,bkhc->bhqk", q, k) / np.sqrt(d // h).astype(np.float32)
+        # heads-major (B, h, N, c): both attention matmuls are plain batched GEMMs (on XLA:CPU 2x
+        # faster fwd+bwd at N = 3340 than contracting a (B, N, h, c) layout in place)
+        q, k, v = (dense(nm)(x).reshape(b, n, h, d // h).transpose(0, 2, 1, 3)
+                   for nm in ("query", "key", "value"))
+        logits = jnp.einsum("bhqc,bhkc->bhqk", q, k) / np.sqrt(d // h).astype(np.float32)
         probs = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(self.dtype)  # (B,h,N,N)
         probs = nn.Dropout(self.attn_dropout)(probs, deterministic=deterministic)
-        out = jnp.einsum("bhqk,bkhc->bqhc", probs, v).reshape(b, n, d)
+        out = jnp.einsum("bhqk,bhkc->bhqc", probs, v).transpose(0, 2, 1, 3).reshape(b, n, d)
         return dense("out")(out)
 
 
