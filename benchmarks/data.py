@@ -7,7 +7,8 @@
     the training path; the per-example work of the shipped chain vs a straightforward baseline
     measured in the same run (geometry.voxelize at G and at g, np.packbits, every face sampled on
     its own barycentric grid: the obvious numpy implementation);
-(c) the loader end to end from shards (batching included), 0 workers.
+(c) the loader end to end from shards (batching included), 0 workers;
+(d) the same with --workers grain worker processes: wall examples/s of the whole machine.
 Medians over `repeats` passes over the frames, wall time and this process's CPU time (examples
 per CPU-second = per core; on a loaded shared machine the wall figure mostly measures the queue). Multiply by cores for a node's rate (workers scale
 close to linearly: each example is independent).
@@ -20,13 +21,14 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # one core: no BLAS threads 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse
+import dataclasses
 import statistics
 import tempfile
 import time
 
 import numpy as np
 
-from sgf_jax.data import pipeline, prepare, sources
+from sgf_jax.data import pipeline, prepare, raster, shards, sources
 from sgf_jax.data import transforms as T
 from sgf_jax.geometry import heatmaps, voxels
 
@@ -82,6 +84,8 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--source", default="synth")
     ap.add_argument("--grids", default="32,88")
+    ap.add_argument("--workers", type=int, default=2, help="(d): grain worker processes (0 = skip)")
+    ap.add_argument("--loader-records", type=int, default=4096, help="records in the loader's shard set (c)")
     args = ap.parse_args(argv)
     kwargs = {"sphere_method": "project"} if args.source == "synth" else {}
     src = sources.make_source(args.source, "train", **kwargs)
@@ -97,6 +101,12 @@ def main(argv=None):
                                meta={"split": "train"})
         shard_src = sources.ShardSource("train", path=f"{tmp}/shards")
         print(f"  shard bytes per record: {sum((p.stat().st_size) for p in shard_src.path.glob('*.array_record')) / meta['num_records']:.0f}")
+        # The loader reads a realistically sized shard set (the n crops cycled to --loader-records):
+        # grain's shuffle (index_shuffle) costs ~0.7 ms per record over 16 records, ~8 us over 1e5.
+        with shards.ShardWriter(f"{tmp}/big", args.loader_records, records_per_shard=1024) as w:
+            for i in range(args.loader_records):
+                w.write(crops[i % n])
+            w.close(dict(meta, num_records=args.loader_records), src.hand_faces, src.obj_faces)
         gen_ms = per_example_ms(lambda i: src[i], n, max(1, args.repeats // 2))
         row("(a0) synthetic frame generation alone (render)", gen_ms)
         for G in [int(x) for x in args.grids.split(",")]:
@@ -115,24 +125,36 @@ def main(argv=None):
             row("    baseline: straightforward example from a crop", base_ms)
             row("    shipped: make_example from a crop", ex_ms, base_ms)
             row("    shard read + decode alone", read_ms)
-            aff = lambda c, grid: c["points_q"].astype(np.float32) * np.float32(grid / 2 / T.QUANT) + grid / 2
-            vd_ms = per_example_ms(lambda i: (T.occupancy_packed(aff(crops[i], G), G),
-                                              T.occupancy_packed(aff(crops[i], G) * 0.5, G // 2)), n, args.repeats)
+            M = np.eye(3, dtype=np.float32) * np.float32(G / 2 / T.QUANT)
+            b = np.full(3, G / 2, np.float32)
+            vd_ms = per_example_ms(lambda i: raster.occupancy_affine(crops[i]["points_q"], M, b, G, half=True),
+                                   n, args.repeats)
             sp = cfg.surface_spacing * 2 / cfg.g
             surf_ms = per_example_ms(lambda i: (
-                T.occupancy_packed((tf.hand_sampler(crops[i]["hand_verts"], sp) + 1) * (cfg.g / 2), cfg.g),
-                T.occupancy_packed((tf.obj_sampler(crops[i]["obj_verts"], sp) + 1) * (cfg.g / 2), cfg.g)),
+                raster.occupancy_cube(tf.hand_sampler(crops[i]["hand_verts"], sp), cfg.g),
+                raster.occupancy_cube(tf.obj_sampler(crops[i]["obj_verts"], sp), cfg.g)),
                 n, args.repeats)
             n_surf = np.median([len(tf.hand_sampler(c["hand_verts"], sp)) + len(tf.obj_sampler(c["obj_verts"], sp))
                                 for c in crops])
             row("      of which V_D at G and g", vd_ms)
             row(f"      of which surface targets ({int(n_surf)} samples)", surf_ms)
             row("(b) from shards: read + decode + make_example", read_ms + ex_ms, read_ms + base_ms)
-            dcfg = pipeline.DataConfig(source="shards", split="train", source_kwargs={"path": f"{tmp}/shards"},
+            dcfg = pipeline.DataConfig(source="shards", split="train", source_kwargs={"path": f"{tmp}/big"},
                                        batch_size=8, shard_by_process=False, read_threads=0)
             with pipeline.make_iterator(dcfg, cfg) as it:
-                loader_ms = per_example_ms(lambda i: next(it), max(1, n // 8), args.repeats) / 8
-            row("(c) loader from shards, 0 workers, 0 threads, batch 8", loader_ms)
+                loader_ms = per_example_ms(lambda i: next(it), 16, args.repeats) / 8
+            row(f"(c) loader from shards ({args.loader_records} records), 0 workers, batch 8", loader_ms)
+            if args.workers:
+                wcfg = dataclasses.replace(dcfg, num_workers=args.workers, worker_buffer_size=8)
+                with pipeline.make_iterator(wcfg, cfg) as it:
+                    for _ in range(32):  # start the workers, fill their buffers
+                        next(it)
+                    t0, nb = time.perf_counter(), 64
+                    for _ in range(nb):
+                        next(it)
+                    wall = (time.perf_counter() - t0) / (nb * 8) * 1e3
+                print(f"  (d) loader, {args.workers} worker processes, batch 8: wall {wall:.3f} ms per example = "
+                      f"{1e3 / wall:.0f} examples/s for the whole machine ({os.cpu_count()} cores, the consumer included)")
 
 
 if __name__ == "__main__":
