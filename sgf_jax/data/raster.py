@@ -5,7 +5,7 @@ thousands of points: marking the voxels that points fall in (V_D, and the surfac
 and generating the surface samples of the hand and object meshes. In numpy each is a chain of
 whole-array passes (index arithmetic, clipping, a scatter, bit packing; per-edge repeats and
 per-face-group GEMMs), which cost ~3 ms per example at the paper grid. Written as one pass per
-point they cost ~0.2 ms. The arithmetic is the numpy one (float32, same operation order where
+point they cost ~0.45 ms. The arithmetic is the numpy one (float32, same operation order where
 it matters), so the results are the numpy reference's (tests/data/test_raster.py), and the
 output is written bit-packed directly (big-endian along z, as `np.packbits(axis=-1)`).
 
