@@ -1,0 +1,69 @@
+"""GraFormer self-attention layouts on CPU: token-major (B, N, h, c) einsums vs heads-major (B, h, N, c).
+
+    python benchmarks/attention.py [--nodes 3340,2562,778] [--batch 1] [--reps 5]
+
+The two attention matmuls (Q K^T and P V) with softmax, d = 128, 4 heads, float32, jit; fwd and
+fwd+bwd (gradients w.r.t. q, k, v). 'token-major' contracts the (B, N, h, c) projections in place
+(sgf_jax before session 2); 'heads-major' transposes them to (B, h, N, c) first, as
+models/graformer.MultiHeadAttention does now. Medians, ratio in the same run, agreement printed.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def token_major(q, k, v):
+    c = q.shape[-1]
+    p = jax.nn.softmax(jnp.einsum("bqhc,bkhc->bhqk", q, k) / np.float32(np.sqrt(c)), axis=-1)
+    return jnp.einsum("bhqk,bkhc->bqhc", p, v)
+
+
+def heads_major(q, k, v):
+    c = q.shape[-1]
+    q, k, v = (t.transpose(0, 2, 1, 3) for t in (q, k, v))
+    p = jax.nn.softmax(jnp.einsum("bhqc,bhkc->bhqk", q, k) / np.float32(np.sqrt(c)), axis=-1)
+    return jnp.einsum("bhqk,bhkc->bhqc", p, v).transpose(0, 2, 1, 3)
+
+
+def _median_ms(fn, args, reps):
+    jax.block_until_ready(fn(*args))
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts) * 1e3
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--nodes", default="3340,2562,778")
+    ap.add_argument("--batch", type=int, default=1)
+    ap.add_argument("--reps", type=int, default=5)
+    args = ap.parse_args()
+    import sgf_jax  # noqa: F401  (the XLA:CPU flags, as in every sgf_jax run)
+    print(f"jax {jax.__version__} backend {jax.default_backend()}, {os.cpu_count()} CPUs, "
+          f"load average {os.getloadavg()[0]:.2f} at start; batch {args.batch}, 4 heads x 32")
+    rng = np.random.default_rng(0)
+    for n in (int(s) for s in args.nodes.split(",")):
+        q, k, v = (jnp.asarray(rng.standard_normal((args.batch, n, 4, 32), np.float32)) for _ in range(3))
+        res = {}
+        for name, f in (("token-major", token_major), ("heads-major", heads_major)):
+            grad = jax.jit(jax.grad(lambda q, k, v, f=f: jnp.sum(f(q, k, v) ** 2), argnums=(0, 1, 2)))
+            res[name] = (_median_ms(jax.jit(f), (q, k, v), args.reps), _median_ms(grad, (q, k, v), args.reps))
+        diff = float(jnp.abs(token_major(q, k, v) - heads_major(q, k, v)).max())
+        (tf, tb), (hf, hb) = res["token-major"], res["heads-major"]
+        print(f"N {n:5d}  token-major fwd {tf:7.1f} ms fwd+bwd {tb:7.1f} ms   heads-major fwd {hf:7.1f} ms "
+              f"fwd+bwd {hb:7.1f} ms   {tf / hf:4.2f}x / {tb / hb:4.2f}x   max diff {diff:.1e}", flush=True)
+    print(f"load average {os.getloadavg()[0]:.2f} at end")
+
+
+if __name__ == "__main__":
+    main()
