@@ -4,8 +4,8 @@ The per-example host work of `transforms.make_example` is dominated by two loops
 thousands of points: marking the voxels that points fall in (V_D, and the surface-voxel targets)
 and generating the surface samples of the hand and object meshes. In numpy each is a chain of
 whole-array passes (index arithmetic, clipping, a scatter, bit packing; per-edge repeats and
-per-face-group GEMMs), which cost ~3 ms per example at the paper grid. Written as one pass per
-point they cost ~0.45 ms. The arithmetic is the numpy one (float32, same operation order where
+per-face-group GEMMs): ~3.3 ms per example at the paper grid, as one pass per point ~0.44 ms
+(benchmarks/data.py, V_D + surface-target rows, before / after; benchmarks/README.md). The arithmetic is the numpy one (float32, same operation order where
 it matters), so the results are the numpy reference's (tests/data/test_raster.py), and the
 output is written bit-packed directly (big-endian along z, as `np.packbits(axis=-1)`).
 
@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import numba
 import numpy as np
+
+from sgf_jax.geometry.voxels import packed_size
 
 _JIT = dict(nogil=True, cache=True)
 
@@ -110,7 +112,7 @@ def _surface_samples(verts, edges, faces, face_edges, spacing, max_steps):
 
 def packed_grid(grid: int) -> np.ndarray:
     """An empty bit-packed occupancy grid (grid, grid, ceil(grid / 8)) uint8."""
-    return np.zeros((grid, grid, (grid + 7) // 8), np.uint8)
+    return np.zeros((grid, grid, packed_size(grid)), np.uint8)
 
 
 def occupancy_affine(q, M, b, grid: int, half: bool = False):
