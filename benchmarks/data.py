@@ -115,8 +115,8 @@ def main(argv=None):
             rng = np.random.default_rng(0)
             print(f"grid {G}/{G // 2}:")
             chain_ms = per_example_ms(lambda i: tf(frames[i], rng), n, args.repeats)
-            row(f"(a) generation + transform (= a0 + this)", gen_ms + chain_ms)
-            row(f"    transform from a frame (crop + example)", chain_ms)
+            row("(a) generation + transform (= a0 + this)", gen_ms + chain_ms)
+            row("    transform from a frame (crop + example)", chain_ms)
             read_ms = per_example_ms(lambda i: shard_src[i], n, args.repeats)
             base_ms = per_example_ms(lambda i: baseline_example(
                 crops[i], cfg, src.hand_faces, src.obj_faces, rng), n, args.repeats)

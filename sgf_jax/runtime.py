@@ -2,8 +2,8 @@
 
 jaxlib 0.10 sends CPU convolutions and dots to YNNPACK by default (a `ynn_fusion` in the compiled
 HLO). For the voxel CNNs' stacked 2D convolutions that is the slow choice on x86: with YNNPACK
-off they run on XLA's Eigen kernels, and the PoseNet fwd+bwd step at 88^3 is 1.5x faster, VoxelNet's
-1.5x (benchmarks/networks.py, figures in benchmarks/README.md). `configure_xla_cpu()` appends
+off they run on XLA's Eigen kernels, and the PoseNet fwd+bwd step at 88^3 is 1.64x faster, VoxelNet's
+at 44^3 1.56x (benchmarks/xla_cpu_flags.py, figures in benchmarks/README.md). `configure_xla_cpu()` appends
 
     --xla_cpu_experimental_ynn_fusion_type=
 

@@ -107,8 +107,8 @@ class TransformOp(grain.RandomMapTransform):
     """The transform chain as a grain random map (module level, so worker processes can unpickle it).
 
     Every output has one structure, so that grain can batch examples inside the worker processes
-    (one shared-memory transfer per batch instead of one pickled dict per example: ~2 ms of CPU
-    per example otherwise): a skipped frame becomes `blank` with `_skipped` = 1 and its reason
+    (one shared-memory transfer per batch instead of one pickled dict per example: with 2 workers
+    the 2-core machine went from ~500 to ~1,230 examples/s at 88/44, benchmarks/data.py (d)): a skipped frame becomes `blank` with `_skipped` = 1 and its reason
     (utf-8 bytes); the consumer (BatchIterator) drops and counts those rows.
     """
 
@@ -219,8 +219,8 @@ class BatchIterator:
     def _read_chunk(self) -> None:
         state = self._it.get_state()
         chunk = next(self._it)  # StopIteration at the end of the last epoch
-        # plain ndarray views (a worker's batch arrives in shared memory, as grain's
-        # SharedMemoryArray, whose Python-level __getitem__ costs ~50 us a call)
+        # plain ndarray views (a worker's batch arrives in shared memory as grain's
+        # SharedMemoryArray, whose indexing goes through a Python-level __getitem__)
         self._chunk = {k: np.asarray(v) for k, v in chunk.items()}
         self._row, self._chunk_state = 0, state
 

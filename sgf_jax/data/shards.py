@@ -87,7 +87,7 @@ class ShardWriter:
             self._close_writer()
             # group_size:1 = every record its own chunk: fast random access for the sampler;
             # uncompressed: the int16 points and float meshes do not compress (same file size), and
-            # decompressing cost 3x the read.
+            # read + decode fell from 0.34 to 0.085 ms per record (benchmarks/data.py).
             self._writer = self._writer_cls(str(self.out / self.names[shard]), "group_size:1,uncompressed")
         self._writer.write(serialize(record))
         self.count += 1

@@ -7,7 +7,7 @@ through faster primitives. ``impl``:
                X folded into the batch, one 2D (ky, kz) convolution; 1^3 kernels are a plain matmul.
                Gradients by autodiff (again 2D convolutions). On XLA:CPU's Eigen kernels, which
                sgf_jax selects (sgf_jax/runtime.py), this beat every custom form tried, incl. an
-               FFT kernel gradient for the 7^3 front conv (361 vs 210 ms at 88^3).
+               FFT kernel gradient for the 7^3 front conv (fwd+bwd 425 vs 213 ms at 88^3, benchmarks/conv3d.py).
   'auto'       'stacked2d' on CPU, 'xla' elsewhere, chosen at lowering time by
                lax.platform_dependent, so a function exported for several platforms (jax.export)
                runs the right lowering on each.

@@ -151,8 +151,9 @@ class MultiHeadAttention(nn.Module):
         b, n, d = x.shape
         h = self.num_heads
         dense = lambda name: nn.Dense(d, kernel_init=dense_init, dtype=self.dtype, name=name)
-        # heads-major (B, h, N, c): both attention matmuls are plain batched GEMMs (on XLA:CPU 2x
-        # faster fwd+bwd at N = 3340 than contracting a (B, N, h, c) layout in place)
+        # heads-major (B, h, N, c): both attention matmuls are plain batched GEMMs (on XLA:CPU 2.3x
+        # faster fwd+bwd at N = 3340 than contracting a (B, N, h, c) layout in place:
+        # benchmarks/attention.py)
         q, k, v = (dense(nm)(x).reshape(b, n, h, d // h).transpose(0, 2, 1, 3)
                    for nm in ("query", "key", "value"))
         logits = jnp.einsum("bhqc,bhkc->bhqk", q, k) / np.sqrt(d // h).astype(np.float32)
