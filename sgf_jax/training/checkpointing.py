@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import re
 import shutil
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -134,8 +135,12 @@ def restore_raw(workdir: str | Path, step: int | None = None) -> tuple[int, dict
                 meta = manager.restore(s, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
                 item_meta = manager.item_metadata(s)["state"]
                 target = jax.tree.map(_numpy_restore_arg, item_meta)
-                state = manager.restore(s, args=ocp.args.Composite(
-                    state=ocp.args.PyTreeRestore(restore_args=target)))["state"]
+                with warnings.catch_warnings():
+                    # Restoring to numpy places nothing on devices, so no topology can mismatch;
+                    # orbax (with jax >= 0.11) still warns that no sharding was given.
+                    warnings.filterwarnings("ignore", message="Sharding info not provided")
+                    state = manager.restore(s, args=ocp.args.Composite(
+                        state=ocp.args.PyTreeRestore(restore_args=target)))["state"]
                 return s, dict(meta), state
             except Exception as err:  # noqa: BLE001
                 errors.append(f"step {s}: {type(err).__name__}: {err}")
