@@ -36,6 +36,9 @@ class GraFormerConfig:
     use_gcn: False turns every ChebConv into a per-node Linear (the paper's "w/o GCN").
     use_transformer: False drops the GraAttention blocks (the paper's "w/o Transformer").
     graph_impl: graph_ops form ('auto', 'gather', 'segment_sum', 'sorted_segment', 'dense').
+    attention_block: graphs with more nodes than this run attention in blocks of this many query
+      rows, each block's scores recomputed in the backward pass (attention_core): memory
+      O(B h block N) instead of O(B h N^2), for one more attention forward of compute. 0: never.
     """
     in_features: int = 1715
     out_features: int = 3
@@ -50,6 +53,7 @@ class GraFormerConfig:
     use_gcn: bool = True
     use_transformer: bool = True
     graph_impl: str = "auto"
+    attention_block: int = 1024
     dtype: str = "float32"
 
     def __post_init__(self):
@@ -59,6 +63,8 @@ class GraFormerConfig:
         if self.hidden % self.num_heads:
             raise ValueError(f"GraFormerConfig.hidden={self.hidden} must be divisible by "
                              f"num_heads={self.num_heads}")
+        if self.attention_block < 0:
+            raise ValueError(f"GraFormerConfig.attention_block must be >= 0, got {self.attention_block}")
         if self.cheb_k < 0:
             raise ValueError(f"GraFormerConfig.cheb_k must be >= 0, got {self.cheb_k}")
         compute_dtype(self.dtype)
@@ -140,11 +146,63 @@ class LayerNorm(nn.Module):
         return (gamma * (x32 - mean) / (std + self.eps) + beta).astype(x.dtype)
 
 
+DROPOUT_BITS = 16  # attention-dropout masks come from 16-bit random integers (rate exact to 2^-16)
+
+
+def _dropout_rows(probs, rate: float, key):
+    """Inverted dropout of attention probabilities from uint16 random bits (half the memory of the
+    uint32 bits behind flax's Dropout; the mask is the same function of `key` wherever it is redrawn)."""
+    threshold = int(round(rate * (1 << DROPOUT_BITS)))
+    if threshold == 0:
+        return probs
+    keep = jax.random.bits(key, probs.shape, jnp.uint16) >= threshold
+    scale = (1 << DROPOUT_BITS) / ((1 << DROPOUT_BITS) - threshold)
+    return jnp.where(keep, probs * jnp.asarray(scale, probs.dtype), jnp.zeros((), probs.dtype))
+
+
+def attention_core(q, k, v, *, dropout: float = 0.0, key=None, block: int = 0):
+    """softmax(q k^T / sqrt(c)) v per head, with dropout on the probabilities;  q, k, v (B, h, N, c).
+
+    The scores are softmaxed in float32 and used in q's dtype. With block > 0 and N > block, the
+    query rows go in blocks of `block` (the last zero-padded) through lax.map, each block under
+    jax.checkpoint: its (B, h, block, N) scores, probabilities and dropout mask exist only while
+    the block is computed, forward and again in the backward, never all N^2 at once. Block i's
+    mask is drawn from fold_in(key, i) (unblocked: from key), so it is redrawn identically in the backward. Values and
+    gradients equal the unblocked computation's (without dropout; tests/models/test_graformer.py).
+    dropout > 0 needs `key`; dropout = 0 is the deterministic (eval) computation.
+    """
+    b, h, n, c = q.shape
+    scale = np.float32(1.0 / np.sqrt(c))
+
+    def rows(qb, kb):
+        logits = jnp.einsum("bhqc,bhkc->bhqk", qb, k).astype(jnp.float32) * scale
+        probs = jax.nn.softmax(logits, axis=-1).astype(q.dtype)
+        if dropout > 0:
+            probs = _dropout_rows(probs, dropout, kb)
+        return jnp.einsum("bhqk,bhkc->bhqc", probs, v)
+
+    if dropout > 0 and key is None:
+        raise ValueError("attention_core: dropout > 0 needs a PRNG key")
+    if key is None:
+        key = jax.random.PRNGKey(0)  # unused (no dropout); keeps one code path
+    if block <= 0 or n <= block:
+        return rows(q, key)
+    nb = -(-n // block)
+    qp = jnp.pad(q, ((0, 0), (0, 0), (0, nb * block - n), (0, 0)))
+    qp = qp.reshape(b, h, nb, block, c).transpose(2, 0, 1, 3, 4)  # (nb, B, h, block, c)
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(nb))
+    out = jax.lax.map(lambda a: jax.checkpoint(rows, prevent_cse=False)(*a), (qp, keys))
+    return out.transpose(1, 2, 0, 3, 4).reshape(b, h, nb * block, c)[:, :, :n]
+
+
 class MultiHeadAttention(nn.Module):
-    """Full self-attention over the nodes: Q/K/V/out Linear with bias;  (B, N, d) -> (B, N, d)."""
+    """Full self-attention over the nodes: Q/K/V/out Linear with bias;  (B, N, d) -> (B, N, d).
+
+    The attention itself is attention_core (blocked over query rows when N > block)."""
     num_heads: int
     attn_dropout: float = 0.1
     dtype: Any = jnp.float32
+    block: int = 0
 
     @nn.compact
     def __call__(self, x, deterministic: bool):
@@ -156,11 +214,10 @@ class MultiHeadAttention(nn.Module):
         # benchmarks/attention.py)
         q, k, v = (dense(nm)(x).reshape(b, n, h, d // h).transpose(0, 2, 1, 3)
                    for nm in ("query", "key", "value"))
-        logits = jnp.einsum("bhqc,bhkc->bhqk", q, k) / np.sqrt(d // h).astype(np.float32)
-        probs = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(self.dtype)  # (B,h,N,N)
-        probs = nn.Dropout(self.attn_dropout)(probs, deterministic=deterministic)
-        out = jnp.einsum("bhqk,bhkc->bhqc", probs, v).transpose(0, 2, 1, 3).reshape(b, n, d)
-        return dense("out")(out)
+        rate = 0.0 if deterministic else float(self.attn_dropout)
+        key = self.make_rng("dropout") if rate > 0 else None
+        out = attention_core(q, k, v, dropout=rate, key=key, block=self.block)
+        return dense("out")(out.transpose(0, 2, 1, 3).reshape(b, n, d))
 
 
 class GraphNet(nn.Module):
@@ -201,7 +258,7 @@ class GraAttention(nn.Module):
     @nn.compact
     def __call__(self, x, deterministic: bool):
         cfg, dt = self.cfg, compute_dtype(self.cfg.dtype)
-        h = MultiHeadAttention(cfg.num_heads, cfg.attn_dropout, dt, name="attention")(
+        h = MultiHeadAttention(cfg.num_heads, cfg.attn_dropout, dt, cfg.attention_block, name="attention")(
             LayerNorm(name="norm1")(x), deterministic)
         x = x + nn.Dropout(cfg.dropout)(h, deterministic=deterministic)
         h = GraphNet(self.graph, cfg.graphnet_adjacency, cfg.graph_impl, dt, name="graphnet")(

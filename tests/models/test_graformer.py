@@ -8,7 +8,7 @@ import pytest
 
 from sgf_jax.geometry.graph import MeshGraph, mesh_graph
 from sgf_jax.geometry.icosphere import icosphere
-from sgf_jax.models.graformer import GraFormer, GraFormerConfig, LayerNorm
+from sgf_jax.models.graformer import GraFormer, GraFormerConfig, LayerNorm, attention_core
 
 TINY = GraFormerConfig(in_features=6, hidden=16, num_layers=1, num_heads=2)
 
@@ -87,3 +87,62 @@ def test_bad_input_shape_and_settings():
         GraFormer(TINY, g).init(jax.random.PRNGKey(0), jnp.zeros((1, g.num_nodes + 1, 6)))
     with pytest.raises(ValueError, match="graphnet_adjacency"):
         GraFormerConfig(graphnet_adjacency="dense")
+
+
+def _qkv(shape, seed=0):
+    return [jax.random.normal(k, shape) for k in jax.random.split(jax.random.PRNGKey(seed), 3)]
+
+
+def test_blocked_attention_equals_unblocked_values_and_gradients():
+    q, k, v = _qkv((2, 2, 37, 8))  # 37 rows: blocks of 8 with a zero-padded last block
+    loss = lambda block: (lambda q, k, v: jnp.sum(jnp.sin(attention_core(q, k, v, block=block))))
+    ref = attention_core(q, k, v)
+    ref_softmax = jnp.einsum("bhqk,bhkc->bhqc", jax.nn.softmax(
+        jnp.einsum("bhqc,bhkc->bhqk", q, k) / np.sqrt(8), axis=-1), v)
+    np.testing.assert_allclose(ref, ref_softmax, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(attention_core(q, k, v, block=8), ref, rtol=1e-5, atol=1e-6)
+    g0 = jax.jit(jax.grad(loss(0), argnums=(0, 1, 2)))(q, k, v)
+    g1 = jax.jit(jax.grad(loss(8), argnums=(0, 1, 2)))(q, k, v)
+    for a, b in zip(g0, g1):
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
+
+
+def test_blocked_attention_dropout_is_per_block_redrawable_and_unbiased():
+    q, k, v = _qkv((2, 2, 32, 8), seed=1)
+    key = jax.random.PRNGKey(7)
+    blocked = lambda q, k, v: attention_core(q, k, v, dropout=0.25, key=key, block=8)
+
+    def by_hand(q, k, v):  # each block as an unblocked call with the block's key
+        return jnp.concatenate([attention_core(q[:, :, 8 * i:8 * (i + 1)], k, v, dropout=0.25,
+                                               key=jax.random.fold_in(key, i)) for i in range(4)], 2)
+
+    np.testing.assert_allclose(blocked(q, k, v), by_hand(q, k, v), rtol=1e-5, atol=1e-6)
+    loss = lambda f: (lambda q, k, v: jnp.sum(jnp.sin(f(q, k, v))))
+    for a, b in zip(jax.grad(loss(by_hand), argnums=(0, 1, 2))(q, k, v),
+                    jax.jit(jax.grad(loss(blocked), argnums=(0, 1, 2)))(q, k, v)):
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
+    # with v = 1 each output is the sum of the kept, rescaled probabilities: 1 on average
+    rows = attention_core(*_qkv((4, 4, 256, 8), seed=2)[:2], jnp.ones((4, 4, 256, 8)), dropout=0.25,
+                          key=key, block=64)[..., 0]
+    assert abs(float(rows.mean()) - 1.0) < 0.02 and float(rows.std()) > 0.05
+    with pytest.raises(ValueError, match="needs a PRNG key"):
+        attention_core(q, k, v, dropout=0.1)
+
+
+def test_graformer_blocked_attention_matches_unblocked():
+    g = ico_graph(2)  # 162 nodes; block 64 -> 3 blocks
+    cfg = dataclasses.replace(TINY, num_layers=2, attention_block=0)
+    x = jax.random.normal(jax.random.PRNGKey(1), (2, g.num_nodes, cfg.in_features))
+    plain, blocked = GraFormer(cfg, g), GraFormer(dataclasses.replace(cfg, attention_block=64), g)
+    variables = plain.init(jax.random.PRNGKey(0), x)
+    loss = lambda m: (lambda v: jnp.sum(jnp.sin(m.apply(v, x))))
+    (l0, g0), (l1, g1) = (jax.jit(jax.value_and_grad(loss(m)))(variables) for m in (plain, blocked))
+    np.testing.assert_allclose(l1, l0, rtol=1e-5)
+    scale = max(float(jnp.abs(a).max()) for a in jax.tree.leaves(g0))  # some leaves are ~0 (noise)
+    for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1)):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * scale)
+    # training mode (dropout) runs blocked and gives finite, non-zero attention gradients
+    train = lambda v: jnp.sum(blocked.apply(v, x, train=True, rngs={"dropout": jax.random.PRNGKey(3)}) ** 2)
+    gt = jax.jit(jax.grad(train))(variables)
+    att = gt["params"]["attention0"]["attention"]["query"]["kernel"]
+    assert bool(jnp.isfinite(att).all()) and float(jnp.abs(att).sum()) > 0
