@@ -7,10 +7,11 @@ float32 and bfloat16: examples/s, peak device memory and model FLOP utilisation 
 Each (stage, dtype) runs benchmarks/train_step.py in its own process (so each peak-memory figure
 is that step's own), with conv_impl 'auto' (cuDNN's native 3D convolution on GPU) and the paper
 config (configs/synth.py:paper: 88^3 / 44^3 grids, batch 32). FLOPs per step are XLA's count
-(compiled.cost_analysis()), so MFU = FLOPs / step time / the chip's dense peak at that dtype
+(of the step as lowered, without the blocked attention's recompute: benchmarks/train_step.py), so MFU = FLOPs / step time / the chip's dense peak at that dtype
 (float32 against the TF32 tensor-core peak, which XLA uses for float32 convolutions and matmuls
-by default on Ampere and later; the plain FP32 peak is printed too). A per-process timeout keeps
-the whole run inside a 15-minute device budget.
+by default on Ampere and later; the plain FP32 peak is printed too). A per-process timeout and a
+total --budget keep the whole run inside one 10-minute device call (bfloat16 runs first).
+On a lent machine whose image lacks packages, run it through benchmarks/gpu_run.sh.
 """
 from __future__ import annotations
 
@@ -48,21 +49,30 @@ def main(argv=None) -> int:
     p.add_argument("--peak-tflops", type=float, default=0.0,
                    help="override the chip's dense peak (TFLOP/s) used for every dtype")
     p.add_argument("--timeout", type=int, default=170, help="seconds per (stage, dtype) process")
+    p.add_argument("--budget", type=int, default=520,
+                   help="seconds for all processes together: a process gets at most what is left, and "
+                        "none starts with under 30 s left (a device call may run 600 s)")
     args = p.parse_args(argv)
     here = os.path.dirname(os.path.abspath(__file__))
     if os.path.exists(args.out):
         os.remove(args.out)
     t_all = time.time()
-    for stage in args.stages.split(","):
-        for dtype in args.dtypes.split(","):
+    # dtype-major: both stages in bfloat16 (the goal's figure) before either in float32
+    for dtype in args.dtypes.split(","):
+        for stage in args.stages.split(","):
+            left = args.budget - (time.time() - t_all)
+            if left < 30:
+                print(f"  {stage} {dtype}: not started, {left:.0f} s of the --budget left", flush=True)
+                continue
             cmd = [sys.executable, os.path.join(here, "train_step.py"), "--config", args.config,
                    "--stages", stage, "--impls", "auto", "--dtype", dtype, "--steps", str(args.steps),
                    "--json", args.out] + (["--batch", str(args.batch)] if args.batch else [])
             print("$", " ".join(cmd), flush=True)
+            timeout = min(args.timeout, left)
             try:
-                subprocess.run(cmd, check=False, timeout=args.timeout, cwd=os.path.dirname(here))
+                subprocess.run(cmd, check=False, timeout=timeout, cwd=os.path.dirname(here))
             except subprocess.TimeoutExpired:
-                print(f"  {stage} {dtype}: over {args.timeout} s, skipped", flush=True)
+                print(f"  {stage} {dtype}: over {timeout:.0f} s, stopped", flush=True)
     rows = []
     if os.path.exists(args.out):
         with open(args.out) as f:

@@ -10,11 +10,13 @@ Builds the real task (HandObjectTask on the config's source), one example batch 
 Reports the median step seconds, examples/s, the ratio against the first impl of --impls measured
 in this run, XLA's memory analysis of the compiled step (arguments + outputs + temporaries,
 i.e. its peak working set; aliased/donated buffers counted once), the device's own peak where the
-backend reports it (GPU), and the process's peak RSS so far.
+backend reports it (GPU), the process's peak RSS so far, and XLA's FLOP count of the step as lowered
+(for a blocked attention, of the step lowered without blocking: model FLOPs, no recompute).
 """
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import resource
@@ -55,6 +57,15 @@ def rss_peak() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024.0  # Linux: KiB
 
 
+def _flops(staged) -> float | None:
+    try:
+        cost = staged.cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        return float(cost.get("flops", 0.0)) or None
+    except Exception:  # noqa: BLE001 - not every backend implements it
+        return None
+
+
 def measure(config, stage: str, batch: int, steps: int) -> dict:
     """Build, compile and time ``steps`` train steps of ``stage``; returns the figures."""
     task = build_task(config)
@@ -66,15 +77,17 @@ def measure(config, stage: str, batch: int, steps: int) -> dict:
     state = jax.jit(lambda v, r: create_state(v, tx, task.trained_modules(stage), r))(variables, rng)
     step_fn = step_lib.compile_train_step(task, tx, stage, sharding, state, example)
     t = time.perf_counter()
-    compiled = step_fn.lower(state, example).compile()
+    lowered = step_fn.lower(state, example)
+    compiled = lowered.compile()
     compile_s = time.perf_counter() - t
-    flops = None
-    try:
-        cost = compiled.cost_analysis()
-        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-        flops = float(cost.get("flops", 0.0)) or None
-    except Exception:  # noqa: BLE001
-        pass
+    # Model FLOPs: XLA's count of the step as lowered (before optimisation). The blocked attention
+    # (model.graformer.attention_block) recomputes each block in the backward and runs in a loop,
+    # whose body XLA's count sees once: so count the same step lowered without blocking.
+    flops = _flops(lowered)
+    if stage == "shape" and int(config.model.graformer.get("attention_block", 0)) > 0:
+        flat = config_lib.apply_overrides(copy.deepcopy(config), ["model.graformer.attention_block=0"])
+        flops = _flops(step_lib.compile_train_step(build_task(flat), tx, stage, sharding, state, example)
+                       .lower(state, example))
     state, metrics = compiled(state, example)  # warm-up (first-run allocations)
     jax.block_until_ready(metrics)
     times = []
