@@ -3,6 +3,7 @@
     python benchmarks/train_step.py                                   # tiny config, both stages
     python benchmarks/train_step.py --config configs/synth.py:paper --batch 1 --impls stacked2d
     python benchmarks/train_step.py --config configs/synth.py:paper --batch 1 --impls xla,stacked2d --xla-steps 1
+    python benchmarks/train_step.py --config configs/synth.py:paper --batch 32 --stages shape --impls xla --compile-only
 
 Builds the real task (HandObjectTask on the config's source), one example batch repeated to
 --batch, the TrainState of each stage, and the jitted, donated step the training loop runs
@@ -66,8 +67,11 @@ def _flops(staged) -> float | None:
         return None
 
 
-def measure(config, stage: str, batch: int, steps: int) -> dict:
-    """Build, compile and time ``steps`` train steps of ``stage``; returns the figures."""
+def measure(config, stage: str, batch: int, steps: int, compile_only: bool = False) -> dict:
+    """Build, compile and time ``steps`` train steps of ``stage``; returns the figures.
+
+    compile_only: stop after compiling (memory analysis and FLOPs, no step is run: for a batch
+    whose step would not fit this machine)."""
     task = build_task(config)
     sharding = sharding_lib.Sharding.create()
     example = sharding.global_batch(task.example_batch(batch))
@@ -88,6 +92,9 @@ def measure(config, stage: str, batch: int, steps: int) -> dict:
         flat = config_lib.apply_overrides(copy.deepcopy(config), ["model.graformer.attention_block=0"])
         flops = _flops(step_lib.compile_train_step(build_task(flat), tx, stage, sharding, state, example)
                        .lower(state, example))
+    if compile_only:
+        return {"compile_s": compile_s, "step_s": None, "steps": 0, "xla_bytes": compiled_memory(compiled),
+                "device_peak": None, "rss": rss_peak(), "flops": flops, "loss": None}
     state, metrics = compiled(state, example)  # warm-up (first-run allocations)
     jax.block_until_ready(metrics)
     times = []
@@ -114,6 +121,8 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=3)
     p.add_argument("--xla-steps", type=int, default=1, help="timed steps of the native-XLA baseline")
     p.add_argument("--json", default="", help="append one JSON line per measurement to this file")
+    p.add_argument("--compile-only", action="store_true",
+                   help="compile and report XLA's memory analysis and FLOPs; run no step")
     p.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. model.posenet.width=1.0")
     args = p.parse_args(argv)
     print(f"jax {jax.__version__} on {jax.device_count()} x {jax.devices()[0].device_kind}, "
@@ -128,12 +137,17 @@ def main(argv=None) -> None:
             batch = args.batch or config.data.batch_size
             if args.batch:
                 config = config_lib.apply_overrides(config, [f"data.batch_size={batch}"])
-            r = measure(config, stage, batch, args.xla_steps if impl == "xla" else args.steps)
+            r = measure(config, stage, batch, args.xla_steps if impl == "xla" else args.steps,
+                        args.compile_only)
+            gflop = f" {r['flops'] / 1e9:.0f} GFLOP/step" if r["flops"] else ""
+            if args.compile_only:
+                print(f"{stage:5s} {impl:10s} b{batch:<3d} {config.model.dtype:8s} compile {r['compile_s']:6.1f} s  "
+                      f"xla-peak {_gib(r['xla_bytes'] or 0)} (temporaries + arguments + outputs){gflop}", flush=True)
+                continue
             base = base or r["step_s"]
             mem = " ".join(f"{k} {_gib(r[key])}" for k, key in
                            (("xla-peak", "xla_bytes"), ("device-peak", "device_peak"), ("rss", "rss"))
                            if r[key] is not None)
-            gflop = f" {r['flops'] / 1e9:.0f} GFLOP/step" if r["flops"] else ""
             print(f"{stage:5s} {impl:10s} b{batch:<3d} compile {r['compile_s']:6.1f} s  step median "
                   f"{r['step_s']:7.3f} s ({r['steps']} steps)  {batch / r['step_s']:7.2f} ex/s  "
                   f"{base / r['step_s']:5.2f}x vs {args.impls.split(',')[0]}  {mem}{gflop}  "

@@ -164,11 +164,12 @@ def attention_core(q, k, v, *, dropout: float = 0.0, key=None, block: int = 0):
     """softmax(q k^T / sqrt(c)) v per head, with dropout on the probabilities;  q, k, v (B, h, N, c).
 
     The scores are softmaxed in float32 and used in q's dtype. With block > 0 and N > block, the
-    query rows go in blocks of `block` (the last zero-padded) through lax.map, each block under
-    jax.checkpoint: its (B, h, block, N) scores, probabilities and dropout mask exist only while
-    the block is computed, forward and again in the backward, never all N^2 at once. Block i's
-    mask is drawn from fold_in(key, i) (unblocked: from key), so it is redrawn identically in the backward. Values and
-    gradients equal the unblocked computation's (without dropout; tests/models/test_graformer.py).
+    query rows go in ceil(N / block) equal blocks (rows rounded up to a multiple of 8, the last
+    block zero-padded) through lax.map, each block under jax.checkpoint: its (B, h, rows, N)
+    scores, probabilities and dropout mask exist only while the block is computed, forward and
+    again in the backward, never all N^2 at once. Block i's mask is drawn from fold_in(key, i)
+    (unblocked: from key), so it is redrawn identically in the backward. Values and gradients
+    equal the unblocked computation's (without dropout; tests/models/test_graformer.py).
     dropout > 0 needs `key`; dropout = 0 is the deterministic (eval) computation.
     """
     b, h, n, c = q.shape
@@ -188,6 +189,8 @@ def attention_core(q, k, v, *, dropout: float = 0.0, key=None, block: int = 0):
     if block <= 0 or n <= block:
         return rows(q, key)
     nb = -(-n // block)
+    block = -(-n // nb)  # the fewest blocks of at most `block` rows, as even as possible
+    block += -block % 8
     qp = jnp.pad(q, ((0, 0), (0, 0), (0, nb * block - n), (0, 0)))
     qp = qp.reshape(b, h, nb, block, c).transpose(2, 0, 1, 3, 4)  # (nb, B, h, block, c)
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(nb))
