@@ -6,8 +6,10 @@
 #
 # Installs the carried wheels into /tmp/site (no index, no dependencies: the image has the rest),
 # puts them and the repository on PYTHONPATH (no `pip install -e .`: nothing can be fetched there),
-# prints the device and the package versions, then runs benchmarks/gpu_paper_step.py with any
-# extra arguments. The table, the JSON lines and the log land in $OUT (or /tmp).
+# points SGF_JAX_CACHE at the carried object registrations (else the first process would register
+# the 15 objects itself), prints the device and the package versions, then runs
+# benchmarks/gpu_paper_step.py with any extra arguments. The table, the JSON lines and the log
+# land in $OUT (or /tmp).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT_DIR="${OUT:-/tmp}"
@@ -18,6 +20,9 @@ if compgen -G ".whl/*.whl" > /dev/null; then
   export PYTHONPATH="$SITE:$PWD${PYTHONPATH:+:$PYTHONPATH}"
 else
   export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
+fi
+if [ -d .whl/cache/objects ] && [ -z "${SGF_JAX_CACHE:-}" ]; then
+  export SGF_JAX_CACHE="$PWD/.whl/cache"
 fi
 export PYTHONUNBUFFERED=1
 command -v nvidia-smi > /dev/null && nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
