@@ -8,8 +8,9 @@ Each (stage, dtype) runs benchmarks/train_step.py in its own process (so each pe
 is that step's own), with conv_impl 'auto' (cuDNN's native 3D convolution on GPU) and the paper
 config (configs/synth.py:paper: 88^3 / 44^3 grids, batch 32). FLOPs per step are XLA's count of
 the step as lowered, without the blocked attention's recompute (benchmarks/train_step.py), so
-MFU = FLOPs / step time / the chip's dense peak at that dtype (float32 against the TF32 tensor-core peak, which XLA uses for float32 convolutions and matmuls
-by default on Ampere and later; the plain FP32 peak is printed too). A per-process timeout and a
+MFU = FLOPs / step time / the chip's dense peak at that dtype (float32 against the TF32
+tensor-core peak, which XLA uses for float32 convolutions and matmuls by default on Ampere and
+later; the plain FP32 peak is printed too). A per-process timeout and a
 total --budget keep the whole run inside one 10-minute device call (bfloat16 runs first).
 On a lent machine whose image lacks packages, run it through benchmarks/gpu_run.sh.
 """
