@@ -175,7 +175,7 @@ def attention_core(q, k, v, *, dropout: float = 0.0, key=None, block: int = 0):
     b, h, n, c = q.shape
     scale = np.float32(1.0 / np.sqrt(c))
 
-    def rows(qb, kb):
+    def rows(qb, kb=None):
         logits = jnp.einsum("bhqc,bhkc->bhqk", qb, k).astype(jnp.float32) * scale
         probs = jax.nn.softmax(logits, axis=-1).astype(q.dtype)
         if dropout > 0:
@@ -184,8 +184,6 @@ def attention_core(q, k, v, *, dropout: float = 0.0, key=None, block: int = 0):
 
     if dropout > 0 and key is None:
         raise ValueError("attention_core: dropout > 0 needs a PRNG key")
-    if key is None:
-        key = jax.random.PRNGKey(0)  # unused (no dropout); keeps one code path
     if block <= 0 or n <= block:
         return rows(q, key)
     nb = -(-n // block)
@@ -193,8 +191,8 @@ def attention_core(q, k, v, *, dropout: float = 0.0, key=None, block: int = 0):
     block += -block % 8
     qp = jnp.pad(q, ((0, 0), (0, 0), (0, nb * block - n), (0, 0)))
     qp = qp.reshape(b, h, nb, block, c).transpose(2, 0, 1, 3, 4)  # (nb, B, h, block, c)
-    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(nb))
-    out = jax.lax.map(lambda a: jax.checkpoint(rows, prevent_cse=False)(*a), (qp, keys))
+    xs = (qp,) if dropout == 0 else (qp, jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(nb)))
+    out = jax.lax.map(lambda a: jax.checkpoint(rows, prevent_cse=False)(*a), xs)
     return out.transpose(1, 2, 0, 3, 4).reshape(b, h, nb * block, c)[:, :, :n]
 
 
