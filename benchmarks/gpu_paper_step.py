@@ -1,7 +1,7 @@
 """GPU: the paper config's stage-1 (PoseNet) and stage-2 (VoxelNet + ShapeGraFormer) train steps in
 float32 and bfloat16: examples/s, peak device memory and model FLOP utilisation (issue 8 item 4).
 
-    python benchmarks/gpu_paper_step.py --out /tmp/gpu_step.jsonl          # about 5-8 minutes
+    python benchmarks/gpu_paper_step.py --out /tmp/gpu_step.jsonl          # at most --budget (520 s)
     python benchmarks/gpu_paper_step.py --batch 16 --steps 5 --peak-tflops 989
 
 Each (stage, dtype) runs benchmarks/train_step.py in its own process (so each peak-memory figure
