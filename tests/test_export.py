@@ -156,3 +156,67 @@ def test_hand_object_net_exports_with_a_symbolic_batch(tmp_path):
     assert m["platforms"] == ["cpu", "cuda"]
     art = artifact.load(str(tmp_path))  # deserialises and checks, no compile
     assert art.exported.in_avals[-2].shape[1:] == (8, 8, 8)  # inputs flatten by name: ..., vd_pose, vd_shape
+
+
+def test_export_from_a_trained_workdir_needs_no_dataset(tmp_path, monkeypatch, caplog):
+    """A short real run (spheres source, both stages) saves the model's meshes with its
+    checkpoints; `python -m sgf_jax.export` rebuilds the model from the checkpoint alone, so with
+    the data source unavailable it still writes an artifact, equal to the in-process model built
+    from the source. A checkpoint without assets (older sgf_jax) falls back to the source."""
+    import shutil
+
+    import jax.numpy as jnp
+    from sgf_jax import config as config_lib, export
+    from sgf_jax.data import sources
+    from sgf_jax.models.pipeline import make_infer
+    from sgf_jax.training import checkpointing, loop, task as task_lib
+
+    config = config_lib.load_config("configs/synth.py")
+    config_lib.apply_overrides(config, [
+        "data.source=spheres", "data.pose_grid=16", "data.shape_grid=8", "data.batch_size=2",
+        "data.num_train=8", "data.num_val=2", "model.posenet.width=0.25",
+        "model.voxelnet.width=0.25", "model.graformer.hidden=16", "model.graformer.num_layers=1",
+        "model.shape.fv_features=8", "model.shape.shape_features=8", "model.shape.refine=false",
+        "train.pose_steps=1", "train.shape_steps=1", "train.log_every=1",
+        "train.checkpoint_every=1", "eval.batch_size=2", "eval.num_batches=1",
+        "eval.baseline_batches=1", "train.compilation_cache="])
+    work = tmp_path / "run"
+    assert loop.train_and_evaluate(config, work)["status"] == "done"
+    task = task_lib.build_task(config)  # opens the source: the reference model and meshes
+    _, variables, assets = checkpointing.restore_model(work)
+    assert sorted(assets) == sorted(task.model_assets)
+    for k, v in task.model_assets.items():
+        np.testing.assert_array_equal(assets[k], v, err_msg=k)
+
+    def unavailable(*args, **kwargs):
+        raise FileNotFoundError("the dataset is not on this machine")
+
+    with monkeypatch.context() as m:
+        m.setattr(sources, "make_source", unavailable)
+        with pytest.raises(FileNotFoundError):
+            task_lib.build_task(config)
+        assert export.main(["--workdir", str(work), "--out", str(tmp_path / "art"),
+                            "--platforms", "cpu"]) == 0
+    art = artifact.load(str(tmp_path / "art"))
+    rng = np.random.default_rng(3)
+    vd_pose = (rng.random((2, 16, 16, 16)) < 0.2).astype(np.uint8)
+    vd_shape = (rng.random((2, 8, 8, 8)) < 0.2).astype(np.uint8)
+    center = np.array([[10.0, -5.0, 500.0], [0.0, 0.0, 650.0]], np.float32)
+    cube = np.array([200.0, 250.0], np.float32)
+    got = art(vd_pose, vd_shape, center, cube)
+    want = jax.jit(exporter.camera_function(make_infer(task.model)))(
+        exporter.flatten_variables(variables),
+        {"vd_pose": jnp.asarray(vd_pose), "vd_shape": jnp.asarray(vd_shape),
+         "center": jnp.asarray(center), "cube": jnp.asarray(cube)})
+    assert sorted(got) == sorted(want)
+    for k in got:
+        np.testing.assert_allclose(got[k], np.asarray(want[k]), atol=1e-3, err_msg=k)  # mm
+
+    for step_dir in (work / "checkpoints").iterdir():  # as written before assets were saved
+        shutil.rmtree(step_dir / "assets", ignore_errors=True)
+    assert checkpointing.restore_model(work)[2] is None
+    with caplog.at_level("WARNING", logger="sgf_jax.export"):
+        assert export.main(["--workdir", str(work), "--out", str(tmp_path / "art_old"),
+                            "--platforms", "cpu"]) == 0
+    assert "has no model assets" in caplog.text
+    assert artifact.load(str(tmp_path / "art_old")).manifest["params"] == art.manifest["params"]

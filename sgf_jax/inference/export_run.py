@@ -4,9 +4,15 @@
 the shape of sgf_jax.evaluate.runner.run (STYLE 12). The metrics describe the artifact and, with
 verify_batch > 0, the largest difference between the loaded artifact and the in-process model on
 a batch of the validation split (mm).
+
+The model is rebuilt from the checkpoint alone (its config and the model assets saved with it:
+template meshes, faces, joint regressor), so exporting needs no dataset on the machine; only
+verify_batch > 0 opens the validation split. Checkpoints written before assets were saved fall
+back to opening the configured data source for the meshes.
 """
 from __future__ import annotations
 
+import logging
 import os
 from typing import Any
 
@@ -15,15 +21,21 @@ import numpy as np
 
 from sgf_jax.inference import artifact, exporter
 
+log = logging.getLogger("sgf_jax.export")
 
-def spec_from_task(task, config, platforms=("cpu", "cuda")) -> exporter.ArtifactSpec:
+
+def artifact_spec(config, hand_faces, obj_faces, platforms=("cpu", "cuda")) -> exporter.ArtifactSpec:
     from sgf_jax.hands.joints import CANONICAL_NAMES
     return exporter.ArtifactSpec(
-        pose_grid=task.pose_grid, shape_grid=task.shape_grid, cube_mm=float(config.data.cube_mm),
-        hand_faces=task.hand_faces, obj_faces=task.obj_faces, config=config.to_dict(),
-        platforms=tuple(platforms),
+        pose_grid=int(config.data.pose_grid), shape_grid=int(config.data.shape_grid),
+        cube_mm=float(config.data.cube_mm), hand_faces=np.asarray(hand_faces),
+        obj_faces=np.asarray(obj_faces), config=config.to_dict(), platforms=tuple(platforms),
         extra={"joint_order": list(CANONICAL_NAMES), "hand_model": config.data.hand_model,
                "source": config.data.source})
+
+
+def spec_from_task(task, config, platforms=("cpu", "cuda")) -> exporter.ArtifactSpec:
+    return artifact_spec(config, task.hand_faces, task.obj_faces, platforms)
 
 
 def run(config, workdir: str, out_dir: str, step: int | None = None, platforms=("cpu", "cuda"),
@@ -32,11 +44,18 @@ def run(config, workdir: str, out_dir: str, step: int | None = None, platforms=(
     from sgf_jax.models.pipeline import make_infer
     from sgf_jax.training import checkpointing, task as task_lib
 
-    saved_config, variables = checkpointing.restore_for_inference(workdir, step)
+    saved_config, variables, assets = checkpointing.restore_model(workdir, step)
     config = config or saved_config
-    task = task_lib.build_task(config)
-    infer = make_infer(task.model)
-    manifest = exporter.export_artifact(out_dir, infer, variables, spec_from_task(task, config, platforms))
+    task = None
+    if assets is None:
+        log.warning("the checkpoint in %s has no model assets (written by an older sgf_jax): "
+                    "opening data source %r for the meshes", workdir, config.data.source)
+        task = task_lib.build_task(config)
+        assets = task.model_assets
+    model = task_lib.build_model(config, assets)
+    manifest = exporter.export_artifact(
+        out_dir, make_infer(model), variables,
+        artifact_spec(config, assets["hand_faces"], assets["obj_faces"], platforms))
     result: dict[str, Any] = {
         "out_dir": os.path.abspath(out_dir), "platforms": manifest["platforms"],
         "num_params": int(sum(int(np.prod(p["shape"])) for p in manifest["params"].values())),
@@ -44,12 +63,14 @@ def run(config, workdir: str, out_dir: str, step: int | None = None, platforms=(
         "bytes": {f["path"]: os.path.getsize(os.path.join(out_dir, f["path"])) for f in manifest["files"].values()},
     }
     if verify_batch > 0:
-        result["max_abs_diff_mm"] = verify(task, variables, out_dir, verify_batch)
+        task = task or task_lib.build_task(config)
+        result["max_abs_diff_mm"] = verify(task, variables, out_dir, verify_batch, model)
     return result
 
 
-def verify(task, variables, out_dir: str, batch: int) -> float:
-    """Largest |artifact - in-process| (mm) on `batch` validation examples."""
+def verify(task, variables, out_dir: str, batch: int, model=None) -> float:
+    """Largest |artifact - in-process| (mm) on `batch` validation examples (in-process: ``model``,
+    default the task's)."""
     import jax.numpy as jnp
     from sgf_jax.data.device import expand_batch
     from sgf_jax.geometry import voxels
@@ -60,7 +81,7 @@ def verify(task, variables, out_dir: str, batch: int) -> float:
     it.close()
     dev = expand_batch({k: jnp.asarray(v) for k, v in host.items() if np.asarray(v).dtype.kind in "biuf"},
                        task.pose_grid, task.shape_grid)
-    want = jax.jit(exporter.camera_function(make_infer(task.model)))(
+    want = jax.jit(exporter.camera_function(make_infer(model if model is not None else task.model)))(
         exporter.flatten_variables(variables),
         {"vd_pose": dev["vd_pose"][..., 0].astype(jnp.uint8), "vd_shape": dev["vd_shape"][..., 0].astype(jnp.uint8),
          "center": jnp.asarray(host["center"]), "cube": jnp.asarray(host["cube"])})

@@ -1,10 +1,12 @@
 """One orbax CheckpointManager per workdir: train state + grain iterator state + metadata (STYLE 6).
 
-Layout: ``WORKDIR/checkpoints/<step>/{state, data, meta}``. orbax writes each step into a
+Layout: ``WORKDIR/checkpoints/<step>/{state, data, meta, assets}``. orbax writes each step into a
 temporary directory and renames it when complete, so a killed save leaves only a
 ``*.orbax-checkpoint-tmp-*`` directory: it is never listed as a step, is reported and deleted
 when the manager opens. A step directory that still fails to restore is reported and the
-next older step is used. ``meta`` holds the stage that wrote it and the run's config (JSON).
+next older step is used. ``meta`` holds the stage that wrote it and the run's config (JSON);
+``assets`` the task's model assets (numpy arrays the model is built from besides the config, e.g.
+its template meshes), so that a checkpoint rebuilds its model without the dataset.
 """
 
 from __future__ import annotations
@@ -19,11 +21,13 @@ from typing import Any
 import grain
 import jax
 import ml_collections
+import numpy as np
 import orbax.checkpoint as ocp
 
 log = logging.getLogger(__name__)
 
 TMP_MARKER = ".orbax-checkpoint-tmp"
+ITEMS = ("state", "data", "meta", "assets")
 
 
 def checkpoint_dir(workdir: str | Path) -> Path:
@@ -50,8 +54,7 @@ class Checkpointer:
         options = ocp.CheckpointManagerOptions(
             max_to_keep=keep, create=True, cleanup_tmp_directories=True,
             enable_async_checkpointing=async_save)
-        self.manager = ocp.CheckpointManager(self.directory, options=options,
-                                             item_names=("state", "data", "meta"))
+        self.manager = ocp.CheckpointManager(self.directory, options=options, item_names=ITEMS)
 
     def steps(self) -> list[int]:
         return sorted(self.manager.all_steps())
@@ -60,10 +63,13 @@ class Checkpointer:
         steps = self.steps()
         return steps[-1] if steps else None
 
-    def save(self, step: int, state: Any, data_iter: Any, meta: dict) -> None:
+    def save(self, step: int, state: Any, data_iter: Any, meta: dict,
+             assets: dict | None = None) -> None:
         args = {"state": ocp.args.StandardSave(state), "meta": ocp.args.JsonSave(meta)}
         if data_iter is not None:
             args["data"] = grain.checkpoint.CheckpointSave(data_iter)
+        if assets:
+            args["assets"] = ocp.args.StandardSave({k: np.asarray(v) for k, v in assets.items()})
         self.manager.save(step, args=ocp.args.Composite(**args), force=True)
 
     def wait(self) -> None:
@@ -117,15 +123,22 @@ class Checkpointer:
         self.manager.close()
 
 
-def restore_raw(workdir: str | Path, step: int | None = None) -> tuple[int, dict, dict]:
-    """(step, meta, state as nested dicts of numpy arrays) of a workdir's latest good checkpoint."""
+def restore_raw(workdir: str | Path, step: int | None = None
+                ) -> tuple[int, dict, dict, dict | None]:
+    """(step, meta, state as nested dicts of numpy arrays, model assets or None for checkpoints
+    written without them) of a workdir's latest good checkpoint (or ``step``)."""
     directory = checkpoint_dir(workdir)
     if not directory.is_dir():
         raise FileNotFoundError(f"no checkpoints in {directory} (train first: python -m sgf_jax.train "
                                 f"--workdir {workdir})")
     options = ocp.CheckpointManagerOptions(read_only=True)
-    with ocp.CheckpointManager(directory, options=options,
-                               item_names=("state", "data", "meta")) as manager:
+    # Handlers up front: without them item_metadata() is None for items not yet restored, and a
+    # restore without numpy restore_args looks for the saving run's devices (fails for a
+    # checkpoint written by several processes when read by one).
+    handlers = {"state": ocp.PyTreeCheckpointHandler(), "meta": ocp.JsonCheckpointHandler(),
+                "assets": ocp.PyTreeCheckpointHandler()}
+    with ocp.CheckpointManager(directory, options=options, item_names=ITEMS,
+                               item_handlers=handlers) as manager:
         steps = sorted(manager.all_steps()) if step is None else [step]
         if not steps:
             raise FileNotFoundError(f"{directory} holds no finished checkpoint")
@@ -133,22 +146,27 @@ def restore_raw(workdir: str | Path, step: int | None = None) -> tuple[int, dict
         for s in reversed(steps):
             try:
                 meta = manager.restore(s, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-                item_meta = manager.item_metadata(s)["state"]
-                target = jax.tree.map(_numpy_restore_arg, item_meta)
+                item_meta = manager.item_metadata(s)
+                args = {"state": ocp.args.PyTreeRestore(
+                    restore_args=jax.tree.map(_numpy_restore_arg, item_meta["state"]))}
+                has_assets = (directory / str(s) / "assets").is_dir()
+                if has_assets:
+                    args["assets"] = ocp.args.PyTreeRestore(
+                        restore_args=jax.tree.map(_numpy_restore_arg, item_meta["assets"]))
                 with warnings.catch_warnings():
                     # Restoring to numpy places nothing on devices, so no topology can mismatch;
                     # orbax (with jax >= 0.11) still warns that no sharding was given.
                     warnings.filterwarnings("ignore", message="Sharding info not provided")
-                    state = manager.restore(s, args=ocp.args.Composite(
-                        state=ocp.args.PyTreeRestore(restore_args=target)))["state"]
-                return s, dict(meta), state
+                    out = manager.restore(s, args=ocp.args.Composite(**args))
+                assets = ({k: np.asarray(v) for k, v in out["assets"].items()} if has_assets
+                          else None)
+                return s, dict(meta), out["state"], assets
             except Exception as err:  # noqa: BLE001
                 errors.append(f"step {s}: {type(err).__name__}: {err}")
         raise RuntimeError(f"no checkpoint in {directory} could be restored: " + "; ".join(errors))
 
 
 def _numpy_restore_arg(leaf_meta: Any) -> ocp.RestoreArgs:
-    import numpy as np
     return ocp.RestoreArgs(restore_type=np.ndarray)
 
 
@@ -156,10 +174,18 @@ def restore_for_inference(workdir: str | Path, step: int | None = None
                           ) -> tuple[ml_collections.ConfigDict, dict]:
     """The run's config and model variables ``{'params', 'batch_stats'}`` (numpy arrays) from the
     latest good checkpoint of ``workdir`` (or ``step``). Works on any device count."""
-    _, meta, state = restore_raw(workdir, step)
+    config, variables, _ = restore_model(workdir, step)
+    return config, variables
+
+
+def restore_model(workdir: str | Path, step: int | None = None
+                  ) -> tuple[ml_collections.ConfigDict, dict, dict | None]:
+    """restore_for_inference's (config, variables) and the model assets saved with the checkpoint
+    (None for checkpoints written before assets were saved)."""
+    _, meta, state, assets = restore_raw(workdir, step)
     config = ml_collections.ConfigDict(meta["config"])
     variables = {"params": state["params"], "batch_stats": state.get("batch_stats", {})}
-    return config, variables
+    return config, variables, assets
 
 
 def is_step_dir(name: str) -> bool:

@@ -253,7 +253,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
                 stopping = stop.requested()
                 if step % dur.checkpoint_every == 0 or step == end or stopping:
                     ckpt.save(step, state, train_iter, {"stage": stage_name, "step": step,
-                                                        "config": config.to_dict()})
+                                                        "config": config.to_dict()},
+                              assets=getattr(task, "model_assets", None))
                 if stopping:
                     ckpt.close()
                     log.warning("signal %d: saved step %d in %s, exiting; run again to resume",

@@ -8,6 +8,9 @@ A task provides (all the loop calls; a stand-in in tests/training has the same m
   evaluate(variables, batch, stage) -> (per-example errors (B,) in mm, predictions (B, ...))
   baseline(val_batches, stage) -> the same errors of the mean training prediction
   picture(predictions, host_batch, stage, path) -> path of a PNG (or None), from evaluate's output
+  model_assets (optional attribute) -> {name: array} saved with every checkpoint (here: the
+    templates, faces and joint regressor the model is built from, so that `build_model(config,
+    assets)` rebuilds it for export without the dataset)
 Typed views: the ConfigDict sections become PoseNetConfig, VoxelNetConfig, ShapeGraFormerConfig,
 DataConfig and TransformConfig here, and nowhere else.
 """
@@ -122,13 +125,45 @@ def _templates(source, hand_model: str):
     return icosphere(hlevel)[0], hand_faces, obj_template, obj_faces, None, None
 
 
+def model_assets(source, hand_model: str) -> dict[str, np.ndarray]:
+    """The arrays HandObjectNet is built from besides the config, taken from a data source:
+    'hand_template' (Vh, 3) mm, 'hand_faces', 'obj_template' (Vo, 3), 'obj_faces', and for hands
+    with joints 'joint_regressor' (21, Vh) and 'tip_ids' (5,). The loop saves them with every
+    checkpoint (they depend on the dataset: e.g. HO-3D's flat-hand-mean MANO template)."""
+    hand_t, hand_f, obj_t, obj_f, reg, tips = _templates(source, hand_model)
+    assets = {"hand_template": np.asarray(hand_t, np.float32),
+              "hand_faces": np.asarray(hand_f, np.int32),
+              "obj_template": np.asarray(obj_t, np.float32),
+              "obj_faces": np.asarray(obj_f, np.int32)}
+    if reg is not None:
+        assets["joint_regressor"] = np.asarray(reg, np.float32)
+        assets["tip_ids"] = np.asarray(tips, np.int32)
+    return assets
+
+
+REQUIRED_ASSETS = ("hand_template", "hand_faces", "obj_template", "obj_faces")
+
+
+def build_model(config: ml_collections.ConfigDict, assets) -> "HandObjectNet":  # noqa: F821
+    """HandObjectNet of ``config.model`` over the meshes in ``assets`` (see model_assets): no data
+    source is opened, so a checkpoint's saved assets rebuild its model anywhere."""
+    from sgf_jax.models.pipeline import HandObjectNet
+
+    missing = [k for k in REQUIRED_ASSETS if k not in assets]
+    if missing:
+        raise ValueError(f"model assets lack {missing} (have {sorted(assets)})")
+    a = {k: np.asarray(v) for k, v in assets.items()}
+    return HandObjectNet(model_config(config), a["hand_template"], a["hand_faces"].astype(np.int32),
+                         a["obj_template"], a["obj_faces"].astype(np.int32),
+                         a.get("joint_regressor"))
+
+
 class HandObjectTask:
     """HandObjectNet on the configured source (see module docstring for the protocol)."""
 
     def __init__(self, config: ml_collections.ConfigDict):
         from sgf_jax.data import pipeline as data_pipeline
         from sgf_jax.data import sources
-        from sgf_jax.models.pipeline import HandObjectNet
 
         self.config = config
         self.pose_grid, self.shape_grid = config.data.pose_grid, config.data.shape_grid
@@ -137,13 +172,26 @@ class HandObjectTask:
                                                 **source_kwargs(config, "train"))
         self.val_source = sources.make_source(config.data.source, config.data.val_split,
                                               **source_kwargs(config, "val"))
-        hand_t, hand_f, obj_t, obj_f, reg, self.tip_ids = _templates(self.train_source,
-                                                                     config.data.hand_model)
-        self.hand_faces, self.obj_faces = hand_f, obj_f
+        self.model_assets = model_assets(self.train_source, config.data.hand_model)
+        self._set_model(config)
+
+    def _set_model(self, config):
+        a = self.model_assets
+        self.tip_ids = a.get("tip_ids")
+        self.hand_faces, self.obj_faces = a["hand_faces"], a["obj_faces"]
         self.cfg = model_config(config)
-        self.model = HandObjectNet(self.cfg, hand_t, hand_f, obj_t, obj_f, reg)
-        self.has_joint_regressor = reg is not None
+        self.model = build_model(config, a)
+        self.has_joint_regressor = "joint_regressor" in a
         self.loss_cfg = config.loss
+
+    def with_model_config(self, config: ml_collections.ConfigDict) -> "HandObjectTask":
+        """A copy of this task (same data sources and meshes) whose model and losses follow
+        ``config`` (e.g. another dtype or attention block size); the sources are not reopened."""
+        import copy
+        other = copy.copy(self)
+        other.config = config
+        other._set_model(config)
+        return other
 
     # ---------------------------------------------------------------- protocol
     def trained_modules(self, stage: str) -> tuple[str, ...]:

@@ -75,6 +75,9 @@ class StandInTask:
         self.nan_index = nan_index
         self.signals = signals or {}  # training-batch position -> 'KILL' | 'TERM' sent to self
         self.net = _Net()
+        # Saved with every checkpoint, as the real task's template meshes are (here: the voxel
+        # centres in the cube frame, in which the targets are expressed).
+        self.model_assets = {"voxel_centres": ((np.arange(GRID) + 0.5) / GRID * 2 - 1).astype(np.float32)}
 
     def trained_modules(self, stage):
         return ("posenet",) if stage == "pose" else ("head",)

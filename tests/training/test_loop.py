@@ -20,7 +20,7 @@ import pytest
 
 from sgf_jax.training import checkpointing, loop
 from sgf_jax.training.metrics import read_metrics
-from tests.training.standin import StandInTask, tiny_config
+from tests.training.standin import GRID, StandInTask, tiny_config
 
 REPO = Path(__file__).resolve().parents[2]
 SCRIPT = str(REPO / "tests" / "training" / "standin.py")
@@ -73,8 +73,9 @@ def test_reference_run_writes_metrics_checkpoints_and_validation(reference):
     assert checkpointing.Checkpointer(reference).steps() == [6, 9, 12]  # keep the last 3
     val = [r for r in read_metrics(reference) if r["split"] == "val"][0]
     assert np.isfinite(val["err"]) and np.isfinite(val["baseline_err"]) and val["num_examples"] == 8
-    config, variables = checkpointing.restore_for_inference(reference)
+    config, variables, assets = checkpointing.restore_model(reference)
     assert config.train.pose_steps == 5 and set(variables["params"]) == {"posenet", "head"}
+    np.testing.assert_array_equal(assets["voxel_centres"], StandInTask(config).model_assets["voxel_centres"])
 
 
 def test_one_device_and_four_fake_devices_give_the_same_losses(reference, tmp_path):
@@ -180,3 +181,6 @@ def test_two_processes_on_loopback_train_two_steps(tmp_path):
     assert sorted(_losses(tmp_path)) == [1, 2]
     assert sorted(p.name for p in (tmp_path / "checkpoints" / "2" / "data").iterdir()
                   if p.suffix == ".json") == ["process_0-of-2.json", "process_1-of-2.json"]
+    # ... and one process (this one, 1 device) reads it back for export / evaluation
+    _, variables, assets = checkpointing.restore_model(tmp_path)
+    assert set(variables["params"]) == {"posenet", "head"} and assets["voxel_centres"].shape == (GRID,)
