@@ -14,6 +14,7 @@ the baseline, the same with XLA's native conv3d ('xla'; --no-xla to skip), all i
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import statistics
 import tempfile
@@ -49,10 +50,10 @@ def in_process(task, variables, impl: str):
     """The jitted camera-frame inference function of ``task`` with conv_impl ``impl``."""
     from sgf_jax.inference.exporter import camera_function, flatten_variables
     from sgf_jax.models.pipeline import make_infer
-    from sgf_jax.training.task import build_task
+    from sgf_jax.training.task import build_model
 
-    t = build_task(config_lib.apply_overrides(task.config, [f"model.conv_impl={impl}"]))
-    fn = jax.jit(camera_function(make_infer(t.model)))
+    config = config_lib.apply_overrides(copy.deepcopy(task.config), [f"model.conv_impl={impl}"])
+    fn = jax.jit(camera_function(make_infer(build_model(config, task.model_assets))))
     flat = jax.device_put(flatten_variables(variables))
     return lambda inputs: jax.block_until_ready(fn(flat, inputs))
 

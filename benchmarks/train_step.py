@@ -90,8 +90,8 @@ def measure(config, stage: str, batch: int, steps: int, compile_only: bool = Fal
     flops = _flops(lowered)
     if stage == "shape" and int(config.model.graformer.get("attention_block", 0)) > 0:
         flat = config_lib.apply_overrides(copy.deepcopy(config), ["model.graformer.attention_block=0"])
-        flops = _flops(step_lib.compile_train_step(build_task(flat), tx, stage, sharding, state, example)
-                       .lower(state, example))
+        flops = _flops(step_lib.compile_train_step(task.with_model_config(flat), tx, stage, sharding,
+                                                   state, example).lower(state, example))
     if compile_only:
         return {"compile_s": compile_s, "step_s": None, "steps": 0, "xla_bytes": compiled_memory(compiled),
                 "device_peak": None, "rss": rss_peak(), "flops": flops, "loss": None}
