@@ -219,9 +219,13 @@ class BatchIterator:
     def _read_chunk(self) -> None:
         state = self._it.get_state()
         chunk = next(self._it)  # StopIteration at the end of the last epoch
-        # plain ndarray views (a worker's batch arrives in shared memory as grain's
-        # SharedMemoryArray, whose indexing goes through a Python-level __getitem__)
-        self._chunk = {k: np.asarray(v) for k, v in chunk.items()}
+        # Plain ndarray copies: a worker's batch arrives in shared memory as grain's
+        # SharedMemoryArray (indexing through a Python-level __getitem__), unlinked when collected.
+        # Copying (bit-packed grids, ~0.15 MB per example at 88/44) releases each segment as soon
+        # as its chunk is read, so none is still held, or reported as leaked, at close / exit.
+        self._chunk = {k: v if type(v) is np.ndarray else np.array(v, copy=True)
+                       for k, v in chunk.items()}
+        del chunk
         self._row, self._chunk_state = 0, state
 
     def __next__(self) -> dict:

@@ -8,6 +8,7 @@ NaN stop, progress lines, metrics.jsonl, final validation.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import signal
@@ -31,6 +32,17 @@ log = logging.getLogger("sgf_jax.train")
 
 class NonFiniteLossError(RuntimeError):
     """The loss or gradients became NaN/inf; the message names the step and the last checkpoint."""
+
+
+@contextlib.contextmanager
+def _closing(it):
+    """Close ``it`` (if it can be closed) when the block ends, however it ends."""
+    try:
+        yield it
+    finally:
+        close = getattr(it, "close", None)
+        if close is not None:
+            close()
 
 
 class _StopFlag:
@@ -198,7 +210,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
 
     step = int(jax.device_get(state.step))
     result: dict[str, Any] = {"status": "done", "step": step}
-    with _StopFlag() as stop:
+    # _closing: the training iterator's worker processes stop (and their prefetched shared-memory
+    # batches are released) when training ends, is preempted or fails, not at interpreter exit.
+    with _StopFlag() as stop, _closing(train_iter):
         for stage_name, first, end in _stage_spans(dur):
             if step >= end:
                 continue

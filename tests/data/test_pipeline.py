@@ -1,6 +1,7 @@
 """The grain pipeline: determinism across worker counts, exact resume, sharding, skip counting,
 and the device-side expansion."""
 import json
+import os
 
 import jax
 import jax.numpy as jnp
@@ -36,13 +37,22 @@ def _examples(batches):
     return out
 
 
+def _shm_segments() -> set[str]:
+    return set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
+
+
 def test_same_examples_with_0_and_2_workers():
     """Each example depends only on (seed, record position): the same examples with 0 and 2
-    workers (the workers batch their own records, so which batch holds an example differs)."""
+    workers (the workers batch their own records, so which batch holds an example differs).
+    Closing the iterator releases every shared-memory batch of the workers (none is left for
+    multiprocessing's resource tracker to report as leaked at exit)."""
     with pipeline.make_iterator(_cfg(num_workers=0), TCFG) as it0:
         ref = [next(it0) for _ in range(6)]  # 2 epochs (12 records, batch 4)
+    before = _shm_segments()
     with pipeline.make_iterator(_cfg(num_workers=2), TCFG) as it2:
         got = [next(it2) for _ in range(6)]
+        assert not any(type(v) is not np.ndarray for v in got[-1].values())  # plain arrays
+    assert _shm_segments() <= before
     a, b = _examples(ref), _examples(got)
     assert len(a) == 24 and set(a) == set(b)
     for key in a:
