@@ -62,6 +62,7 @@ def base(pose_grid: int = 88, shape_grid: int = 44) -> ml_collections.ConfigDict
     c.model.shape = ml_collections.ConfigDict({  # -> ShapeGraFormerConfig (the ablation switches)
         "use_vd": True, "use_fv": True, "use_voxel_shape": True, "use_gcn": True,
         "use_transformer": True, "hand_only": False, "refine": True, "refine_stop_gradient": False,
+        "node_sum": True,
         "fv_reduce": 8, "fv_features": 256, "shape_features": 128, "shape_width": 8})
     c.model.gt_heatmaps = False  # SPEC 3: VoxelNet may see ground-truth heatmaps in training
 

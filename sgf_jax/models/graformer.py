@@ -70,6 +70,79 @@ class GraFormerConfig:
         compute_dtype(self.dtype)
 
 
+@dataclasses.dataclass(frozen=True)
+class NodeSum:
+    """Node features (B, N, F) given as a sum of factors that are cheap to project:
+
+        x[b, n] = shared[b, p(n)] + node[n] + coords[b, n] @ coords_kernel + coords_bias
+
+    where the nodes are `counts[0]` nodes of shared row 0, then `counts[1]` of row 1, ...
+    (ShapeGraFormer: one vector per part shared by all its nodes, plus a positional embedding of
+    the template, or of the first-stage vertices through a Dense). A linear map of x then costs
+    B * P + N rows (and an (r, F) kernel) instead of B * N rows of F features: the GraFormers'
+    input ChebConv (F = 1715 -> 3 x 128 at the paper size) is applied factor by factor, and the
+    (B, N, F) array is never built (`dense()` builds it, for the other layers that need it).
+    """
+
+    shared: Any                  # (B, P, F)
+    counts: tuple[int, ...]      # P node counts (static)
+    node: Any = None             # (N, F), the same for every example
+    coords: Any = None           # (B, N, r)
+    coords_kernel: Any = None    # (r, F)
+    coords_bias: Any = None      # (F,)
+
+    def __post_init__(self):
+        if self.shared.ndim != 3 or self.shared.shape[1] != len(self.counts):
+            raise ValueError(f"NodeSum: shared must be (B, {len(self.counts)}, F), got {self.shared.shape}")
+        if (self.coords is None) != (self.coords_kernel is None):
+            raise ValueError("NodeSum: coords and coords_kernel go together")
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return (self.shared.shape[0], int(sum(self.counts)), self.shared.shape[-1])
+
+    @property
+    def ndim(self) -> int:
+        return 3
+
+    def project(self, w, dtype=None):
+        """x @ w for w (F, M) -> (B, N, M), in ``dtype`` (default: w's)."""
+        dt = dtype or w.dtype
+        w = w.astype(dt)
+        b = self.shared.shape[0]
+        rows = self.shared.astype(dt) @ w  # (B, P, M)
+        y = jnp.concatenate([jnp.broadcast_to(rows[:, p:p + 1], (b, c, w.shape[-1]))
+                             for p, c in enumerate(self.counts)], axis=1)
+        if self.node is not None:
+            y = y + (self.node.astype(dt) @ w)[None]
+        if self.coords is not None:
+            y = y + self.coords.astype(dt) @ (self.coords_kernel.astype(dt) @ w)
+            if self.coords_bias is not None:
+                y = y + self.coords_bias.astype(dt) @ w
+        return y
+
+    def dense(self, dtype=None):
+        """The (B, N, F) features, in ``dtype`` (default: the factors' common type)."""
+        dt = dtype or jnp.result_type(*(a for a in (self.shared, self.node, self.coords) if a is not None))
+        b, n, f = self.shape
+        x = jnp.concatenate([jnp.broadcast_to(self.shared[:, p:p + 1].astype(dt), (b, c, f))
+                             for p, c in enumerate(self.counts)], axis=1)
+        if self.node is not None:
+            x = x + self.node.astype(dt)[None]
+        if self.coords is not None:
+            x = x + (self.coords.astype(dt) @ self.coords_kernel.astype(dt))
+            if self.coords_bias is not None:
+                x = x + self.coords_bias.astype(dt)
+        return x
+
+
+def as_array(x, dtype=None):
+    """x itself, or a NodeSum's (B, N, F) features."""
+    if isinstance(x, NodeSum):
+        return x.dense(dtype)
+    return x if dtype is None else x.astype(dtype)
+
+
 def _edges(graph):
     """(senders, receivers, weights, tables) of a MeshGraph-like object, as numpy / EdgeTables."""
     w = np.asarray(graph.weights, np.float32)
@@ -96,7 +169,6 @@ class ChebConv(nn.Module):
         kernel = self.param("kernel", torch_cheb_xavier_normal, (self.k + 1, cin, self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
         tables, w = _edges(self.graph)
-        x = x.astype(self.dtype)
         kernel = kernel.astype(self.dtype)
 
         def lap(v):  # L v = v - A_hat v, v (B, N, F)
@@ -104,13 +176,18 @@ class ChebConv(nn.Module):
 
         if cin > self.features:
             k1, f = self.k + 1, self.features
-            y = x @ kernel.transpose(1, 0, 2).reshape(cin, k1 * f)  # (B, N, (K+1) Cout)
+            wcat = kernel.transpose(1, 0, 2).reshape(cin, k1 * f)
+            if isinstance(x, NodeSum):  # projected factor by factor (NodeSum)
+                y = x.project(wcat, self.dtype)  # (B, N, (K+1) Cout)
+            else:
+                y = x.astype(self.dtype) @ wcat
             y = [y[..., i * f:(i + 1) * f] for i in range(k1)]  # y_k = X W_k, (B, N, Cout)
             b1 = b2 = jnp.zeros_like(y[0])
             for k in range(self.k, 0, -1):  # Clenshaw: b_k = y_k + 2 L b_{k+1} - b_{k+2}
                 b1, b2 = y[k] + 2.0 * lap(b1) - b2, b1
             out = y[0] + lap(b1) - b2 if self.k else y[0]
         else:
+            x = as_array(x, self.dtype)
             terms = [x]
             if self.k >= 1:
                 terms.append(lap(x))
@@ -128,7 +205,7 @@ class NodeLinear(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        return nn.Dense(self.features, kernel_init=dense_init, dtype=self.dtype)(x)
+        return nn.Dense(self.features, kernel_init=dense_init, dtype=self.dtype)(as_array(x))
 
 
 class LayerNorm(nn.Module):
@@ -290,7 +367,8 @@ class ResChebGC(nn.Module):
 
 
 class GraFormer(nn.Module):
-    """(x (B, N, Cin), train) -> (B, N, Cout) over the static `graph` (N nodes)."""
+    """(x (B, N, Cin) or a NodeSum of that shape, train) -> (B, N, Cout) over the static `graph`
+    (N nodes)."""
     cfg: GraFormerConfig
     graph: Any
 

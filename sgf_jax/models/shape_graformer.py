@@ -23,7 +23,7 @@ import numpy as np
 
 from sgf_jax.geometry.graph import mesh_graph, union
 from sgf_jax.models.common import compute_dtype
-from sgf_jax.models.graformer import GraFormer, GraFormerConfig
+from sgf_jax.models.graformer import GraFormer, GraFormerConfig, NodeSum
 from sgf_jax.models.layers import BasicBlock, max_pool
 
 
@@ -32,7 +32,11 @@ class ShapeGraFormerConfig:
     """grid: VoxelNet grid g (divisible by 4). fv_reduce: channels of the 1^3 conv that shrinks
     F_V before its MLP (our choice: the paper gives only "an MLP"). shape_width: base width of the
     voxel-shape CNN. graformer: settings shared by all GraFormers (in/out sizes are derived).
-    refine_stop_gradient: stop gradients from the refinement into the first-stage vertices."""
+    refine_stop_gradient: stop gradients from the refinement into the first-stage vertices.
+    node_sum: pass the node features (shared vector + positional embedding) to the GraFormers as a
+    graformer.NodeSum, projected factor by factor by their input ChebConv, never built as
+    (B, V, node_features); False builds them (the same values; the baseline of
+    benchmarks/node_sum.py)."""
     grid: int = 44
     fv_reduce: int = 8
     fv_features: int = 256
@@ -47,6 +51,7 @@ class ShapeGraFormerConfig:
     hand_only: bool = False
     refine: bool = True
     refine_stop_gradient: bool = False
+    node_sum: bool = True
     dtype: str = "float32"
     conv_impl: str = "auto"
 
@@ -129,9 +134,17 @@ class PartFeatures(nn.Module):
         return jnp.concatenate(feats, axis=-1)
 
 
-def _nodes(shared, embedding):
-    """shared (B, F) + embedding (V, F) or (B, V, F) -> (B, V, F)."""
-    return shared[:, None, :] + embedding
+class DenseParams(nn.Module):
+    """The parameters of ``nn.Dense(features)`` on ``in_features`` inputs (same names 'kernel',
+    'bias', shapes and initialisers, so the same values from the same rng), returned instead of
+    applied: the refinement's positional embedding enters the GraFormer as a NodeSum factor."""
+    features: int
+
+    @nn.compact
+    def __call__(self, in_features: int):
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (in_features, self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        return kernel, bias
 
 
 class ShapeGraFormer(nn.Module):
@@ -168,23 +181,30 @@ class ShapeGraFormer(nn.Module):
         parts = [("hand", hand_graph, self.hand_template, 0)]
         if obj_graph is not None:
             parts.append(("object", obj_graph, self.obj_template, 1))
-        out, shared, first = {}, [], []
+        # Node features = the part's shared vector + a positional embedding per node, passed as
+        # a NodeSum: the GraFormers' input ChebConv projects the factors (B + V rows, not B * V).
+        out, shared, counts, first = {}, [], [], []
         for name, graph, template, ch in parts:
             feat = PartFeatures(cfg, name=f"{name}_features")(f_v, shape[..., ch:ch + 1], vd_shape, train)
             emb = nn.Dense(gcfg.in_features, name=f"{name}_embed")(
                 jnp.asarray(normalized_template(template)))  # (V, F)
-            verts = GraFormer(gcfg, graph, name=f"{name}_graformer")(_nodes(feat, emb), train)
+            nodes = NodeSum(feat[:, None, :], (graph.num_nodes,), node=emb)
+            verts = GraFormer(gcfg, graph, name=f"{name}_graformer")(
+                nodes if cfg.node_sum else nodes.dense(), train)
             out["hand_verts" if name == "hand" else "obj_verts"] = verts
-            shared.append(jnp.broadcast_to(feat[:, None, :], (feat.shape[0], graph.num_nodes, feat.shape[-1])))
+            shared.append(feat)
+            counts.append(graph.num_nodes)
             first.append(verts)
         if cfg.refine:
             graph = hand_graph if obj_graph is None else union(hand_graph, obj_graph)
             prev = jnp.concatenate(first, axis=1)  # (B, Vh [+ Vo], 3)
             if cfg.refine_stop_gradient:
                 prev = jax.lax.stop_gradient(prev)
-            emb = nn.Dense(gcfg.in_features, name="refine_embed")(prev)  # (B, V, F)
+            kernel, bias = DenseParams(gcfg.in_features, name="refine_embed")(prev.shape[-1])
+            nodes = NodeSum(jnp.stack(shared, axis=1), tuple(counts), coords=prev,
+                            coords_kernel=kernel, coords_bias=bias)  # shared + Dense(prev)
             refined = GraFormer(gcfg, graph, name="refine_graformer")(
-                jnp.concatenate(shared, axis=1) + emb, train)
+                nodes if cfg.node_sum else nodes.dense(), train)
             vh = hand_graph.num_nodes
             out["hand_verts_refined"] = refined[:, :vh]
             if obj_graph is not None:

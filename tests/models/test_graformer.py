@@ -146,3 +146,60 @@ def test_graformer_blocked_attention_matches_unblocked():
     gt = jax.jit(jax.grad(train))(variables)
     att = gt["params"]["attention0"]["attention"]["query"]["kernel"]
     assert bool(jnp.isfinite(att).all()) and float(jnp.abs(att).sum()) > 0
+
+
+def _node_sum(rng, b, counts, f, coords):
+    from sgf_jax.models.graformer import NodeSum
+    n = sum(counts)
+    k = jax.random.split(rng, 5)
+    if coords:
+        return NodeSum(jax.random.normal(k[0], (b, len(counts), f)), counts,
+                       coords=jax.random.normal(k[1], (b, n, 3)),
+                       coords_kernel=jax.random.normal(k[2], (3, f)),
+                       coords_bias=jax.random.normal(k[3], (f,)))
+    return NodeSum(jax.random.normal(k[0], (b, len(counts), f)), counts,
+                   node=jax.random.normal(k[4], (n, f)))
+
+
+@pytest.mark.parametrize("cfg,counts,coords", [
+    (dataclasses.replace(TINY, in_features=40), (42,), False),        # Cin > hidden: projected
+    (dataclasses.replace(TINY, in_features=40), (30, 12), True),      # two parts + Dense(coords)
+    (dataclasses.replace(TINY, in_features=6), (42,), False),         # Cin <= hidden: built
+    (dataclasses.replace(TINY, in_features=40, use_gcn=False), (30, 12), True),
+], ids=["project", "project_two_parts_coords", "basis", "no_gcn"])
+def test_graformer_on_node_sum_equals_on_its_dense_features(cfg, counts, coords):
+    """ShapeGraFormer's node features enter as a NodeSum (shared vector per part + per-node
+    embedding) that the input ChebConv projects factor by factor: same values, parameter
+    gradients and factor gradients as the GraFormer on the built (B, N, F) features."""
+    g = ico_graph(1)  # 42 nodes
+    x = _node_sum(jax.random.PRNGKey(1), 2, counts, cfg.in_features, coords)
+    model = GraFormer(cfg, g)
+    v = model.init(jax.random.PRNGKey(0), x.dense())
+
+    def loss(p, factors, as_sum):
+        xs = dataclasses.replace(x, **factors)
+        y = model.apply({"params": p}, xs if as_sum else xs.dense())
+        return jnp.sum(jnp.sin(3.0 * y)), y
+
+    factors = {k: getattr(x, k) for k in ("shared", "node", "coords_kernel", "coords_bias")
+               if getattr(x, k) is not None}
+    (_, y_sum), (gp_sum, gf_sum) = jax.value_and_grad(loss, (0, 1), has_aux=True)(v["params"], factors, True)
+    (_, y_ref), (gp_ref, gf_ref) = jax.value_and_grad(loss, (0, 1), has_aux=True)(v["params"], factors, False)
+    np.testing.assert_allclose(y_sum, y_ref, rtol=1e-5, atol=1e-5)
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path((gp_sum, gf_sum)),
+                            jax.tree.leaves((gp_ref, gf_ref))):
+        if "key" in jax.tree_util.keystr(path) and "bias" in jax.tree_util.keystr(path):
+            continue  # the attention's key bias has gradient 0 (softmax shift): round-off only
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * float(np.abs(b).max() + 1e-3),
+                                   err_msg=jax.tree_util.keystr(path))
+
+
+def test_node_sum_checks_its_factors():
+    from sgf_jax.models.graformer import NodeSum
+    with pytest.raises(ValueError, match="shared must be"):
+        NodeSum(jnp.zeros((2, 3, 4)), (5, 6))
+    with pytest.raises(ValueError, match="go together"):
+        NodeSum(jnp.zeros((2, 1, 4)), (5,), coords=jnp.zeros((2, 5, 3)))
+    x = NodeSum(jnp.ones((2, 2, 4)), (3, 1), node=jnp.arange(16.0).reshape(4, 4))
+    assert x.shape == (2, 4, 4)
+    np.testing.assert_array_equal(x.dense()[1], 1.0 + np.arange(16.0).reshape(4, 4))

@@ -86,3 +86,28 @@ def test_bad_settings_are_clear_errors():
     model = ShapeGraFormer(TINY, HAND_V, HAND_F)
     with pytest.raises(ValueError, match="obj_template and obj_faces"):
         jax.eval_shape(lambda *a: model.init(jax.random.PRNGKey(0), *a), *inputs())
+
+
+def test_refine_embedding_parameters_are_nn_dense_ones():
+    """DenseParams (the refinement embedding, applied as a NodeSum factor) creates the parameters
+    nn.Dense would, with the same values from the same rng: checkpoints and runs carry over."""
+    import flax.linen as nn
+    from sgf_jax.models.shape_graformer import DenseParams
+
+    class Old(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            return nn.Dense(20, name="refine_embed")(x)
+
+    class New(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            k, b = DenseParams(20, name="refine_embed")(x.shape[-1])
+            return x @ k + b
+
+    x = jnp.ones((2, 5, 3))
+    old, new = Old().init(jax.random.PRNGKey(4), x), New().init(jax.random.PRNGKey(4), x)
+    assert jax.tree.structure(old) == jax.tree.structure(new)
+    for a, b in zip(jax.tree.leaves(old), jax.tree.leaves(new)):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(New().apply(new, x), Old().apply(old, x), rtol=1e-6)
