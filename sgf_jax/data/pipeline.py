@@ -98,7 +98,8 @@ def blank_example(tcfg: TransformConfig, num_hand_verts: int, num_obj_verts: int
     crop = {"points_q": np.zeros((0, 3), np.int16), "hand_verts": z(num_hand_verts),
             "obj_verts": z(num_obj_verts), "joints": z(21), "corners": z(8),
             "center": np.zeros(3, np.float32), "cube": np.float32(tcfg.cube_mm), "obj_id": np.int32(-1),
-            "frame_id": np.int64(-1), "has_hand": np.bool_(False), "_nan_pixels": np.int32(0)}
+            "frame_id": np.int64(-1), "has_hand": np.bool_(False), "_nan_pixels": np.int32(0),
+            "_few_points": np.int32(0)}
     sampler = MeshSampler(np.zeros((0, 3), np.int64))
     return make_example(crop, dataclasses.replace(tcfg, augment=False), sampler, sampler)
 
@@ -195,6 +196,11 @@ class Loader:
         return BatchIterator(self)
 
 
+# BatchIterator.stats: examples delivered, frames skipped, frames with NaN depth and their NaN
+# pixels, frames kept (on_empty='keep') with fewer than min_points points in the crop
+NEW_STATS = {"examples": 0, "skipped": 0, "nan_frames": 0, "nan_pixels": 0, "few_point_frames": 0}
+
+
 class BatchIterator:
     """Batches of examples with exact save / restore; skipped frames counted in `stats`.
 
@@ -210,7 +216,7 @@ class BatchIterator:
         self.loader = loader
         self._it = iter(loader._grain)
         self._chunk, self._row, self._chunk_state = None, 0, None
-        self.stats = {"examples": 0, "skipped": 0, "nan_frames": 0, "nan_pixels": 0}
+        self.stats = dict(NEW_STATS)
         self.last_skip_reasons: list[str] = []
 
     def __iter__(self):
@@ -252,6 +258,7 @@ class BatchIterator:
             nan = chunk["_nan_pixels"][use]
             self.stats["nan_frames"] += int((nan > 0).sum())
             self.stats["nan_pixels"] += int(nan.sum())
+            self.stats["few_point_frames"] += int(chunk["_few_points"][use].sum())
             parts.append({k: v[use] for k, v in chunk.items() if k not in STAT_KEYS})
             need -= len(use)
             self._row = end
@@ -281,7 +288,7 @@ class BatchIterator:
         if s.get("row", 0):
             self._read_chunk()
             self._row = int(s["row"])
-        self.stats = dict(s["stats"])
+        self.stats = {**NEW_STATS, **s["stats"]}  # states saved before a counter existed
 
     def close(self) -> None:
         """Stop the worker processes and free their shared-memory buffers (also on `with` exit)."""
@@ -322,4 +329,6 @@ def skipped_summary(it: BatchIterator) -> str:
     s = it.stats
     last = f"; last: {it.last_skip_reasons[-1]}" if it.last_skip_reasons else ""
     return (f"{s['examples']} examples, {s['skipped']} frames skipped{last}; "
-            f"{s['nan_frames']} frames with NaN depth ({s['nan_pixels']} pixels treated as missing)")
+            f"{s['nan_frames']} frames with NaN depth ({s['nan_pixels']} pixels treated as missing)"
+            + (f"; {s['few_point_frames']} frames kept with fewer than min_points points in the crop"
+               if s.get("few_point_frames") else ""))

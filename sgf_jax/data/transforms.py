@@ -11,11 +11,13 @@ Two stages, so the expensive, augmentation-independent part can be stored in sha
    map applied to the points and to every target), V_D at the PoseNet grid G and the VoxelNet grid g,
    separable heatmap factors at g, hand / object surface-voxel targets at g from dense surface
    samples of the full meshes (occluded parts included). Output schema: docs/interfaces.md
-   ("examples") plus `_nan_pixels`, a counter the pipeline pops (`STAT_KEYS`).
+   ("examples") plus `_nan_pixels` and `_few_points`, counters the pipeline pops (`STAT_KEYS`).
 
 `Transform` composes both for a grain map; a frame that cannot become an example (too few points
 in the crop: `EmptyCropError`; NaN depth under `on_nan='raise'`: `FrameError`) raises, or (too few
-points, under `on_empty='skip'`) becomes a skip marker `{'_skipped': 1, ...}` that the pipeline counts and drops.
+points, under `on_empty='skip'`) becomes a skip marker `{'_skipped': 1, ...}` that the pipeline counts and drops;
+under `on_empty='keep'` it becomes an example from the points there are (none, possibly), flagged
+`_few_points` (benchmark submissions need a prediction for every frame).
 """
 from __future__ import annotations
 
@@ -28,7 +30,7 @@ from sgf_jax.data import raster
 from sgf_jax.geometry import camera, heatmaps, voxels
 
 QUANT = 32767.0  # cube-frame points travel as int16: p_norm * QUANT (0.003 mm at cube 200 mm)
-STAT_KEYS = ("_skipped", "_reason", "_nan_pixels")
+STAT_KEYS = ("_skipped", "_reason", "_nan_pixels", "_few_points")
 
 
 class FrameError(ValueError):
@@ -52,7 +54,8 @@ class TransformConfig:
     scale_range, rot_deg, trans_voxels: augmentation ranges; translation in PoseNet voxels.
     sigma: heatmap sigma in cells of g.
     min_points: fewer points inside the cube -> the frame is bad (`on_empty`).
-    on_empty: 'raise' (FrameError) or 'skip' (marker, counted by the pipeline).
+    on_empty: 'raise' (FrameError), 'skip' (marker, counted by the pipeline) or 'keep' (an example
+      from the points there are, flagged `_few_points` and counted: every frame gets a prediction).
     on_nan: 'missing' (NaN depth = no measurement, counted per frame) or 'raise'.
     surface_spacing: surface-sample spacing for the shape targets, in cells of g.
     """
@@ -78,7 +81,7 @@ class TransformConfig:
         if self.cube_mm <= 0:
             raise ValueError(f"TransformConfig.cube_mm: expected > 0, got {self.cube_mm}")
         _check_choice("center", self.center, ("auto", "wrist_corners", "frame"))
-        _check_choice("on_empty", self.on_empty, ("raise", "skip"))
+        _check_choice("on_empty", self.on_empty, ("raise", "skip", "keep"))
         _check_choice("on_nan", self.on_nan, ("missing", "raise"))
 
     @property
@@ -139,7 +142,8 @@ def crop_frame(frame: dict, cfg: TransformConfig) -> dict:
     K_win[1, 2] -= v0
     points = camera.depth_to_points(window, K_win)  # (N, 3) mm; NaN / 0 dropped as missing
     p = voxels.crop(points, center, np.float32(cfg.cube_mm))  # (N', 3) cube frame
-    if len(p) < cfg.min_points:
+    few = len(p) < cfg.min_points
+    if few and cfg.on_empty != "keep":
         raise EmptyCropError(f"frame {fid}: {len(p)} points in the {cfg.cube_mm:g} mm cube around "
                          f"{np.round(center, 1).tolist()} mm, min_points = {cfg.min_points}")
     has_hand = bool(frame.get("has_hand", True))
@@ -152,6 +156,7 @@ def crop_frame(frame: dict, cfg: TransformConfig) -> dict:
         "center": center, "cube": np.float32(cfg.cube_mm),
         "obj_id": np.int32(frame["obj_id"]), "frame_id": np.int64(fid if fid is not None else -1),
         "has_hand": np.bool_(has_hand), "_nan_pixels": np.int32(num_nan),
+        "_few_points": np.int32(few),
     }
 
 
@@ -243,6 +248,7 @@ def make_example(crop: dict, cfg: TransformConfig, hand_sampler: MeshSampler,
         "obj_id": np.int32(crop["obj_id"]), "frame_id": np.int64(crop["frame_id"]),
         "has_hand": np.bool_(crop["has_hand"]),
         "_nan_pixels": np.int32(crop.get("_nan_pixels", 0)),
+        "_few_points": np.int32(crop.get("_few_points", 0)),
     }
 
 

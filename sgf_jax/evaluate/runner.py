@@ -158,6 +158,10 @@ def format_table(summary: dict[str, Any]) -> str:
     per = summary.get("obj_v_err_cm_per_object", {})
     rows += [(f"  object V err, {name} (cm)", _fmt(v)) for name, v in sorted(per.items())]
     rows.append(("frames (with a hand mesh)", f"{summary['num_frames']} ({summary['num_frames_with_hand']})"))
+    for key, label in (("frames_skipped", "frames skipped (not evaluated)"),
+                       ("frames_with_few_points", "frames with < min_points in the crop")):
+        if summary.get(key):
+            rows.append((label, str(summary[key])))
     w = max(len(r[0]) for r in rows)
     return "\n".join(f"{a:<{w}}  {b:>10}" for a, b in rows)
 
@@ -242,6 +246,12 @@ def run(config, workdir: str, settings: EvalSettings = EvalSettings(), step: int
     src = sources.make_source(config.data.source, settings.split, **task_lib.source_kwargs(config, settings.split))
     dcfg, tcfg = task_lib.data_configs(config, settings.split, settings.batch_size, train=False)
     dcfg = dataclasses.replace(dcfg, num_epochs=1, drop_remainder=False, shuffle=False)
+    if settings.ho3d_submission and tcfg.on_empty != "keep":
+        # the challenge scores every frame: one whose crop holds too few points is predicted from
+        # the points there are (counted in 'frames_with_few_points') instead of being skipped
+        log.info("--ho3d-submission: data.on_empty %r -> 'keep' (every frame gets a prediction)",
+                 tcfg.on_empty)
+        tcfg = dataclasses.replace(tcfg, on_empty="keep")
     names = getattr(src, "object_names", None)
     acc = Accumulator(dict(enumerate(names)) if names else None)
     it = pipeline.make_iterator(dcfg, tcfg, source=src)
@@ -252,7 +262,12 @@ def run(config, workdir: str, settings: EvalSettings = EvalSettings(), step: int
     finally:
         it.close()
     summary = acc.summary()
-    summary.update(split=settings.split, workdir=os.path.abspath(workdir))
+    summary.update(split=settings.split, workdir=os.path.abspath(workdir),
+                   frames_skipped=it.stats["skipped"],
+                   frames_with_few_points=it.stats["few_point_frames"])
+    if it.stats["few_point_frames"]:
+        log.warning("%d frames had fewer than %d points in their crop and were predicted from the "
+                    "points there were", it.stats["few_point_frames"], tcfg.min_points)
     if config.data.source.startswith("dexycb") and kept:
         from sgf_jax.evaluate import dexycb
         ids = sorted(kept)

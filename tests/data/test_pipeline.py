@@ -132,6 +132,17 @@ def test_empty_crops_skipped_and_counted_or_raise():
     with pipeline.make_iterator(cfg, TransformConfig(pose_grid=16, min_points=8), source=src) as it:
         with pytest.raises(Exception, match="min_points"):
             next(it)
+    keep = TransformConfig(pose_grid=16, on_empty="keep", min_points=8)  # every frame predicted
+    with pipeline.make_iterator(cfg, keep, source=src) as it:
+        batches = list(it)
+        assert sorted(int(i) for b in batches for i in b["frame_id"]) == list(range(12))
+        assert it.stats["skipped"] == 0 and it.stats["few_point_frames"] == 4
+        assert "4 frames kept with fewer than min_points" in pipeline.skipped_summary(it)
+        state = json.loads(it.get_state())
+    del state["stats"]["few_point_frames"]  # an iterator state saved before the counter existed
+    with pipeline.make_iterator(cfg, keep, source=src) as it:
+        it.set_state(json.dumps(state).encode())
+        assert it.stats["few_point_frames"] == 0
 
 
 def test_expand_batch_matches_numpy_dense():

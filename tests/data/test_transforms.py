@@ -29,7 +29,8 @@ def test_example_schema(source):
               "hand_verts": ((len(source.hand_unit), 3), np.float32), "obj_verts": ((2562, 3), np.float32),
               "joints": ((21, 3), np.float32), "corners": ((8, 3), np.float32),
               "center": ((3,), np.float32), "cube": ((), np.float32), "obj_id": ((), np.int32),
-              "frame_id": ((), np.int64), "has_hand": ((), np.bool_), "_nan_pixels": ((), np.int32)}
+              "frame_id": ((), np.int64), "has_hand": ((), np.bool_), "_nan_pixels": ((), np.int32),
+              "_few_points": ((), np.int32)}
     assert set(ex) == set(expect)
     for k, (shape, dtype) in expect.items():
         assert np.shape(ex[k]) == shape and np.asarray(ex[k]).dtype == dtype, k
@@ -191,3 +192,15 @@ def test_synth_frames_targets_cover_input_voxels():
         near.append((vd & dil).sum() / vd.sum())
     print(f"synth: covered exact {np.mean(exact):.3f}, within one voxel {np.mean(near):.3f}")
     assert np.mean(exact) > 0.9 and np.mean(near) > 0.98
+
+
+def test_empty_crop_kept_for_a_prediction(source):
+    """on_empty='keep' (what a benchmark submission needs): the frame becomes an example from the
+    points there are (none here), flagged; the pipeline counts it."""
+    frame = dict(source[0])
+    frame["center"] = np.array([5000.0, 0.0, 500.0], np.float32)  # nothing there
+    _, tf_keep = _transform(source, on_empty="keep")
+    ex = tf_keep(frame)
+    assert ex["_few_points"] == 1 and not np.any(ex["vd_pose"]) and not np.any(ex["vd_shape"])
+    assert ex["frame_id"] == frame["frame_id"] and ex["hand_verts"].shape == (len(frame["hand_verts"]), 3)
+    assert tf_keep(dict(source[0]))["_few_points"] == 0

@@ -1,5 +1,6 @@
 """The evaluation accumulator (per-example errors in mm -> cm), its table, config resolution."""
 import json
+import os
 
 import numpy as np
 import pytest
@@ -82,3 +83,57 @@ def test_missing_metrics_are_null_in_json_and_na_in_the_table():
                                 "num_frames_with_hand": 0}
     table = runner.format_table(summary)
     assert "n/a" in table and "2.500" in table
+
+
+def test_ho3d_submission_predicts_every_evaluation_frame(tmp_path, monkeypatch):
+    """End to end on the HO-3D fixture tree: a checkpoint as the loop writes it (random tiny
+    model) -> `evaluate --ho3d-submission` on the 'evaluation' split -> pred.json / pred.zip with
+    one prediction per evaluation.txt frame, in the official layout. A frame whose depth is all
+    missing (an empty crop) is still predicted (on_empty 'keep' for submissions) and counted."""
+    import zipfile
+
+    import jax
+    from sgf_jax import config as config_lib
+    from sgf_jax.data import fixtures as fx
+    from sgf_jax.data.ycb import YcbSettings
+    from sgf_jax.io.images import write_ho3d_depth
+    from sgf_jax.training import checkpointing, task as task_lib
+
+    mano = str(tmp_path / "mano")
+    fx.write_fake_mano(mano)
+    root = str(tmp_path / "HO3D_v3")
+    fx.write_ho3d_tree(root, mano, version=3)
+    monkeypatch.setenv("SGF_JAX_CACHE", str(tmp_path / "cache"))
+    fx.store_box_approximation(str(tmp_path / "YCB_Video_Models" / "models"),
+                               str(tmp_path / "cache" / "objects"), level=1)
+    with open(os.path.join(root, "evaluation.txt")) as f:
+        names = [line.strip() for line in f if line.strip()]
+    seq, frame = names[-1].split("/")
+    write_ho3d_depth(os.path.join(root, "evaluation", seq, "depth", frame + ".png"),
+                     np.zeros((480, 640), np.float32))  # no depth at all: an empty crop
+    config = config_lib.load_config("configs/ho3d_v3.py")
+    iters = YcbSettings(models_dir="").iters  # the cached fixture approximation's key
+    config_lib.apply_overrides(config, [
+        f"data.root={root}", f"data.mano_path={mano}/MANO_RIGHT.pkl", "data.pose_grid=16",
+        "data.shape_grid=8", "data.sphere_level=1", f"data.sphere_iters={iters}",
+        "data.valid_every=2", "data.batch_size=2", "data.workers=0", "model.posenet.width=0.25",
+        "model.voxelnet.width=0.25", "model.graformer.hidden=16", "model.graformer.num_layers=1",
+        "model.shape.fv_features=8", "model.shape.shape_features=8", "model.shape.refine=false"])
+    task = task_lib.build_task(config)
+    variables = jax.device_get(jax.jit(task.init)(jax.random.PRNGKey(0), task.example_batch(1)))
+    work = tmp_path / "run"
+    ckpt = checkpointing.Checkpointer(work)
+    ckpt.save(1, {"step": np.int32(1), **variables}, None,
+              {"stage": "shape", "step": 1, "config": config.to_dict()}, assets=task.model_assets)
+    ckpt.close()
+    out = tmp_path / "submission"
+    summary = runner.run(None, str(work), runner.EvalSettings(
+        split="evaluation", batch_size=2, ho3d_submission=str(out)))
+    assert summary["num_frames"] == len(names) and summary["frames_with_few_points"] == 1
+    assert summary["frames_skipped"] == 0
+    xyz, verts = json.load(open(out / "pred.json"))
+    assert len(xyz) == len(verts) == len(names)
+    assert np.asarray(xyz).shape[1:] == (21, 3) and np.asarray(verts).shape[1:] == (778, 3)
+    assert np.all(np.asarray(xyz)[..., 2] < 0)  # metres, OpenGL: in front of the camera at z < 0
+    assert zipfile.ZipFile(out / "pred.zip").namelist() == ["pred.json"]
+    assert "frames with < min_points in the crop" in runner.format_table(summary)
