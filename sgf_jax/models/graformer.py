@@ -153,8 +153,9 @@ class ChebConv(nn.Module):
     """out = sum_{k=0..K} T_k(L) X W_k + b with L = I - A_hat;  (B, N, Cin) -> (B, N, Cout).
 
     T0 = I, T1 = L, T_k = 2 L T_{k-1} - T_{k-2}. When Cin > Cout the projections X W_k come first
-    and the sum is evaluated by Clenshaw's recurrence on Cout features; otherwise the basis
-    T_k X is built on Cin features and projected in one matmul. Both use K propagations.
+    and the sum is evaluated by Clenshaw's recurrence on Cout features (a NodeSum input is
+    projected factor by factor there); otherwise the basis T_k X is built on Cin features and
+    projected in one matmul. Both use K propagations.
     Params: 'kernel' (K+1, Cin, Cout) (official GraFormer Xavier-normal), 'bias' (Cout,).
     """
     features: int
