@@ -105,14 +105,17 @@ class NodeSum:
     def ndim(self) -> int:
         return 3
 
+    def _per_node(self, rows):
+        """(B, P, M) per-part rows -> (B, N, M): each row repeated over its part's nodes."""
+        b, _, m = rows.shape
+        return jnp.concatenate([jnp.broadcast_to(rows[:, p:p + 1], (b, c, m))
+                                for p, c in enumerate(self.counts)], axis=1)
+
     def project(self, w, dtype=None):
         """x @ w for w (F, M) -> (B, N, M), in ``dtype`` (default: w's)."""
         dt = dtype or w.dtype
         w = w.astype(dt)
-        b = self.shared.shape[0]
-        rows = self.shared.astype(dt) @ w  # (B, P, M)
-        y = jnp.concatenate([jnp.broadcast_to(rows[:, p:p + 1], (b, c, w.shape[-1]))
-                             for p, c in enumerate(self.counts)], axis=1)
+        y = self._per_node(self.shared.astype(dt) @ w)  # (B, N, M) from (B, P, M)
         if self.node is not None:
             y = y + (self.node.astype(dt) @ w)[None]
         if self.coords is not None:
@@ -124,9 +127,7 @@ class NodeSum:
     def dense(self, dtype=None):
         """The (B, N, F) features, in ``dtype`` (default: the factors' common type)."""
         dt = dtype or jnp.result_type(*(a for a in (self.shared, self.node, self.coords) if a is not None))
-        b, n, f = self.shape
-        x = jnp.concatenate([jnp.broadcast_to(self.shared[:, p:p + 1].astype(dt), (b, c, f))
-                             for p, c in enumerate(self.counts)], axis=1)
+        x = self._per_node(self.shared.astype(dt))
         if self.node is not None:
             x = x + self.node.astype(dt)[None]
         if self.coords is not None:
