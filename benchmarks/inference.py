@@ -72,7 +72,7 @@ def main(argv=None) -> None:
     if args.artifact:
         art_dir = args.artifact
     else:
-        from sgf_jax.inference.export_run import spec_from_task
+        from sgf_jax.inference.export_run import artifact_spec
         from sgf_jax.inference.exporter import export_artifact
         from sgf_jax.models.pipeline import make_infer
         from sgf_jax.training.task import build_task
@@ -84,7 +84,7 @@ def main(argv=None) -> None:
         art_dir = tempfile.mkdtemp(prefix="sgf_artifact_")
         t = time.perf_counter()
         export_artifact(art_dir, make_infer(task.model), variables,
-                        spec_from_task(task, config, (jax.default_backend(),)))
+                        artifact_spec(config, task.hand_faces, task.obj_faces, (jax.default_backend(),)))
         print(f"exported {args.config} to {art_dir} in {time.perf_counter() - t:.1f} s")
     art = artifact_lib.load(art_dir)
     runs = {"artifact": None}

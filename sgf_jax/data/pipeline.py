@@ -331,4 +331,4 @@ def skipped_summary(it: BatchIterator) -> str:
     return (f"{s['examples']} examples, {s['skipped']} frames skipped{last}; "
             f"{s['nan_frames']} frames with NaN depth ({s['nan_pixels']} pixels treated as missing)"
             + (f"; {s['few_point_frames']} frames kept with fewer than min_points points in the crop"
-               if s.get("few_point_frames") else ""))
+               if s["few_point_frames"] else ""))

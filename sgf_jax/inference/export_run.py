@@ -34,10 +34,6 @@ def artifact_spec(config, hand_faces, obj_faces, platforms=("cpu", "cuda")) -> e
                "source": config.data.source})
 
 
-def spec_from_task(task, config, platforms=("cpu", "cuda")) -> exporter.ArtifactSpec:
-    return artifact_spec(config, task.hand_faces, task.obj_faces, platforms)
-
-
 def run(config, workdir: str, out_dir: str, step: int | None = None, platforms=("cpu", "cuda"),
         verify_batch: int = 0) -> dict[str, Any]:
     """Restore WORKDIR's latest checkpoint (or `step`) and write the artifact to out_dir."""
