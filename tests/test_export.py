@@ -215,7 +215,7 @@ def test_export_from_a_trained_workdir_needs_no_dataset(tmp_path, monkeypatch, c
     for step_dir in (work / "checkpoints").iterdir():  # as written before assets were saved
         shutil.rmtree(step_dir / "assets", ignore_errors=True)
     assert checkpointing.restore_model(work)[2] is None
-    with caplog.at_level("WARNING", logger="sgf_jax.export"):
+    with caplog.at_level("WARNING", logger="sgf_jax"):
         assert export.main(["--workdir", str(work), "--out", str(tmp_path / "art_old"),
                             "--platforms", "cpu"]) == 0
     assert "has no model assets" in caplog.text

@@ -232,18 +232,36 @@ def evaluate_batches(predict, variables, batches: Iterable[dict], pose_grid: int
     return acc, samples, kept
 
 
+def check_meshes(assets: dict, src, where: str) -> None:
+    """The checkpoint's model predicts meshes of the source's size (the metrics compare them
+    vertex by vertex): a clear error otherwise, e.g. a MANO-hand model on the procedural-hand
+    synthetic source, or data.sphere_level changed since training."""
+    for part, key in (("hand", "hand_faces"), ("object", "obj_faces")):
+        faces = getattr(src, key, None)
+        if faces is None:
+            continue
+        ours, theirs = np.asarray(assets[key]), np.asarray(faces)
+        sizes = [(int(f.max()) + 1, len(f)) for f in (ours, theirs)]
+        if sizes[0] != sizes[1]:
+            raise ValueError(
+                f"the checkpoint's {part} mesh ({sizes[0][0]} vertices, {sizes[0][1]} faces) is "
+                f"not the {part} mesh of {where} ({sizes[1][0]} vertices, {sizes[1][1]} faces): "
+                f"evaluate on a source with the training run's {part} model"
+                + (" and data.sphere_level" if part == "object" else ""))
+
+
 def run(config, workdir: str, settings: EvalSettings = EvalSettings(), step: int | None = None) -> dict:
     """Restore WORKDIR's latest checkpoint (or `step`), evaluate `settings.split`, write
     WORKDIR/eval_<split>.json and eval_<split>.png; returns the metrics dict."""
     from sgf_jax.data import pipeline, sources
     from sgf_jax.evaluate import ho3d, pictures
-    from sgf_jax.training import checkpointing, task as task_lib
+    from sgf_jax.training import task as task_lib
 
-    saved_config, variables = checkpointing.restore_for_inference(workdir, step)
-    config = config or saved_config
-    task = task_lib.build_task(config)
-    predict = make_predict(task.model)
+    # the model as trained: its meshes come from the checkpoint, not from today's source / cache
+    config, variables, assets, model = task_lib.restore_model(workdir, step, config)
+    predict = make_predict(model)
     src = sources.make_source(config.data.source, settings.split, **task_lib.source_kwargs(config, settings.split))
+    check_meshes(assets, src, f"{config.data.source}:{settings.split}")
     dcfg, tcfg = task_lib.data_configs(config, settings.split, settings.batch_size, train=False)
     dcfg = dataclasses.replace(dcfg, num_epochs=1, drop_remainder=False, shuffle=False)
     if settings.ho3d_submission and tcfg.on_empty != "keep":
@@ -256,7 +274,8 @@ def run(config, workdir: str, settings: EvalSettings = EvalSettings(), step: int
     acc = Accumulator(dict(enumerate(names)) if names else None)
     it = pipeline.make_iterator(dcfg, tcfg, source=src)
     try:
-        acc, samples, kept = evaluate_batches(predict, variables, it, task.pose_grid, task.shape_grid, acc,
+        acc, samples, kept = evaluate_batches(predict, variables, it, config.data.pose_grid,
+                                              config.data.shape_grid, acc,
                                               settings.picture_rows, settings.max_batches,
                                               keep_predictions=True)
     finally:

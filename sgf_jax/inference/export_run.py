@@ -12,7 +12,6 @@ back to opening the configured data source for the meshes.
 """
 from __future__ import annotations
 
-import logging
 import os
 from typing import Any
 
@@ -20,8 +19,6 @@ import jax
 import numpy as np
 
 from sgf_jax.inference import artifact, exporter
-
-log = logging.getLogger("sgf_jax.export")
 
 
 def artifact_spec(config, hand_faces, obj_faces, platforms=("cpu", "cuda")) -> exporter.ArtifactSpec:
@@ -38,17 +35,9 @@ def run(config, workdir: str, out_dir: str, step: int | None = None, platforms=(
         verify_batch: int = 0) -> dict[str, Any]:
     """Restore WORKDIR's latest checkpoint (or `step`) and write the artifact to out_dir."""
     from sgf_jax.models.pipeline import make_infer
-    from sgf_jax.training import checkpointing, task as task_lib
+    from sgf_jax.training import task as task_lib
 
-    saved_config, variables, assets = checkpointing.restore_model(workdir, step)
-    config = config or saved_config
-    task = None
-    if assets is None:
-        log.warning("the checkpoint in %s has no model assets (written by an older sgf_jax): "
-                    "opening data source %r for the meshes", workdir, config.data.source)
-        task = task_lib.build_task(config)
-        assets = task.model_assets
-    model = task_lib.build_model(config, assets)
+    config, variables, assets, model = task_lib.restore_model(workdir, step, config)
     manifest = exporter.export_artifact(
         out_dir, make_infer(model), variables,
         artifact_spec(config, assets["hand_faces"], assets["obj_faces"], platforms))
@@ -59,8 +48,8 @@ def run(config, workdir: str, out_dir: str, step: int | None = None, platforms=(
         "bytes": {f["path"]: os.path.getsize(os.path.join(out_dir, f["path"])) for f in manifest["files"].values()},
     }
     if verify_batch > 0:
-        task = task or task_lib.build_task(config)
-        result["max_abs_diff_mm"] = verify(task, variables, out_dir, verify_batch, model)
+        result["max_abs_diff_mm"] = verify(task_lib.build_task(config), variables, out_dir,
+                                           verify_batch, model)
     return result
 
 

@@ -329,3 +329,20 @@ def stage_losses(out: dict, b: dict, stage: str, w: ml_collections.ConfigDict, s
 
 def build_task(config: ml_collections.ConfigDict) -> HandObjectTask:
     return HandObjectTask(config)
+
+
+def restore_model(workdir, step: int | None = None, config: ml_collections.ConfigDict | None = None):
+    """(config, variables, assets, model) of WORKDIR's latest good checkpoint (or ``step``): the
+    model is rebuilt from the checkpoint's own meshes (model_assets saved with it), so it is the
+    trained model whatever the data source or the object cache now hold, and no dataset is opened.
+    ``config`` (default: the checkpoint's) chooses the model config. Checkpoints written before
+    assets were saved fall back to opening the configured data source for the meshes."""
+    from sgf_jax.training import checkpointing
+
+    saved_config, variables, assets = checkpointing.restore_model(workdir, step)
+    config = config or saved_config
+    if assets is None:
+        log.warning("the checkpoint in %s has no model assets (written by an older sgf_jax): "
+                    "opening data source %r for the meshes", workdir, config.data.source)
+        assets = build_task(config).model_assets
+    return config, variables, assets, build_model(config, assets)

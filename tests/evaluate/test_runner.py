@@ -1,6 +1,7 @@
 """The evaluation accumulator (per-example errors in mm -> cm), its table, config resolution."""
 import json
 import os
+import types
 
 import numpy as np
 import pytest
@@ -85,6 +86,22 @@ def test_missing_metrics_are_null_in_json_and_na_in_the_table():
     assert "n/a" in table and "2.500" in table
 
 
+def test_check_meshes_names_the_part_that_differs():
+    from sgf_jax.geometry.icosphere import icosphere
+
+    hand_faces, obj_faces = icosphere(1)[1], icosphere(2)[1]
+    assets = {"hand_faces": hand_faces, "obj_faces": obj_faces}
+    src = types.SimpleNamespace(hand_faces=hand_faces[:, ::-1], obj_faces=obj_faces)  # winding: same size
+    runner.check_meshes(assets, src, "synth:val")
+    src.obj_faces = icosphere(3)[1]
+    with pytest.raises(ValueError, match=r"object mesh \(162 vertices, 320 faces\).*synth:val "
+                                         r"\(642 vertices, 1280 faces\).*data.sphere_level"):
+        runner.check_meshes(assets, src, "synth:val")
+    src.obj_faces, src.hand_faces = obj_faces, icosphere(2)[1]
+    with pytest.raises(ValueError, match="hand mesh"):
+        runner.check_meshes(assets, src, "synth:val")
+
+
 def test_ho3d_submission_predicts_every_evaluation_frame(tmp_path, monkeypatch):
     """End to end on the HO-3D fixture tree: a checkpoint as the loop writes it (random tiny
     model) -> `evaluate --ho3d-submission` on the 'evaluation' split -> pred.json / pred.zip with
@@ -126,6 +143,11 @@ def test_ho3d_submission_predicts_every_evaluation_frame(tmp_path, monkeypatch):
     ckpt.save(1, {"step": np.int32(1), **variables}, None,
               {"stage": "shape", "step": 1, "config": config.to_dict()}, assets=task.model_assets)
     ckpt.close()
+
+    def no_training_source(config):  # evaluate rebuilds the model from the checkpoint's meshes
+        raise AssertionError("evaluate opened the training source")
+
+    monkeypatch.setattr(task_lib, "build_task", no_training_source)
     out = tmp_path / "submission"
     summary = runner.run(None, str(work), runner.EvalSettings(
         split="evaluation", batch_size=2, ho3d_submission=str(out)))
