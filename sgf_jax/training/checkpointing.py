@@ -123,6 +123,11 @@ class Checkpointer:
         self.manager.close()
 
 
+def _read_only_notice(record: logging.LogRecord) -> bool:
+    """logging filter: drop orbax's notice that a read-only manager's directory is read only."""
+    return not record.getMessage().startswith("Given directory is read only")
+
+
 def restore_raw(workdir: str | Path, step: int | None = None
                 ) -> tuple[int, dict, dict, dict | None]:
     """(step, meta, state as nested dicts of numpy arrays, model assets or None for checkpoints
@@ -131,14 +136,22 @@ def restore_raw(workdir: str | Path, step: int | None = None
     if not directory.is_dir():
         raise FileNotFoundError(f"no checkpoints in {directory} (train first: python -m sgf_jax.train "
                                 f"--workdir {workdir})")
-    options = ocp.CheckpointManagerOptions(read_only=True)
-    # Handlers up front: without them item_metadata() is None for items not yet restored, and a
-    # restore without numpy restore_args looks for the saving run's devices (fails for a
-    # checkpoint written by several processes when read by one).
+    # read_only with the settings it implies spelled out (orbax warns about each it changes)
+    options = ocp.CheckpointManagerOptions(read_only=True, create=False, save_interval_steps=0)
+    # Handlers up front: without them item_metadata() is None for items not yet restored (and
+    # orbax warns for each, e.g. the grain state, which is never read here), and a restore
+    # without numpy restore_args looks for the saving run's devices (fails for a checkpoint
+    # written by several processes when read by one).
     handlers = {"state": ocp.PyTreeCheckpointHandler(), "meta": ocp.JsonCheckpointHandler(),
-                "assets": ocp.PyTreeCheckpointHandler()}
-    with ocp.CheckpointManager(directory, options=options, item_names=ITEMS,
-                               item_handlers=handlers) as manager:
+                "assets": ocp.PyTreeCheckpointHandler(), "data": grain.checkpoint.CheckpointHandler()}
+    absl_log = logging.getLogger("absl")
+    absl_log.addFilter(_read_only_notice)
+    try:
+        manager = ocp.CheckpointManager(directory, options=options, item_names=ITEMS,
+                                        item_handlers=handlers)
+    finally:
+        absl_log.removeFilter(_read_only_notice)
+    with manager:
         steps = sorted(manager.all_steps()) if step is None else [step]
         if not steps:
             raise FileNotFoundError(f"{directory} holds no finished checkpoint")
