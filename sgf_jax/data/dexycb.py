@@ -160,6 +160,7 @@ class DexYcbSource:
                                      flat_hand_mean=False, num_pca_comps=45) for side in sides}
         self.hand = self.mano["right"]  # the network's hand template (left hands are mirrored)
         self.hand_faces = self.hand.faces
+        self.object_names = dict(YCB_CLASSES)  # obj_id is the YCB class id
         self.objects = YcbObjects(YcbSettings(models_dir=s.models_dir or os.path.join(root, "models"),
                                               cache_dir=s.cache_dir, level=s.obj_level, iters=s.obj_iters))
         self.objects.prepare({q["obj_name"] for q in self.sequences})

@@ -29,7 +29,7 @@ import os
 import numpy as np
 
 from sgf_jax.data.bad_frames import BadFrameError, BadFrames
-from sgf_jax.data.ycb import YcbObjects, YcbSettings, object_id
+from sgf_jax.data.ycb import YCB_CLASSES, YcbObjects, YcbSettings, object_id
 from sgf_jax.geometry.camera import gl_to_cv
 from sgf_jax.geometry.rotations import axis_angle_to_matrix
 from sgf_jax.hands.joints import ho3d_to_canonical
@@ -144,6 +144,7 @@ class Ho3dSource:
         self.mano = ManoModel(mano_dir=s.mano_dir, side="right", fingertips="ho3d", flat_hand_mean=True)
         self.hand = self.mano  # the network's hand template
         self.hand_faces = self.mano.faces
+        self.object_names = dict(YCB_CLASSES)  # obj_id is the YCB class id
         models_dir = s.models_dir or os.path.join(os.path.dirname(os.path.abspath(root)),
                                                   "YCB_Video_Models", "models")
         self.objects = YcbObjects(YcbSettings(models_dir=models_dir, cache_dir=s.cache_dir,

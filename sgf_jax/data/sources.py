@@ -3,7 +3,8 @@
 Every source exposes
 - `kind`: 'frame' (records are frames, docs/interfaces.md "frames") or 'crop' (crop records from
   `transforms.crop_frame`, as stored in shards);
-- `hand_faces (F, 3)`, `obj_faces (5120, 3)`, `hand_model_name`.
+- `hand_faces (F, 3)`, `obj_faces (5120, 3)`, `hand_model_name`;
+- optionally `object_names`: {obj_id: name} for the records' `obj_id` (per-object reports).
 Records are deterministic functions of the index (no hidden state), so any worker may read any index.
 
 Registry: `SOURCES` maps a name to a constructor `(split, **kwargs) -> source`. Real-dataset modules
@@ -21,6 +22,17 @@ import numpy as np
 
 from sgf_jax.geometry import icosphere
 from sgf_jax.data import shards
+
+
+def _object_names(source_name: str) -> dict[int, str] | None:
+    """{obj_id: name} of the records of a source registered as ``source_name`` (shard meta)."""
+    if source_name.startswith("synth"):
+        from sgf_jax.objects.library import OBJECT_NAMES
+        return dict(enumerate(OBJECT_NAMES))
+    if source_name.startswith(("ho3d", "dexycb")):
+        from sgf_jax.data.ycb import YCB_CLASSES
+        return dict(YCB_CLASSES)
+    return None
 
 
 class SpheresSource:
@@ -117,6 +129,8 @@ class SynthSource:
         self.hand_faces = np.asarray(self.frames.hand_faces)
         self.obj_faces = np.asarray(self.frames.obj_faces)
         self.hand_model_name = getattr(self.frames, "hand_model_name", cfg.hand_model)
+        from sgf_jax.objects.library import OBJECT_NAMES
+        self.object_names = dict(enumerate(OBJECT_NAMES))
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -147,6 +161,7 @@ class ShardSource:
         self.hand_faces, self.obj_faces = faces["hand_faces"], faces["obj_faces"]
         self.hand_model_name = self.meta.get("hand_model_name", "unknown")
         self.cube_mm = float(self.meta["cube_mm"])
+        self.object_names = _object_names(str(self.meta.get("source", "")))
         import grain.python as grain
         self._records = grain.ArrayRecordDataSource([str(f) for f in files])
         if len(self._records) != self.meta["num_records"]:

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sgf_jax.evaluate import metrics
+from sgf_jax.geometry import boxes
 
 log = logging.getLogger("sgf_jax.evaluate")
 
@@ -100,6 +101,11 @@ class Accumulator:
         err("hand_j_err_posenet", "hand_joints_posenet", "joints", has_hand)
         err("obj_v_err", "obj_verts", "obj_verts")
         err("obj_corner_err", "obj_corners", "corners")
+        if "obj_corners" in pred:  # the same, up to the box's half turns (geometry.boxes)
+            per["obj_corner_err_sym"] = boxes.symmetric_corner_error(mm(batch["corners"]),
+                                                                     mm(pred["obj_corners"]))
+            # share of ground-truth corners outside the cube, where no heatmap cell can hold them
+            per["obj_corners_outside"] = (np.abs(np.asarray(batch["corners"])) > 1).any(-1).mean(-1)
         if "voxel_probs" in pred and "vox" in batch:
             iou = metrics.voxel_iou(pred["voxel_probs"], batch["vox"])  # (B, 2)
             per["voxel_iou_hand"] = np.where(has_hand, iou[:, 0], np.nan)
@@ -117,7 +123,8 @@ class Accumulator:
         for k, chunks in self.errors.items():
             v = np.concatenate(chunks)
             val = float(np.nanmean(v)) if np.any(~np.isnan(v)) else float("nan")
-            out[k if k.startswith("voxel_iou") else f"{k}_cm"] = val if k.startswith("voxel_iou") else val / 10.0
+            unitless = k.startswith("voxel_iou") or k in UNITLESS
+            out[k if unitless else f"{k}_cm"] = val if unitless else val / 10.0
         if "obj_v_err" in self.errors:
             v, ids = np.concatenate(self.errors["obj_v_err"]), np.concatenate(self.obj_ids)
             out["obj_v_err_cm_per_object"] = {
@@ -126,12 +133,16 @@ class Accumulator:
         return out
 
 
+UNITLESS = ("obj_corners_outside",)  # per-frame quantities that are not errors in mm
+
 LABELS = {
     "hand_j_err_cm": "hand J err, mesh joints (cm)",
     "hand_j_err_posenet_cm": "hand J err, PoseNet (cm)",
     "hand_v_err_cm": "hand V err (cm)",
     "obj_v_err_cm": "object V err (cm)",
     "obj_corner_err_cm": "object corner err (cm)",
+    "obj_corner_err_sym_cm": "  up to box half turns (cm)",
+    "obj_corners_outside": "  GT corners outside the cube",
     "voxel_iou_hand": "voxel IoU, hand",
     "voxel_iou_obj": "voxel IoU, object",
 }
@@ -271,7 +282,7 @@ def run(config, workdir: str, settings: EvalSettings = EvalSettings(), step: int
                  tcfg.on_empty)
         tcfg = dataclasses.replace(tcfg, on_empty="keep")
     names = getattr(src, "object_names", None)
-    acc = Accumulator(dict(enumerate(names)) if names else None)
+    acc = Accumulator(dict(names) if names else None)
     it = pipeline.make_iterator(dcfg, tcfg, source=src)
     try:
         acc, samples, kept = evaluate_batches(predict, variables, it, config.data.pose_grid,

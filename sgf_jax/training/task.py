@@ -239,6 +239,7 @@ class HandObjectTask:
         return total, ({k: v for k, (_, v) in terms.items()}, stats)
 
     def evaluate(self, variables, batch, stage):
+        from sgf_jax.geometry import boxes
         from sgf_jax.geometry.heatmaps import decode
         from sgf_jax.models import pipeline
         b = self._device(batch)
@@ -247,14 +248,19 @@ class HandObjectTask:
         def err(pred, gt):  # (B, N, 3) cube frame -> (B,) mean Euclidean distance in mm
             return jnp.linalg.norm(pred.astype(jnp.float32) - gt, axis=-1).mean(-1) * half[:, 0]
 
+        def corner_errs(pred):  # in the dataset's corner order, and up to the box's half turns
+            return {"obj_corner_err_mm": err(pred, b["corners"]),
+                    "obj_corner_err_sym_mm": boxes.symmetric_corner_error(
+                        b["corners"], pred.astype(jnp.float32)) * half[:, 0]}
+
         if stage == "pose":
             out, _ = pipeline.apply(self.model, variables, b, train=False, stage="pose")
             pred = {"hand_joints_posenet": decode(out["hm_hand"]), "obj_corners": decode(out["hm_obj"])}
             return {"posenet_j_err_mm": err(pred["hand_joints_posenet"], b["joints"]),
-                    "obj_corner_err_mm": err(pred["obj_corners"], b["corners"])}, pred
+                    **corner_errs(pred["obj_corners"])}, pred
         pred = self.model.apply(variables, b["vd_pose"], b["vd_shape"], method=type(self.model).infer)
         res = {"posenet_j_err_mm": err(pred["hand_joints_posenet"], b["joints"]),
-               "obj_corner_err_mm": err(pred["obj_corners"], b["corners"]),
+               **corner_errs(pred["obj_corners"]),
                "hand_v_err_mm": err(pred["hand_verts"], b["hand_verts"])}
         if "hand_joints" in pred:
             res["hand_j_err_mm"] = err(pred["hand_joints"], b["joints"])
@@ -264,6 +270,7 @@ class HandObjectTask:
 
     def baseline(self, val_batches, stage):
         """Errors (mm) of predicting the mean training shape / pose (cube frame) for every frame."""
+        from sgf_jax.geometry import boxes
         it = self.train_iterator(self.config.eval.batch_size, 0, 1)
         keys = {"joints": ("posenet_j_err_mm", "hand_j_err_mm"), "corners": ("obj_corner_err_mm",),
                 "hand_verts": ("hand_v_err_mm",), "obj_verts": ("obj_v_err_mm",)}
@@ -282,6 +289,10 @@ class HandObjectTask:
                                    for vb in val_batches])
             for name in names:
                 out[name] = float(errs.mean())
+        mean = sums["corners"] / n
+        out["obj_corner_err_sym_mm"] = float(np.concatenate([
+            boxes.symmetric_corner_error(np.asarray(vb["corners"], np.float64), mean) * vb["cube"] / 2
+            for vb in val_batches]).mean())
         return out
 
     def picture(self, pred, batch, stage, path):

@@ -41,6 +41,26 @@ def test_accumulator_units_and_masks():
     assert "hand J err, PoseNet (cm)" in table and "object V err, mug (cm)" in table
 
 
+def test_corner_error_up_to_the_box_half_turns():
+    """A prediction that is the ground-truth box half-turned about its long axis: the corner error
+    counts it, the symmetric one does not."""
+    import itertools
+    batch = _batch(b=2)
+    box = np.array(list(itertools.product((-1, 1), repeat=3))) * [0.4, 0.2, 0.1]
+    batch["corners"] = np.stack([box, box + 0.05])
+    pred = {"obj_corners": batch["corners"] * [1, -1, -1] + [[[0, 0, 0]], [[0, 0.1, 0.1]]]}  # turn about x
+    acc = runner.Accumulator()
+    acc.add(batch, pred)
+    s = acc.summary()
+    assert s["obj_corner_err_cm"] > 2.0
+    assert s["obj_corner_err_sym_cm"] == pytest.approx(0.0, abs=1e-6)
+    assert s["obj_corners_outside"] == 0.0
+    batch["corners"][1, :4, 0] -= 1.0  # 4 of frame 1's 8 corners leave the cube
+    acc.add(batch, pred)
+    assert acc.summary()["obj_corners_outside"] == pytest.approx((0 + 0 + 0 + 0.5) / 4)
+    assert "up to box half turns" in runner.format_table(s)
+
+
 def test_to_mm_uses_each_example_center_and_cube():
     x = np.zeros((2, 1, 3)) + [1.0, 0, 0]
     out = runner.to_mm(x, np.array([[0, 0, 500.0], [10, 0, 0]]), np.array([200.0, 100.0]))
@@ -153,6 +173,8 @@ def test_ho3d_submission_predicts_every_evaluation_frame(tmp_path, monkeypatch):
         split="evaluation", batch_size=2, ho3d_submission=str(out)))
     assert summary["num_frames"] == len(names) and summary["frames_with_few_points"] == 1
     assert summary["frames_skipped"] == 0
+    from sgf_jax.data.ycb import YCB_CLASSES  # per-object rows are named by the YCB class
+    assert summary["obj_v_err_cm_per_object"] and set(summary["obj_v_err_cm_per_object"]) <= set(YCB_CLASSES.values())
     xyz, verts = json.load(open(out / "pred.json"))
     assert len(xyz) == len(verts) == len(names)
     assert np.asarray(xyz).shape[1:] == (21, 3) and np.asarray(verts).shape[1:] == (778, 3)

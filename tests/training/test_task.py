@@ -46,5 +46,8 @@ def test_pose_stage_trains_and_validates_on_spheres(tmp_path):
     result = loop.train_and_evaluate(config, tmp_path)
     assert result["status"] == "done" and result["step"] == 2
     assert result["posenet_j_err_mm"] > 0 and result["baseline_posenet_j_err_mm"] > 0
+    for k in ("obj_corner_err_mm", "obj_corner_err_sym_mm"):  # the spheres' boxes: axis-aligned
+        assert result[k] > 0 and result[f"baseline_{k}"] > 0
+    assert result["obj_corner_err_sym_mm"] <= result["obj_corner_err_mm"] + 1e-3
     assert [r["step"] for r in read_metrics(tmp_path) if r["split"] == "train"] == [1, 2]
     assert (tmp_path / "val_prediction.png").stat().st_size > 10_000
