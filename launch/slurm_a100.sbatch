@@ -7,6 +7,10 @@
 #   sbatch --nodes=2 launch/slurm_a100.sbatch                       # HO-3D v3, paper config
 #   sbatch --nodes=4 launch/slurm_a100.sbatch configs/dexycb_s1.py --config.data.root=/data/dex-ycb
 #
+# Environment: WORKDIR (default runs/<config file name>), BATCH (the global batch; default 32 per
+# GPU), PYTHON (the interpreter, flags allowed). Flags after the config reach every task as given.
+# tests/test_launch.py runs this script under a stand-in srun.
+#
 # Preemption / time limit: SLURM sends SIGTERM (here 120 s before the end, --signal); the run saves
 # a checkpoint and exits 0; resubmitting the same command with the same workdir resumes exactly.
 #SBATCH --job-name=sgf_jax
@@ -22,10 +26,12 @@ set -euo pipefail
 CONFIG="${1:-configs/ho3d_v3.py}"
 shift || true
 WORKDIR="${WORKDIR:-runs/$(basename "${CONFIG%%:*}" .py)}"
-PYTHON="${PYTHON:-python}"
+read -ra PY <<< "${PYTHON:-python}"  # PYTHON may carry interpreter flags
+BATCH_SIZE="${BATCH:-$((32 * 8 * SLURM_NNODES))}"  # 32 per GPU
 
 cd "${SLURM_SUBMIT_DIR:-$(dirname "$0")/..}"
 export XLA_PYTHON_CLIENT_MEM_FRACTION="${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.9}"
-# srun starts one task per node; `exec` inside lets SIGTERM reach python directly.
-srun --kill-on-bad-exit=1 bash -c "exec ${PYTHON} -m sgf_jax.train --config '${CONFIG}' \
-  --workdir '${WORKDIR}' $* --config.data.batch_size=\${BATCH:-$((32 * 8 * SLURM_NNODES))}"
+# One task per node, python itself (SIGTERM reaches it). The extra flags pass through as given
+# (spaces and quotes intact) after the default batch size, so a --config.data.batch_size there wins.
+srun --kill-on-bad-exit=1 "${PY[@]}" -m sgf_jax.train --config "${CONFIG}" --workdir "${WORKDIR}" \
+  "--config.data.batch_size=${BATCH_SIZE}" "$@"

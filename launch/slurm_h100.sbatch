@@ -5,6 +5,10 @@
 #
 #   sbatch --nodes=2 launch/slurm_h100.sbatch configs/ho3d_v3.py --config.model.dtype=bfloat16
 #
+# Environment: WORKDIR (default runs/<config file name>), BATCH (the global batch; default 32 per
+# GPU), PYTHON (the interpreter, flags allowed). Flags after the config reach every task as given.
+# tests/test_launch.py runs this script under a stand-in srun.
+#
 # SIGTERM (sent 120 s before the time limit) -> checkpoint + clean exit; resubmit to resume.
 #SBATCH --job-name=sgf_jax
 #SBATCH --nodes=1
@@ -19,9 +23,13 @@ set -euo pipefail
 CONFIG="${1:-configs/ho3d_v3.py}"
 shift || true
 WORKDIR="${WORKDIR:-runs/$(basename "${CONFIG%%:*}" .py)}"
-PYTHON="${PYTHON:-python}"
+read -ra PY <<< "${PYTHON:-python}"  # PYTHON may carry interpreter flags
+BATCH_SIZE="${BATCH:-$((32 * SLURM_NTASKS))}"  # 32 per GPU
 
 cd "${SLURM_SUBMIT_DIR:-$(dirname "$0")/..}"
-srun --kill-on-bad-exit=1 bash -c "export CUDA_VISIBLE_DEVICES=\${SLURM_LOCALID}; exec ${PYTHON} \
-  -m sgf_jax.train --config '${CONFIG}' --workdir '${WORKDIR}' $* \
-  --config.data.batch_size=\${BATCH:-$((32 * SLURM_NTASKS))}"
+# Each task sees only its own GPU, then becomes python (`exec`: SIGTERM reaches it). The extra
+# flags pass through as given (spaces and quotes intact) after the default batch size, so a
+# --config.data.batch_size there wins.
+srun --kill-on-bad-exit=1 bash -c 'export CUDA_VISIBLE_DEVICES="${SLURM_LOCALID}"; exec "$@"' task \
+  "${PY[@]}" -m sgf_jax.train --config "${CONFIG}" --workdir "${WORKDIR}" \
+  "--config.data.batch_size=${BATCH_SIZE}" "$@"
