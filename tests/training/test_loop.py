@@ -35,9 +35,9 @@ def _run(workdir, **overrides):
     return loop.train_and_evaluate(config, workdir, task=StandInTask(config))
 
 
-def _script(workdir, *flags, devices=1, **overrides):
+def _script(workdir, *flags, devices=1, env=None, **overrides):
     env = {**os.environ, "JAX_PLATFORMS": "cpu",
-           "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
+           "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}", **(env or {})}
     args = [f"--config.{k}={v}" for k, v in {**RUN, **overrides}.items()]
     return subprocess.Popen([sys.executable, SCRIPT, f"--workdir={workdir}", *args, *flags],
                             cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -184,3 +184,27 @@ def test_two_processes_on_loopback_train_two_steps(tmp_path):
     # ... and one process (this one, 1 device) reads it back for export / evaluation
     _, variables, assets = checkpointing.restore_model(tmp_path)
     assert set(variables["params"]) == {"posenet", "head"} and assets["voxel_centres"].shape == (GRID,)
+
+
+def test_a_slurm_job_needs_no_address_flags(tmp_path):
+    """Two tasks of a (stand-in) SLURM job: jax.distributed finds the coordinator, process count
+    and ids in SLURM_* (what launch/*.sbatch rely on); only the CPU collectives are a flag."""
+    base = 65536 - 2 ** 12  # jax's SLURM coordinator port: base + SLURM_JOB_ID % 4096
+    for _ in range(50):
+        job = int(np.random.default_rng().integers(0, 2 ** 12))
+        with socket.socket() as sock:
+            try:
+                sock.bind(("127.0.0.1", base + job))
+                break
+            except OSError:
+                continue
+    slurm = {"SLURM_JOB_ID": str(job), "SLURM_STEP_NODELIST": "127.0.0.1", "SLURM_NTASKS": "2",
+             "SLURM_STEP_NUM_NODES": "1"}
+    procs = [_script(tmp_path, "--cpu_collectives=gloo",
+                     env={**slurm, "SLURM_PROCID": str(i), "SLURM_LOCALID": str(i)},
+                     **{"train.stages": "pose", "train.pose_steps": 1, "train.checkpoint_every": 1,
+                        "eval.num_batches": 0}) for i in range(2)]
+    outs = [p.communicate(timeout=120)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    assert "devices: 2 x cpu over 2 process(es); global batch 4 (2 per process)" in outs[0]
+    assert checkpointing.Checkpointer(tmp_path).steps() == [1]
