@@ -24,6 +24,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from sgf_jax.models.norm import add_bias
+
 IMPLS = ("auto", "xla", "stacked2d")
 
 Array = jax.Array
@@ -188,7 +190,7 @@ class Conv3D(nn.Module):
     def __call__(self, x: Array) -> Array:
         x, kernel, bias = _params(self, x)
         y = conv3d(x, kernel, self.strides, self.padding, self.impl)
-        return y if bias is None else y + bias
+        return y if bias is None else add_bias(y, bias)
 
 
 class ConvTranspose3D(nn.Module):
@@ -208,4 +210,4 @@ class ConvTranspose3D(nn.Module):
     def __call__(self, x: Array) -> Array:
         x, kernel, bias = _params(self, x)
         y = conv_transpose3d(x, kernel, self.strides, self.impl)
-        return y if bias is None else y + bias
+        return y if bias is None else add_bias(y, bias)

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 
 from sgf_jax.models.common import v2v_normal
 from sgf_jax.models.conv3d import Conv3D, ConvTranspose3D
+from sgf_jax.models.norm import BatchNorm
 
 
 def conv(features: int, kernel: int, dtype, impl: str, name: str | None = None) -> Conv3D:
@@ -23,9 +24,10 @@ def conv(features: int, kernel: int, dtype, impl: str, name: str | None = None) 
                   impl=impl, name=name)
 
 
-def batch_norm(train: bool, dtype, name: str | None = None) -> nn.BatchNorm:
-    return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, dtype=dtype,
-                        name=name)
+def batch_norm(train: bool, dtype, name: str | None = None) -> BatchNorm:
+    """flax's BatchNorm semantics and variables, with channel sums XLA:CPU runs fast (models.norm)."""
+    return BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, dtype=dtype,
+                     name=name)
 
 
 class BasicBlock(nn.Module):

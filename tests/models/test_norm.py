@@ -1,0 +1,90 @@
+"""models.norm: channel sums, the bias add and BatchNorm equal flax's in values and gradients."""
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sgf_jax.models import norm
+
+
+@pytest.mark.parametrize("shape", [(2, 4, 4, 4, 8), (3, 5, 3, 7, 6), (1, 2, 2, 2, 300), (4, 16)])
+def test_channel_sum_is_the_sum_over_every_axis_but_the_last(shape):
+    x = np.random.default_rng(0).standard_normal(shape).astype(np.float32)
+    got = jax.jit(norm.channel_sum)(jnp.asarray(x))
+    np.testing.assert_allclose(np.asarray(got), x.reshape(-1, shape[-1]).sum(0, dtype=np.float64),
+                               rtol=1e-5, atol=1e-5)
+    assert got.dtype == jnp.float32
+    bf = norm.channel_sum(jnp.asarray(x, jnp.bfloat16))  # accumulated in float32
+    assert bf.dtype == jnp.float32
+
+
+def test_add_bias_gradient():
+    rng = np.random.default_rng(1)
+    y, b, p = (jnp.asarray(rng.standard_normal(s), jnp.float32) for s in ((2, 3, 4, 5, 6), (6,), (2, 3, 4, 5, 6)))
+    ours = jax.grad(lambda y, b: jnp.sum(jnp.sin(norm.add_bias(y, b)) * p), (0, 1))(y, b)
+    ref = jax.grad(lambda y, b: jnp.sum(jnp.sin(y + b) * p), (0, 1))(y, b)
+    for a, r in zip(ours, ref):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(r), rtol=1e-5, atol=1e-5)
+
+
+def _both(dtype, momentum=0.9):
+    kw = dict(momentum=momentum, epsilon=1e-5, dtype=dtype)
+    return (lambda train: norm.BatchNorm(use_running_average=not train, **kw),
+            lambda train: nn.BatchNorm(use_running_average=not train, **kw))
+
+
+@pytest.mark.parametrize("dtype, tol", [(jnp.float32, 2e-5), (jnp.bfloat16, 2e-2)])
+def test_batch_norm_equals_flax(dtype, tol):
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.standard_normal((3, 4, 5, 6, 8)) * 3 + 1, dtype)
+    probe = jnp.asarray(rng.standard_normal(x.shape), jnp.float32)
+    ours, flax_bn = _both(dtype)
+    v_ours = ours(True).init(jax.random.PRNGKey(0), x)
+    v_ref = flax_bn(True).init(jax.random.PRNGKey(0), x)
+    assert jax.tree.map(jnp.shape, v_ours) == jax.tree.map(jnp.shape, v_ref)  # same checkpoints
+    params = {"scale": jnp.linspace(0.5, 2.0, 8), "bias": jnp.linspace(-1.0, 1.0, 8)}
+    stats = {"mean": jnp.linspace(-0.2, 0.2, 8), "var": jnp.linspace(0.5, 1.5, 8)}
+
+    def loss(make, params, x):
+        y, upd = make(True).apply({"params": params, "batch_stats": stats}, x, mutable=["batch_stats"])
+        return jnp.sum(jnp.tanh(y.astype(jnp.float32)) * probe), (y, upd)
+
+    (l1, (y1, u1)), g1 = jax.jit(jax.value_and_grad(lambda p, x: loss(ours, p, x), (0, 1), has_aux=True))(params, x)
+    (l2, (y2, u2)), g2 = jax.jit(jax.value_and_grad(lambda p, x: loss(flax_bn, p, x), (0, 1), has_aux=True))(params, x)
+    assert y1.dtype == y2.dtype == dtype
+    np.testing.assert_allclose(np.asarray(y1, np.float32), np.asarray(y2, np.float32), rtol=tol, atol=tol)
+    for k in ("mean", "var"):
+        np.testing.assert_allclose(np.asarray(u1["batch_stats"][k]), np.asarray(u2["batch_stats"][k]),
+                                   rtol=1e-5, atol=1e-6)
+    for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2)):
+        scale = float(jnp.max(jnp.abs(b.astype(jnp.float32))))
+        np.testing.assert_allclose(np.asarray(a, np.float32), np.asarray(b, np.float32),
+                                   atol=tol * max(scale, 1.0), rtol=0)
+    # eval mode: the running statistics
+    e1 = ours(False).apply({"params": params, "batch_stats": stats}, x)
+    e2 = flax_bn(False).apply({"params": params, "batch_stats": stats}, x)
+    np.testing.assert_allclose(np.asarray(e1, np.float32), np.asarray(e2, np.float32), rtol=tol, atol=tol)
+
+
+def test_gradients_through_the_batch_statistics():
+    """The custom backward also carries cotangents of the mean / variance outputs."""
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.standard_normal((2, 3, 3, 3, 5)), jnp.float32)
+    scale, bias = jnp.linspace(0.5, 1.5, 5), jnp.linspace(-0.5, 0.5, 5)
+    p, q, r = (jnp.asarray(rng.standard_normal(s), jnp.float32) for s in (x.shape, (5,), (5,)))
+
+    def reference(x, scale, bias):
+        mean = x.mean((0, 1, 2, 3))
+        var = jnp.maximum((x * x).mean((0, 1, 2, 3)) - mean ** 2, 0.0)
+        return (x - mean) * (jax.lax.rsqrt(var + 1e-5) * scale) + bias, mean, var
+
+    def loss(fn, *args):
+        y, mean, var = fn(*args)
+        return jnp.sum(y * p) + jnp.sum(mean * q) + jnp.sum(var * r)
+
+    ours = jax.grad(lambda *a: loss(lambda *b: norm.batch_norm_train(*b, 1e-5, jnp.dtype(jnp.float32)), *a),
+                    (0, 1, 2))(x, scale, bias)
+    ref = jax.grad(lambda *a: loss(reference, *a), (0, 1, 2))(x, scale, bias)
+    for a, b in zip(ours, ref):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
