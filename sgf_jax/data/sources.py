@@ -129,8 +129,7 @@ class SynthSource:
         self.hand_faces = np.asarray(self.frames.hand_faces)
         self.obj_faces = np.asarray(self.frames.obj_faces)
         self.hand_model_name = getattr(self.frames, "hand_model_name", cfg.hand_model)
-        from sgf_jax.objects.library import OBJECT_NAMES
-        self.object_names = dict(enumerate(OBJECT_NAMES))
+        self.object_names = _object_names("synth")
 
     def __len__(self) -> int:
         return len(self.frames)

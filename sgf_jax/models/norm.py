@@ -9,7 +9,7 @@ writes them in the slow form; here each layer is a `jax.custom_vjp` whose backwa
 `channel_sum` (benchmarks/batch_norm.py: figures in benchmarks/README.md). The values are the same
 arithmetic as flax's (E[x^2] - E[x]^2 variance clipped at 0, float32 statistics for bfloat16 inputs)
 summed in another order, in x's dtype promoted to at least float32; the gradients are the textbook BatchNorm backward (tests compare both with
-flax's). On GPU the two-stage sum is as fast as a plain one.
+flax's). Not measured on a GPU, where XLA's plain reductions are fast already.
 """
 from __future__ import annotations
 
