@@ -1,7 +1,7 @@
 """Per-layer 3D convolution timings: XLA's native conv3d vs the project's lowerings vs PyTorch.
 
     python benchmarks/conv3d.py                           # all layers, batch 1
-    python benchmarks/conv3d.py --layers pose_front,pose_44_k3 --impls xla,stacked2d,torch
+    python benchmarks/conv3d.py --layers pose_front,pose_44_k3 --impls xla,stacked2d,direct,torch
 
 The layers are the representative convolutions of PoseNet (k7 front at 88^3, k3 / k1 at 44^3 to
 11^3, the k2 s2 transposed upsamplings) and VoxelNet (Inception k1 / k3 / k5 at 44^3 and 22^3).
@@ -93,7 +93,7 @@ def torch_times(layer, batch: int, reps: int) -> tuple[float, float]:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--layers", default=",".join(LAYERS))
-    p.add_argument("--impls", default="xla,stacked2d,torch")
+    p.add_argument("--impls", default="xla,stacked2d,direct,torch")
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--xla-reps", type=int, default=1, help="repetitions of the slow native baseline")

@@ -1,13 +1,13 @@
-"""PoseNet and VoxelNet forward+backward: XLA's native conv3d vs the project's lowering vs PyTorch.
+"""PoseNet and VoxelNet forward+backward: XLA's native conv3d vs the project's lowerings vs PyTorch.
 
     python benchmarks/networks.py                       # paper (88^3 / 44^3, batch 1) and tiny (32 / 16, batch 8)
-    python benchmarks/networks.py --configs tiny --impls stacked2d,torch --reps 5
+    python benchmarks/networks.py --configs tiny --impls stacked2d,direct,torch --reps 5
 
 One training-mode step per repetition: BatchNorm on batch statistics, loss = mean of squared
 outputs, gradients of all parameters (not of the input). Compilation is done ahead of time and not
 timed, so the slow XLA-native baseline runs only --xla-reps times (1 by default at the paper size).
-Prints the median seconds per step, examples/s, and ratios against 'xla' and 'torch' measured in
-this same run.
+The entries are timed in turns (one step of each per round) and each prints its median seconds
+per step, examples/s, and ratios against 'xla', 'stacked2d' and 'torch' measured in this same run.
 """
 from __future__ import annotations
 
@@ -48,8 +48,8 @@ def _timed(fn, reps: int) -> list[float]:
     return out
 
 
-def jax_step(net: str, grid: int, batch: int, impl: str, reps: int) -> tuple[float, list[float]]:
-    """(compile seconds, step seconds) of one jitted fwd+bwd of the sgf_jax network."""
+def jax_step(net: str, grid: int, batch: int, impl: str):
+    """(compile seconds, step()) of one jitted fwd+bwd of the sgf_jax network."""
     if net == "posenet":
         model = PoseNet(PoseNetConfig(grid=grid, conv_impl=impl))
     else:
@@ -68,11 +68,13 @@ def jax_step(net: str, grid: int, batch: int, impl: str, reps: int) -> tuple[flo
     compiled = step.lower(variables["params"], variables["batch_stats"], x).compile()
     compile_s = time.perf_counter() - t
     args = (variables["params"], variables["batch_stats"], x)
-    return compile_s, _timed(lambda: jax.block_until_ready(compiled(*args)), reps)
+    step = lambda: jax.block_until_ready(compiled(*args))
+    step()  # warm-up (first-call allocations; the C++ kernels' build happened while tracing)
+    return compile_s, step
 
 
-def torch_step(net: str, grid: int, batch: int, reps: int) -> tuple[float, list[float]]:
-    """(warm-up seconds, step seconds) of the PyTorch peer (benchmarks/torch_v2v.py), eager."""
+def torch_step(net: str, grid: int, batch: int):
+    """(warm-up seconds, step()) of the PyTorch peer (benchmarks/torch_v2v.py), eager."""
     import torch
 
     sys.path.insert(0, os.path.dirname(__file__))
@@ -90,14 +92,14 @@ def torch_step(net: str, grid: int, batch: int, reps: int) -> tuple[float, list[
 
     t = time.perf_counter()
     step()
-    return time.perf_counter() - t, _timed(step, reps)
+    return time.perf_counter() - t, step
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--nets", default="posenet,voxelnet")
     p.add_argument("--configs", default="paper,tiny")
-    p.add_argument("--impls", default="xla,stacked2d,torch",
+    p.add_argument("--impls", default="xla,stacked2d,direct,torch",
                    help="Conv3D impls (xla = native baseline) and/or 'torch'")
     p.add_argument("--reps", type=int, default=3, help="timed steps per fast entry")
     p.add_argument("--xla-reps", type=int, default=1, help="timed steps of the native-XLA baseline")
@@ -115,16 +117,25 @@ def main(argv=None) -> None:
     for cfg in args.configs.split(","):
         for net in args.nets.split(","):
             grid, batch = CONFIGS[cfg][net]
+            steps, setup = {}, {}
+            for impl in impls:
+                setup[impl], steps[impl] = (torch_step(net, grid, batch) if impl == "torch"
+                                            else jax_step(net, grid, batch, impl))
+            # timed in turns (one step of each per round), so a drift in this machine's speed
+            # reaches every entry alike; the slow native baseline only in the first --xla-reps rounds
+            times: dict[str, list[float]] = {impl: [] for impl in impls}
+            for r in range(args.reps):
+                for impl in impls:
+                    if impl != "xla" or r < args.xla_reps:
+                        times[impl] += _timed(steps[impl], 1)
+            del steps
             med = {}
             for impl in impls:
-                if impl == "torch":
-                    setup, ts = torch_step(net, grid, batch, args.reps)
-                else:
-                    setup, ts = jax_step(net, grid, batch, impl, args.xla_reps if impl == "xla" else args.reps)
+                ts = times[impl]
                 med[impl] = statistics.median(ts)
-                line = (f"{net:8s} {cfg:5s} {grid:3d}^3 b{batch}  {impl:10s} setup {setup:6.1f} s  "
+                line = (f"{net:8s} {cfg:5s} {grid:3d}^3 b{batch}  {impl:10s} setup {setup[impl]:6.1f} s  "
                         f"fwd+bwd median {med[impl]:7.3f} s ({len(ts)} reps)  {batch / med[impl]:6.2f} ex/s")
-                for base in ("xla", "torch"):
+                for base in ("xla", "stacked2d", "torch"):
                     if base in med and base != impl:
                         line += f"  {med[base] / med[impl]:5.2f}x vs {base}"
                 print(line, f" [load {os.getloadavg()[0]:.1f}]", flush=True)

@@ -22,6 +22,7 @@ import numpy as np
 from jax import export
 
 from sgf_jax.inference import artifact
+from sgf_jax.models import conv3d
 
 FUNCTION_FILE, PARAMS_FILE, LOADER_FILE = "function.jax", "params.npz", "sgf_artifact.py"
 
@@ -128,8 +129,9 @@ def export_artifact(out_dir: str, infer_fn: Callable, variables: Mapping, spec: 
     flat = flatten_variables(variables)
     fn = camera_function(infer_fn)
     param_specs = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in flat.items()}
-    exp = export.export(jax.jit(fn), platforms=tuple(spec.platforms))(
-        param_specs, input_specs(spec.pose_grid, spec.shape_grid))
+    with conv3d.portable():  # pure XLA convolutions: the artifact can't carry the C++ CPU kernels
+        exp = export.export(jax.jit(fn), platforms=tuple(spec.platforms))(
+            param_specs, input_specs(spec.pose_grid, spec.shape_grid))
     os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, FUNCTION_FILE), "wb") as f:
         f.write(exp.serialize())

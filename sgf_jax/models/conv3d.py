@@ -5,17 +5,24 @@ through faster primitives. ``impl``:
   'xla'        lax.conv_general_dilated in 3D (the reference; cuDNN on GPU).
   'stacked2d'  kernel depth folded into channels: kx shifted copies of the input stacked as channels,
                X folded into the batch, one 2D (ky, kz) convolution; 1^3 kernels are a plain matmul.
-               Gradients by autodiff (again 2D convolutions). On XLA:CPU's Eigen kernels, which
-               sgf_jax selects (sgf_jax/runtime.py), this beat every custom form tried, incl. an
-               FFT kernel gradient for the 7^3 front conv (fwd+bwd 425 vs 213 ms at 88^3, benchmarks/conv3d.py).
-  'auto'       'stacked2d' on CPU, 'xla' elsewhere, chosen at lowering time by
-               lax.platform_dependent, so a function exported for several platforms (jax.export)
-               runs the right lowering on each.
+               Gradients by autodiff (again 2D convolutions, on XLA's Eigen kernels, which sgf_jax
+               selects: sgf_jax/runtime.py). Pure XLA: what jax.export artifacts carry for CPU.
+  'direct'     the project's C++ kernels (cpu_conv3d.cc via the XLA FFI, built on first use by
+               cpu_kernels.py): a register-blocked direct convolution and kernel gradient, the input
+               gradient as the same convolution of the padded output gradient with the flipped
+               kernel; a custom VJP. Runs float32 stride-1 convolutions other than 1^3 on a single
+               CPU device; everything else (bfloat16, strides, 1^3, several devices, no compiler,
+               inside portable()) runs 'stacked2d'. 1.5-2x faster than 'stacked2d' per network step (benchmarks/networks.py).
+  'auto'       'direct' on CPU, 'xla' elsewhere, chosen at lowering time by
+               lax.platform_dependent, so a function exported for several platforms (jax.export,
+               inside portable()) runs the right lowering on each.
 Parameters are named like flax.linen.Conv: 'kernel' (kx, ky, kz, Cin, Cout) and 'bias' (Cout,).
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import functools
 from typing import Any, Callable, Sequence
 
@@ -24,9 +31,10 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from sgf_jax.models import cpu_kernels
 from sgf_jax.models.norm import add_bias
 
-IMPLS = ("auto", "xla", "stacked2d")
+IMPLS = ("auto", "xla", "stacked2d", "direct")
 
 Array = jax.Array
 Padding = str | int | Sequence[tuple[int, int]]
@@ -41,11 +49,26 @@ def _triple(v: int | Sequence[int], name: str) -> tuple[int, int, int]:
     return v  # type: ignore[return-value]
 
 
-CPU_IMPL = "stacked2d"  # what 'auto' runs on CPU; every other platform runs 'xla' (cuDNN on GPU)
+CPU_IMPL = "direct"  # what 'auto' runs on CPU; every other platform runs 'xla' (cuDNN on GPU)
+
+_portable = contextvars.ContextVar("sgf_jax_conv3d_portable", default=False)
+
+
+@contextlib.contextmanager
+def portable():
+    """Within this context, functions traced lower 'auto' and 'direct' on CPU to 'stacked2d':
+    no call into the project's C++ kernels, which a jax.export artifact cannot carry to another
+    process (sgf_jax.inference.exporter exports inside it). Affects tracing only."""
+    token = _portable.set(True)
+    try:
+        yield
+    finally:
+        _portable.reset(token)
 
 
 def resolve_impl(impl: str, platform: str | None = None) -> str:
-    """The lowering ``impl`` runs on ``platform`` (default: jax.default_backend()); names are checked."""
+    """The lowering ``impl`` names on ``platform`` (default: jax.default_backend()); names are checked.
+    On CPU, 'direct' itself runs 'stacked2d' where its kernels don't apply (conv3d_direct)."""
     if impl not in IMPLS:
         raise ValueError(f"conv3d impl must be one of {IMPLS}, got {impl!r}")
     if impl == "auto":
@@ -114,7 +137,67 @@ def conv3d_stacked2d(x: Array, kernel: Array, strides, pads) -> Array:
     return y.reshape((b, xo) + y.shape[1:])
 
 
-_CONV = {"xla": conv3d_xla, "stacked2d": conv3d_stacked2d}
+def direct_supported(x_dtype, kernel_shape, strides) -> bool:
+    """Whether 'direct' runs this conv on the project's C++ kernels (cpu_kernels.py): float32,
+    stride 1, not 1^3 (a matmul), JAX on one CPU device (XLA's SPMD partitioner would run an
+    opaque kernel on the whole global batch on every device), outside portable(), kernels built."""
+    return (jnp.dtype(x_dtype) == jnp.float32 and tuple(strides) == (1, 1, 1)
+            and tuple(kernel_shape[:3]) != (1, 1, 1) and not _portable.get()
+            and jax.default_backend() == "cpu" and jax.device_count() == 1
+            and cpu_kernels.load() is not None)
+
+
+def _ffi_conv(xp: Array, kernel: Array) -> Array:
+    """VALID stride-1 conv of the padded xp by the C++ kernel (output channels padded to its vector width)."""
+    width = cpu_kernels.load().vector_width
+    kx, ky, kz, _, cout = kernel.shape
+    pad = -cout % width
+    kp = jnp.pad(kernel, ((0, 0),) * 4 + ((0, pad),)) if pad else kernel
+    b, px, py, pz, _ = xp.shape
+    out = jax.ShapeDtypeStruct((b, px - kx + 1, py - ky + 1, pz - kz + 1, cout), jnp.float32)
+    return jax.ffi.ffi_call(cpu_kernels.CONV_TARGET, out, vmap_method="sequential")(xp, kp)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _direct(x: Array, kernel: Array, pads) -> Array:
+    return _ffi_conv(jnp.pad(x, ((0, 0),) + pads + ((0, 0),)), kernel)
+
+
+def _direct_fwd(x, kernel, pads):
+    xp = jnp.pad(x, ((0, 0),) + pads + ((0, 0),))
+    return _ffi_conv(xp, kernel), (xp, kernel)
+
+
+def _direct_bwd(pads, res, g):
+    xp, kernel = res
+    ks = kernel.shape[:3]
+    dk = jax.ffi.ffi_call(cpu_kernels.WGRAD_TARGET, jax.ShapeDtypeStruct(kernel.shape, jnp.float32),
+                          vmap_method="sequential")(xp, g)
+    cin = kernel.shape[3]
+    if 2 * cin <= cpu_kernels.load().vector_width:
+        # few input channels (the 1-channel front conv): the kernel would compute mostly padding
+        # lanes; the stacked form's input gradient is faster (and unused when x is data)
+        x = xp[(slice(None),) + tuple(slice(lo, n - hi) for (lo, hi), n in zip(pads, xp.shape[1:4]))]
+        dx = jax.vjp(lambda x: conv3d_stacked2d(x, kernel, (1, 1, 1), pads), x)[1](g)[0]
+        return dx, dk
+    # the input gradient: the full correlation of g with the flipped kernel, channels swapped,
+    # cropped to the unpadded input (pads (k-1-lo, k-1-hi))
+    gp = jnp.pad(g, ((0, 0),) + tuple((k - 1 - lo, k - 1 - hi) for k, (lo, hi) in zip(ks, pads)) + ((0, 0),))
+    dx = _ffi_conv(gp, jnp.swapaxes(kernel[::-1, ::-1, ::-1], 3, 4))
+    return dx, dk
+
+
+_direct.defvjp(_direct_fwd, _direct_bwd)
+
+
+def conv3d_direct(x: Array, kernel: Array, strides, pads) -> Array:
+    """Same as conv3d_xla by the C++ kernels (float32, stride 1; other cases run 'stacked2d')."""
+    if not direct_supported(x.dtype, kernel.shape, strides):
+        return conv3d_stacked2d(x, kernel, strides, pads)
+    return _direct(x, kernel, tuple(tuple(p) for p in pads))
+
+
+_CONV = {"xla": conv3d_xla, "stacked2d": conv3d_stacked2d, "direct": conv3d_direct}
 
 
 def conv3d(x: Array, kernel: Array, strides=1, padding: Padding = "SAME", impl: str = "auto") -> Array:
@@ -146,7 +229,7 @@ def conv_transpose3d(x: Array, kernel: Array, strides=2, impl: str = "auto") -> 
     if ks != strides:
         raise ValueError(f"conv_transpose3d supports kernel_size == strides only, got {ks} vs {strides}")
     fns = {"xla": functools.partial(conv_transpose3d_xla, strides=strides),
-           "stacked2d": conv_transpose3d_matmul}
+           "stacked2d": conv_transpose3d_matmul, "direct": conv_transpose3d_matmul}
     return _dispatch(fns, impl, x, kernel)
 
 

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from sgf_jax.models import conv3d as c3
+from sgf_jax.models import cpu_kernels
 
 RTOL = 2e-5
 FAST = [i for i in c3.IMPLS if i not in ("auto", "xla")]
@@ -112,19 +113,91 @@ def test_module_dtype_and_no_bias():
     assert jax.eval_shape(mod.apply, v, x).dtype == jnp.bfloat16
 
 
+def _kernels_or_skip():
+    if cpu_kernels._compiler() is None:
+        pytest.skip("no C++ compiler: 'direct' runs 'stacked2d' here")
+    assert cpu_kernels.load() is not None, "a compiler is there, but the kernels did not build"
+
+
 def test_auto_is_chosen_per_platform_at_lowering():
-    """'auto' lowers to the CPU form alone on CPU (no runtime branch), and an export for CPU and
-    CUDA carries both forms, picked by the platform it is compiled for."""
-    assert c3.resolve_impl("auto", "cpu") == c3.CPU_IMPL and c3.resolve_impl("auto", "cuda") == "xla"
+    """'auto' lowers to the CPU form alone on CPU (no runtime branch): the C++ kernels, or inside
+    portable() the stacked 2D form; an export (inside portable()) for CPU and CUDA carries both
+    forms, picked by the platform it is compiled for."""
+    _kernels_or_skip()
+    assert c3.resolve_impl("auto", "cpu") == c3.CPU_IMPL == "direct" and c3.resolve_impl("auto", "cuda") == "xla"
     x, w = jnp.ones((1, 4, 4, 4, 2)), jnp.ones((3, 3, 3, 2, 3))
     f = lambda i: jax.jit(lambda x, w: c3.conv3d(x, w, 1, "SAME", i))
     hlo = lambda i: f(i).lower(x, w).compile().as_text()
     assert "conditional" not in hlo("auto")
-    assert "b01f_01io->b01f" in hlo("auto")  # the 2D convolution of the stacked form
-    exp = jax.export.export(f("auto"), platforms=("cpu", "cuda"))(x, w)
+    assert cpu_kernels.CONV_TARGET in hlo("auto") and "b01f_01io->b01f" not in hlo("auto")
+    with c3.portable():
+        assert "b01f_01io->b01f" in hlo("auto")  # the 2D convolution of the stacked form
+        assert cpu_kernels.CONV_TARGET not in hlo("auto") and cpu_kernels.CONV_TARGET not in hlo("direct")
+        exp = jax.export.export(f("auto"), platforms=("cpu", "cuda"))(x, w)
     assert exp.platforms == ("cpu", "cuda")
     assert "stablehlo.case" in exp.mlir_module()  # resolved when compiled for one platform
     _close(exp.call(x, w), c3.conv3d(x, w, 1, "SAME", "xla"))
+
+
+# (batch, spatial, Cin, Cout, k): channel counts that fill 1, 2, 3 and 5 SIMD vectors with tails,
+# z extents that split into unequal register blocks, more output rows than one gradient chunk
+DIRECT_CASES = [
+    (2, (5, 6, 13), 3, 37, 3),
+    (1, (4, 5, 30), 33, 70, 3),
+    (3, (6, 4, 5), 20, 16, 5),
+    (1, (9, 9, 9), 1, 16, 7),
+    (1, (3, 4, 3), 64, 9, 3),
+]
+
+
+@pytest.mark.parametrize("b,shape,cin,cout,k", DIRECT_CASES)
+def test_direct_kernels_match_xla(b, shape, cin, cout, k):
+    """The C++ kernels themselves (not a fallback): values and both gradients, SAME padding."""
+    _kernels_or_skip()
+    x, w = _randn(cin, (b,) + shape + (cin,)), _randn(cout, (k, k, k, cin, cout))
+    fn = lambda i: jax.jit(lambda x, w: _grads(lambda a, b: c3.conv3d(a, b, 1, "SAME", i), x, w))
+    text = fn("direct").lower(x, w).compile().as_text()
+    assert cpu_kernels.CONV_TARGET in text and cpu_kernels.WGRAD_TARGET in text
+    for g, r in zip(fn("direct")(x, w), fn("xla")(x, w)):
+        _close(g, r)
+
+
+def test_direct_under_vmap_and_explicit_padding():
+    _kernels_or_skip()
+    x, w = _randn(0, (3, 1, 5, 6, 4, 8)), _randn(1, (3, 3, 3, 8, 17))
+    pads = ((0, 2), (1, 1), (2, 0))
+    f = lambda i: jax.vmap(lambda x: c3.conv3d(x, w, 1, pads, i))
+    _close(jax.jit(f("direct"))(x), f("xla")(x))
+
+
+def test_direct_falls_back_without_kernels(monkeypatch):
+    """No compiler (or a failed build): 'direct' and 'auto' run the stacked form, same values."""
+    monkeypatch.setattr(cpu_kernels, "load", lambda: None)
+    x, w = _randn(0, (1, 5, 5, 5, 2)), _randn(1, (3, 3, 3, 2, 3))
+    f = jax.jit(lambda x, w: _grads(lambda a, b: c3.conv3d(a, b, 1, "SAME", "direct"), x, w))
+    assert cpu_kernels.CONV_TARGET not in f.lower(x, w).compile().as_text()
+    for g, r in zip(f(x, w), _grads(lambda a, b: c3.conv3d(a, b, 1, "SAME", "xla"), x, w)):
+        _close(g, r)
+
+
+def test_kernel_build_errors_say_why(tmp_path, monkeypatch):
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
+    monkeypatch.setattr(cpu_kernels.shutil, "which", lambda name: None)
+    with pytest.raises(cpu_kernels.BuildError, match="no C.. compiler"):
+        cpu_kernels.build(tmp_path)
+    bad = tmp_path / "cxx"
+    bad.write_text("#!/bin/sh\necho 'fake 1.0'\n[ \"$1\" = --version ] && exit 0\necho 'boom: no such header' >&2\nexit 1\n")
+    bad.chmod(0o755)
+    monkeypatch.setattr(cpu_kernels.shutil, "which", lambda name: str(bad) if name == str(bad) else None)
+    monkeypatch.setenv("CXX", str(bad))
+    with pytest.raises(cpu_kernels.BuildError, match="(?s)cpu_conv3d.cc failed.*boom: no such header"):
+        cpu_kernels.build(tmp_path)
+    assert not list(tmp_path.glob("*.so")) and not list(tmp_path.glob("*.tmp"))  # nothing half-written left
+    monkeypatch.setattr(cpu_kernels, "build", lambda: (_ for _ in ()).throw(cpu_kernels.BuildError("boom")))
+    with pytest.warns(RuntimeWarning, match="stacked2d.*boom"):
+        assert cpu_kernels.load.__wrapped__() is None
+    monkeypatch.setenv(cpu_kernels.ENV, "0")
+    assert cpu_kernels.load.__wrapped__() is None
 
 
 def test_bad_input_is_named():

@@ -1,0 +1,127 @@
+"""The project's C++ 3D-convolution kernels for XLA:CPU (cpu_conv3d.cc), built on first use.
+
+XLA:CPU runs the voxel CNNs' convolutions (as stacked 2D convolutions, conv3d.py) at about half
+the rate this kind of CPU allows, and their kernel gradients slower still. cpu_conv3d.cc holds two
+register-blocked direct kernels, the stride-1 convolution of a padded channel-last input and its
+kernel gradient, which conv3d.py's 'direct' lowering calls through the XLA FFI (jax.ffi).
+
+`load()` compiles the source once per machine with the system C++ compiler (``$CXX``, else ``c++``
+/ ``g++``) for the host CPU (-march=native), caches the library under $SGF_JAX_CACHE (default
+~/.cache/sgf_jax; keyed by the source, the compiler, the jaxlib headers and the CPU's flags;
+written to a temporary name and renamed, so concurrent first uses are safe) and registers the FFI
+targets. Without a compiler, or if the build fails, it warns once, naming the reason, and returns
+None: conv3d.py then runs 'stacked2d', which computes the same function. SGF_JAX_CPU_KERNELS=0
+turns the kernels off. The library is never part of an exported artifact (exporter.py lowers the
+portable forms).
+"""
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import functools
+import hashlib
+import os
+import pathlib
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+
+SOURCE = pathlib.Path(__file__).with_name("cpu_conv3d.cc")
+ENV = "SGF_JAX_CPU_KERNELS"
+CONV_TARGET = "sgf_conv3d"
+WGRAD_TARGET = "sgf_conv3d_wgrad"
+_lock = threading.Lock()
+
+
+@dataclasses.dataclass(frozen=True)
+class Kernels:
+    path: pathlib.Path
+    vector_width: int  # floats per SIMD vector the library was built for (output channels pad to it)
+
+
+class BuildError(RuntimeError):
+    pass
+
+
+def _compiler() -> str | None:
+    for name in (os.environ.get("CXX"), "c++", "g++", "clang++"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def _cpu_flags() -> str:
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    import platform
+    return platform.processor() or platform.machine()
+
+
+def _cache_dir() -> pathlib.Path:
+    return pathlib.Path(os.environ.get("SGF_JAX_CACHE", "~/.cache/sgf_jax")).expanduser() / "kernels"
+
+
+def build(cache_dir: pathlib.Path | None = None) -> pathlib.Path:
+    """Compile cpu_conv3d.cc for this machine (or reuse the cached build) -> the library's path."""
+    import jax
+    import jaxlib
+
+    cxx = _compiler()
+    if cxx is None:
+        raise BuildError("no C++ compiler found (set $CXX, or install g++)")
+    include = jax.ffi.include_dir()
+    flags = ["-O3", "-march=native", "-std=c++17", "-fPIC", "-shared", "-fno-math-errno", "-pthread"]
+    try:
+        version = subprocess.run([cxx, "--version"], capture_output=True, text=True, timeout=60).stdout
+    except (OSError, subprocess.TimeoutExpired) as e:
+        raise BuildError(f"{cxx} --version failed: {e}") from e
+    key = hashlib.sha256("\n".join([SOURCE.read_text(), version, " ".join(flags), jaxlib.__version__,
+                                    str(include), _cpu_flags()]).encode()).hexdigest()[:16]
+    cache_dir = cache_dir or _cache_dir()
+    out = cache_dir / f"cpu_conv3d-{key}.so"
+    if out.exists():
+        return out
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=cache_dir)
+    os.close(fd)
+    cmd = [cxx, *flags, f"-I{include}", str(SOURCE), "-o", tmp]
+    try:
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        if r.returncode != 0:
+            tail = "\n".join(r.stderr.strip().splitlines()[-15:])
+            raise BuildError(f"compiling {SOURCE} failed ({' '.join(cmd)}):\n{tail}")
+        os.replace(tmp, out)
+    except subprocess.TimeoutExpired as e:
+        raise BuildError(f"compiling {SOURCE} timed out") from e
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return out
+
+
+@functools.cache
+def load() -> Kernels | None:
+    """The built and registered kernels, or None (with one warning saying why) where they can't be had."""
+    if os.environ.get(ENV, "1") == "0":
+        return None
+    import jax
+
+    with _lock:
+        try:
+            path = build()
+            lib = ctypes.cdll.LoadLibrary(str(path))
+            width = int(lib.sgf_conv3d_vector_width())
+            jax.ffi.register_ffi_target(CONV_TARGET, jax.ffi.pycapsule(lib.SgfConv3d), platform="cpu")
+            jax.ffi.register_ffi_target(WGRAD_TARGET, jax.ffi.pycapsule(lib.SgfConv3dWgrad), platform="cpu")
+        except (BuildError, OSError, AttributeError) as e:
+            warnings.warn(f"sgf_jax: the C++ CPU convolution kernels are unavailable, using the slower "
+                          f"'stacked2d' lowering instead ({ENV}=0 silences this): {e}", RuntimeWarning,
+                          stacklevel=2)
+            return None
+    return Kernels(path=path, vector_width=width)
