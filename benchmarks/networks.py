@@ -129,10 +129,9 @@ def main(argv=None) -> None:
                     if impl != "xla" or r < args.xla_reps:
                         times[impl] += _timed(steps[impl], 1)
             del steps
-            med = {}
+            med = {impl: statistics.median(ts) for impl, ts in times.items()}
             for impl in impls:
                 ts = times[impl]
-                med[impl] = statistics.median(ts)
                 line = (f"{net:8s} {cfg:5s} {grid:3d}^3 b{batch}  {impl:10s} setup {setup[impl]:6.1f} s  "
                         f"fwd+bwd median {med[impl]:7.3f} s ({len(ts)} reps)  {batch / med[impl]:6.2f} ex/s")
                 for base in ("xla", "stacked2d", "torch"):

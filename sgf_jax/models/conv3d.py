@@ -10,9 +10,9 @@ through faster primitives. ``impl``:
   'direct'     the project's C++ kernels (cpu_conv3d.cc via the XLA FFI, built on first use by
                cpu_kernels.py): a register-blocked direct convolution and kernel gradient, the input
                gradient as the same convolution of the padded output gradient with the flipped
-               kernel; a custom VJP. Runs float32 stride-1 convolutions other than 1^3 on a single
-               CPU device; everything else (bfloat16, strides, 1^3, several devices, no compiler,
-               inside portable()) runs 'stacked2d'. 1.5-2x faster than 'stacked2d' per network step (benchmarks/networks.py).
+               kernel; a custom VJP. Runs float32 stride-1 convolutions (1^3 included: their kernel
+               gradient is a GEMM XLA:CPU runs slowly) on a single CPU device; everything else
+               (bfloat16, strides, several devices, no compiler, inside portable()) runs 'stacked2d'. 1.5-2x faster than 'stacked2d' per network step (benchmarks/networks.py).
   'auto'       'direct' on CPU, 'xla' elsewhere, chosen at lowering time by
                lax.platform_dependent, so a function exported for several platforms (jax.export,
                inside portable()) runs the right lowering on each.
@@ -139,10 +139,10 @@ def conv3d_stacked2d(x: Array, kernel: Array, strides, pads) -> Array:
 
 def direct_supported(x_dtype, kernel_shape, strides) -> bool:
     """Whether 'direct' runs this conv on the project's C++ kernels (cpu_kernels.py): float32,
-    stride 1, not 1^3 (a matmul), JAX on one CPU device (XLA's SPMD partitioner would run an
+    stride 1, JAX on one CPU device (XLA's SPMD partitioner would run an
     opaque kernel on the whole global batch on every device), outside portable(), kernels built."""
     return (jnp.dtype(x_dtype) == jnp.float32 and tuple(strides) == (1, 1, 1)
-            and tuple(kernel_shape[:3]) != (1, 1, 1) and not _portable.get()
+            and not _portable.get()
             and jax.default_backend() == "cpu" and jax.device_count() == 1
             and cpu_kernels.load() is not None)
 

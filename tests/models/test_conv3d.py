@@ -140,13 +140,15 @@ def test_auto_is_chosen_per_platform_at_lowering():
 
 
 # (batch, spatial, Cin, Cout, k): channel counts that fill 1, 2, 3 and 5 SIMD vectors with tails,
-# z extents that split into unequal register blocks, more output rows than one gradient chunk
+# z extents that split into unequal register blocks, more output rows than one gradient chunk,
+# the 1-channel 7^3 front conv, a 1^3 conv (a GEMM through the same kernels)
 DIRECT_CASES = [
     (2, (5, 6, 13), 3, 37, 3),
     (1, (4, 5, 30), 33, 70, 3),
     (3, (6, 4, 5), 20, 16, 5),
     (1, (9, 9, 9), 1, 16, 7),
     (1, (3, 4, 3), 64, 9, 3),
+    (2, (4, 5, 6), 32, 21, 1),
 ]
 
 
