@@ -12,7 +12,7 @@ through faster primitives. ``impl``:
                gradient as the same convolution of the padded output gradient with the flipped
                kernel; a custom VJP. Runs float32 stride-1 convolutions (1^3 included: their kernel
                gradient is a GEMM XLA:CPU runs slowly) on a single CPU device; everything else
-               (bfloat16, strides, several devices, no compiler, inside portable()) runs 'stacked2d'. 1.5-2x faster than 'stacked2d' per network step (benchmarks/networks.py).
+               (bfloat16, strides, several devices, no compiler, inside portable()) runs 'stacked2d'.
   'auto'       'direct' on CPU, 'xla' elsewhere, chosen at lowering time by
                lax.platform_dependent, so a function exported for several platforms (jax.export,
                inside portable()) runs the right lowering on each.

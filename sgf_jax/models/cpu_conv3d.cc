@@ -9,12 +9,13 @@
 //   conv  : y[b, x, y, z, o] = sum_{i,j,k,c} xp[b, x+i, y+j, z+k, c] * w[i, j, k, c, o]
 //   wgrad : dw[i, j, k, c, o] = sum_{b,x,y,z} xp[b, x+i, y+j, z+k, c] * g[b, x, y, z, o]
 //
-// Both loop over output rows (b, x, y) split across threads. For one row and one (i, j), the
-// taps (k, c) form one contiguous index t = k * C + c in both the input row (offset z * C) and the
-// kernel (row t), so the inner loops are a register-blocked GEMM micro-kernel: RZ output
+// Both loop over output rows (b, x, y), in chunks shared out over XLA's intra-op thread pool.
+// For one row and one (i, j), the taps (k, c) form one contiguous index t = k * C + c in both the
+// input row (offset z * C) and the kernel (row t), so the inner loops are a register-blocked GEMM micro-kernel: RZ output
 // positions x NV vectors of output channels held in registers (conv), or RT taps x NV vectors
 // (wgrad). The vector width follows the target (-march=native): 16 floats with AVX-512, 8 with AVX.
-// The output-channel axis of w is padded to a multiple of the vector width by the caller.
+// The output-channel axis of w is padded to a multiple of the vector width by the caller (the
+// kernel gradient pads its own). Tests: tests/models/test_conv3d.py; timings: benchmarks/conv3d.py.
 
 #include <algorithm>
 #include <array>
