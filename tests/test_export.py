@@ -93,9 +93,11 @@ def _copy(src, dst):
 
 def _edit_manifest(d, fn):
     path = os.path.join(d, "manifest.json")
-    m = json.load(open(path))
+    with open(path) as f:
+        m = json.load(f)
     fn(m)
-    json.dump(m, open(path, "w"))
+    with open(path, "w") as f:
+        json.dump(m, f)
 
 
 @pytest.mark.parametrize("edit, message", [
