@@ -1,7 +1,7 @@
 """The full train step (sgf_jax.training.step), examples/s and memory, per stage and conv lowering.
 
     python benchmarks/train_step.py                                   # tiny config, both stages
-    python benchmarks/train_step.py --config configs/synth.py:paper --batch 1 --impls stacked2d
+    python benchmarks/train_step.py --config configs/synth.py:paper --batch 1 --impls stacked2d,direct
     python benchmarks/train_step.py --config configs/synth.py:paper --batch 1 --impls xla,stacked2d --xla-steps 1
     python benchmarks/train_step.py --config configs/synth.py:paper --batch 32 --stages shape --impls xla --compile-only
 
@@ -28,6 +28,7 @@ import jax
 import numpy as np
 
 from sgf_jax import config as config_lib
+from sgf_jax.models import conv3d
 from sgf_jax.training import optim, sharding as sharding_lib, step as step_lib
 from sgf_jax.training.state import create_state
 from sgf_jax.training.task import build_task
@@ -86,12 +87,16 @@ def measure(config, stage: str, batch: int, steps: int, compile_only: bool = Fal
     compile_s = time.perf_counter() - t
     # Model FLOPs: XLA's count of the step as lowered (before optimisation). The blocked attention
     # (model.graformer.attention_block) recomputes each block in the backward and runs in a loop,
-    # whose body XLA's count sees once: so count the same step lowered without blocking.
+    # whose body XLA's count sees once: so count the same step lowered without blocking. XLA counts
+    # nothing inside the C++ CPU convolutions ('direct'): count a fresh trace in pure XLA
+    # (conv3d.portable(), the same function).
     flops = _flops(lowered)
-    if stage == "shape" and int(config.model.graformer.get("attention_block", 0)) > 0:
+    blocked = stage == "shape" and int(config.model.graformer.get("attention_block", 0)) > 0
+    if blocked or jax.default_backend() == "cpu":
         flat = config_lib.apply_overrides(copy.deepcopy(config), ["model.graformer.attention_block=0"])
-        flops = _flops(step_lib.compile_train_step(task.with_model_config(flat), tx, stage, sharding,
-                                                   state, example).lower(state, example))
+        with conv3d.portable():
+            flops = _flops(step_lib.compile_train_step(task.with_model_config(flat) if blocked else task, tx,
+                                                       stage, sharding, state, example).lower(state, example))
     if compile_only:
         return {"compile_s": compile_s, "step_s": None, "steps": 0, "xla_bytes": compiled_memory(compiled),
                 "device_peak": None, "rss": rss_peak(), "flops": flops, "loss": None}
@@ -116,7 +121,7 @@ def main(argv=None) -> None:
     p.add_argument("--config", default="configs/synth.py:tiny")
     p.add_argument("--batch", type=int, default=0, help="global batch (0: the config's data.batch_size)")
     p.add_argument("--stages", default="pose,shape")
-    p.add_argument("--impls", default="xla,stacked2d", help="model.conv_impl values; the first is the baseline")
+    p.add_argument("--impls", default="xla,stacked2d,direct", help="model.conv_impl values; the first is the baseline")
     p.add_argument("--dtype", default="", help="model.dtype override (float32 | bfloat16)")
     p.add_argument("--steps", type=int, default=3)
     p.add_argument("--xla-steps", type=int, default=1, help="timed steps of the native-XLA baseline")
