@@ -50,8 +50,13 @@ def _jaxlib_key() -> str | None:
     return f"jaxlib-{version}-py{sys.version_info.major}.{sys.version_info.minor}"
 
 
+def cache_root() -> pathlib.Path:
+    """sgf_jax's cache folder: $SGF_JAX_CACHE, else ~/.cache/sgf_jax."""
+    return pathlib.Path(os.environ.get("SGF_JAX_CACHE", "~/.cache/sgf_jax")).expanduser()
+
+
 def _cache_file() -> pathlib.Path:
-    return pathlib.Path(os.environ.get("SGF_JAX_CACHE", "~/.cache/sgf_jax")).expanduser() / "xla_cpu_flags.json"
+    return cache_root() / "xla_cpu_flags.json"
 
 
 def probe(flags=CPU_FLAGS, timeout: float = 120.0) -> bool:

@@ -64,7 +64,8 @@ def _cpu_flags() -> str:
 
 
 def _cache_dir() -> pathlib.Path:
-    return pathlib.Path(os.environ.get("SGF_JAX_CACHE", "~/.cache/sgf_jax")).expanduser() / "kernels"
+    from sgf_jax import runtime
+    return runtime.cache_root() / "kernels"
 
 
 def build(cache_dir: pathlib.Path | None = None) -> pathlib.Path:

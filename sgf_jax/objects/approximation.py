@@ -509,10 +509,9 @@ CACHE_VERSION = 1  # bump when the optimisation changes its results
 
 
 def cache_root():
-    """$SGF_JAX_CACHE, else ~/.cache/sgf_jax."""
-    import os
-    import pathlib
-    return pathlib.Path(os.environ.get("SGF_JAX_CACHE", "~/.cache/sgf_jax")).expanduser()
+    """$SGF_JAX_CACHE, else ~/.cache/sgf_jax (sgf_jax.runtime.cache_root)."""
+    from sgf_jax import runtime
+    return runtime.cache_root()
 
 
 def cache_key(verts, faces, settings: RegisterSettings) -> str:
