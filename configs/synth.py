@@ -11,8 +11,9 @@ Variants:
         batch 4, 500 PoseNet steps + 400 shape steps. Measured on the 2-core CPU from a fresh home
         (object registration, the C++ kernels' build and compiles included; session 6): 10 min 11 s
         wall; on 64 held-out frames of unseen objects PoseNet hand J err 45.5 mm vs 76.0 mm for the
-        mean pose, hand V err 52.3 vs 72.5 mm, object V err 50.0 vs 57.4 mm (meshes still contracted toward the mean
-        shape; object corners 104 vs 93 mm, worse than the mean). Raise train.*_steps for real meshes.
+        mean pose, hand V err 52.3 vs 72.5 mm, object V err 50.0 vs 57.4 mm (meshes still
+        contracted toward the mean shape; object corners 104 vs 93 mm, worse than the mean). Raise
+        train.*_steps for real meshes.
   paper the paper's sizes (88^3 / 44^3, sphere 2562, d=128 x 5 layers, refinement on), for a GPU.
 Append ',ABLATION' for an ablation row (no_vd, no_fv, no_voxel_shape, no_gcn, no_transformer,
 hand_only, hand_only_refine, no_refine, contact).
