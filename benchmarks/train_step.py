@@ -92,7 +92,8 @@ def measure(config, stage: str, batch: int, steps: int, compile_only: bool = Fal
     # (conv3d.portable(), the same function).
     flops = _flops(lowered)
     blocked = stage == "shape" and int(config.model.graformer.get("attention_block", 0)) > 0
-    if blocked or jax.default_backend() == "cpu":
+    cpu_kernels = jax.default_backend() == "cpu" and config.model.conv_impl in ("auto", "direct")
+    if blocked or cpu_kernels:
         flat = config_lib.apply_overrides(copy.deepcopy(config), ["model.graformer.attention_block=0"])
         with conv3d.portable():
             flops = _flops(step_lib.compile_train_step(task.with_model_config(flat) if blocked else task, tx,

@@ -158,14 +158,14 @@ def _ffi_conv(xp: Array, kernel: Array) -> Array:
     return jax.ffi.ffi_call(cpu_kernels.CONV_TARGET, out, vmap_method="sequential")(xp, kp)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def _direct(x: Array, kernel: Array, pads) -> Array:
-    return _ffi_conv(jnp.pad(x, ((0, 0),) + pads + ((0, 0),)), kernel)
-
-
 def _direct_fwd(x, kernel, pads):
     xp = jnp.pad(x, ((0, 0),) + pads + ((0, 0),))
     return _ffi_conv(xp, kernel), (xp, kernel)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _direct(x: Array, kernel: Array, pads) -> Array:
+    return _direct_fwd(x, kernel, pads)[0]
 
 
 def _direct_bwd(pads, res, g):

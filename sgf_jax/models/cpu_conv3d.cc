@@ -256,7 +256,8 @@ constexpr int64_t kWgradRows = 8;
 void conv_wgrad(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, const float* g, float* dw) {
   const int64_t rows = s.B * s.Xo * s.Yo, T = s.kz * s.C;
   const int64_t wsize = s.kx * s.ky * T * s.OP;
-  const int workers = static_cast<int>(std::min<int64_t>(max_workers(), (rows + kWgradRows - 1) / kWgradRows));
+  const int workers = static_cast<int>(
+      std::max<int64_t>(1, std::min<int64_t>(max_workers(), (rows + kWgradRows - 1) / kWgradRows)));
   // one partial sum (padded channels) and one padded gradient chunk per worker
   std::vector<Floats> part, gbuf;
   for (int t = 0; t < workers; ++t) {
