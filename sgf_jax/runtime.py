@@ -1,4 +1,8 @@
-"""XLA:CPU library selection, applied when sgf_jax is imported (before JAX starts its backends).
+"""Process settings for XLA:CPU, applied when sgf_jax is imported (before JAX starts its backends).
+
+Two of them: the CPU library flags and glibc's malloc settings.
+
+**XLA flags.**
 
 jaxlib 0.10 sends CPU convolutions and dots to YNNPACK by default (a `ynn_fusion` in the compiled
 HLO). For the voxel CNNs' stacked 2D convolutions that is the slow choice on x86: with YNNPACK
@@ -14,9 +18,26 @@ succeeded for the installed jaxlib; the answer is cached under $SGF_JAX_CACHE (d
 
 SGF_JAX_XLA_CPU_FLAGS=0 turns this off, =1 skips the probe. Flags the user already set in
 XLA_FLAGS (the same names) are left alone; if JAX's backends are already running, nothing changes.
+
+**malloc.** XLA:CPU takes each executable's temporary buffer (449 MB for the PoseNet 88^3
+train step) from malloc on every run and frees it after. glibc serves any block above 32 MB with a
+fresh `mmap` and returns it with `munmap`, so the kernel zero-fills and page-faults all of it
+again each step (115,000 minor faults per PoseNet step here). `configure_malloc()` asks glibc
+(`mallopt`) to keep freed memory instead: one arena (only the main arena can grow past 64 MB
+without `mmap`; XLA's worker threads would otherwise get arenas of their own), no `mmap` for
+large blocks, and no trimming of the heap's top. Memory freed is then reused by the next step,
+as a caching allocator (tcmalloc, jemalloc, PyTorch's CUDA allocator) would; the process's
+resident size stays at its peak instead of falling between steps. Figures: benchmarks/malloc.py
+and benchmarks/README.md.
+
+It is glibc-only (elsewhere it does nothing), must run before the first computation (the thread
+pool's arenas are created at its threads' first malloc), and leaves alone any `MALLOC_*`
+variable the user set (glibc read those at start). SGF_JAX_MALLOC=0 turns it off.
 """
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import json
 import os
 import pathlib
@@ -105,3 +126,53 @@ def configure_xla_cpu() -> list[str]:
         return []
     os.environ["XLA_FLAGS"] = " ".join([current] + add).strip()
     return add
+
+
+# glibc <malloc.h> parameter numbers for mallopt().
+M_TRIM_THRESHOLD, M_MMAP_MAX, M_ARENA_MAX = -1, -4, -8
+MALLOC_ENV = "SGF_JAX_MALLOC"
+# Set through mallopt: (parameter, value, the environment variable glibc reads for it at start).
+MALLOC_SETTINGS = (
+    (M_ARENA_MAX, 1, "MALLOC_ARENA_MAX"),
+    (M_MMAP_MAX, 0, "MALLOC_MMAP_MAX_"),
+    (M_TRIM_THRESHOLD, 2**31 - 1, "MALLOC_TRIM_THRESHOLD_"),  # an int: trim only above 2 GiB free
+)
+_malloc_configured: list[str] | None = None
+
+
+def _libc():
+    """The process's glibc as a ctypes library, or None (musl, macOS, Windows, static builds)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    import platform
+    if platform.libc_ver()[0] != "glibc":
+        return None
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+        libc.mallopt.restype = ctypes.c_int
+    except (OSError, AttributeError):
+        return None
+    return libc
+
+
+def configure_malloc() -> list[str]:
+    """Keep freed memory in the process (glibc mallopt, above); returns the settings made.
+
+    Runs once per process; does nothing when SGF_JAX_MALLOC=0, off glibc, or once JAX's backends
+    run (their threads may already own arenas). A `MALLOC_*` variable in the environment wins.
+    """
+    global _malloc_configured
+    if _malloc_configured is not None:
+        return list(_malloc_configured)
+    done: list[str] = []
+    mode = os.environ.get(MALLOC_ENV, "auto").strip().lower()
+    libc = None if mode in ("0", "false", "off", "no") or _backends_started() else _libc()
+    if libc is not None:
+        for param, value, env in MALLOC_SETTINGS:
+            if env in os.environ:
+                continue
+            if libc.mallopt(param, value) == 1:
+                done.append(f"{env}={value}")
+    _malloc_configured = done
+    return list(done)
