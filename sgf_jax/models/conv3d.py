@@ -21,8 +21,6 @@ Parameters are named like flax.linen.Conv: 'kernel' (kx, ky, kz, Cin, Cout) and 
 
 from __future__ import annotations
 
-import contextlib
-import contextvars
 import functools
 from typing import Any, Callable, Sequence
 
@@ -51,19 +49,10 @@ def _triple(v: int | Sequence[int], name: str) -> tuple[int, int, int]:
 
 CPU_IMPL = "direct"  # what 'auto' runs on CPU; every other platform runs 'xla' (cuDNN on GPU)
 
-_portable = contextvars.ContextVar("sgf_jax_conv3d_portable", default=False)
-
-
-@contextlib.contextmanager
-def portable():
-    """Within this context, functions traced lower 'auto' and 'direct' on CPU to 'stacked2d':
-    no call into the project's C++ kernels, which a jax.export artifact cannot carry to another
-    process (sgf_jax.inference.exporter exports inside it). Affects tracing only."""
-    token = _portable.set(True)
-    try:
-        yield
-    finally:
-        _portable.reset(token)
+# Within conv3d.portable(), 'auto' and 'direct' on CPU lower to 'stacked2d' (and BatchNorm to pure
+# XLA): no call into the project's C++ kernels, which a jax.export artifact cannot carry to another
+# process (sgf_jax.inference.exporter exports inside it). Affects tracing only.
+portable = cpu_kernels.portable
 
 
 def resolve_impl(impl: str, platform: str | None = None) -> str:
@@ -141,10 +130,7 @@ def direct_supported(x_dtype, kernel_shape, strides) -> bool:
     """Whether 'direct' runs this conv on the project's C++ kernels (cpu_kernels.py): float32,
     stride 1, JAX on one CPU device (XLA's SPMD partitioner would run an
     opaque kernel on the whole global batch on every device), outside portable(), kernels built."""
-    return (jnp.dtype(x_dtype) == jnp.float32 and tuple(strides) == (1, 1, 1)
-            and not _portable.get()
-            and jax.default_backend() == "cpu" and jax.device_count() == 1
-            and cpu_kernels.load() is not None)
+    return tuple(strides) == (1, 1, 1) and cpu_kernels.usable(x_dtype)
 
 
 def _ffi_conv(xp: Array, kernel: Array) -> Array:
@@ -270,9 +256,13 @@ class Conv3D(nn.Module):
     impl: str = "auto"
 
     @nn.compact
-    def __call__(self, x: Array) -> Array:
+    def __call__(self, x: Array, defer_bias: bool = False):
+        """-> y; with ``defer_bias``, (y without the bias, bias or None): for a BatchNorm that adds
+        it itself (norm.BatchNorm's ``shift``), saving a pass over y."""
         x, kernel, bias = _params(self, x)
         y = conv3d(x, kernel, self.strides, self.padding, self.impl)
+        if defer_bias:
+            return y, bias
         return y if bias is None else add_bias(y, bias)
 
 
@@ -290,7 +280,11 @@ class ConvTranspose3D(nn.Module):
     impl: str = "auto"
 
     @nn.compact
-    def __call__(self, x: Array) -> Array:
+    def __call__(self, x: Array, defer_bias: bool = False):
+        """-> y; with ``defer_bias``, (y without the bias, bias or None): for a BatchNorm that adds
+        it itself (norm.BatchNorm's ``shift``), saving a pass over y."""
         x, kernel, bias = _params(self, x)
         y = conv_transpose3d(x, kernel, self.strides, self.impl)
+        if defer_bias:
+            return y, bias
         return y if bias is None else add_bias(y, bias)

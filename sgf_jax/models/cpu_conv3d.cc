@@ -1,4 +1,6 @@
-// Direct 3D convolution kernels for XLA:CPU, called through the XLA FFI (sgf_jax/models/cpu_kernels.py).
+// The project's C++ kernels for XLA:CPU, called through the XLA FFI (sgf_jax/models/cpu_kernels.py):
+// a direct 3D convolution and its kernel gradient, and BatchNorm's per-channel statistics (at the
+// end of this file).
 //
 // XLA's CPU backend has no fast 3D convolution (issue 8) and its 2D convolution and GEMM kernels
 // run the voxel CNNs' layers at about half of what this CPU can do. These two kernels compute
@@ -299,6 +301,118 @@ void conv_wgrad(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, cons
   }
 }
 
+// ---- per-channel statistics ----------------------------------------------------------------
+//
+// BatchNorm's sums over every axis but the channels of a channel-last (N, C) array (N = all other
+// axes): XLA:CPU runs such a reduction with a fused elementwise producer (x * x, g * (x - mean))
+// at 3-6 GB/s (benchmarks/batch_norm.py); these read the array once at memory speed.
+//   moments: s1[c] = sum_n v,          s2[c] = sum_n (v - s1[c] / N)^2,   v = x[n, c] + shift[c]
+//   dots:    s1[c] = sum_n g[n, c],    s2[c] = sum_n g[n, c] * v
+// Rows are summed in float over blocks of kStatRows, the block sums in double (per worker, then
+// over workers), so the result is as accurate as a pairwise sum. moments sums v - p and (v - p)^2
+// about a pivot p = the first row's v (near the mean for any real feature map), so the centred
+// second moment (sum (v - p)^2 - (sum (v - p))^2 / N, in double) has no E[v^2] - E[v]^2
+// cancellation when the mean is large against the spread.
+
+constexpr int64_t kStatRows = 64;
+
+template <bool kDots>
+void channel_stats(ffi::ThreadPool* pool, const float* x, const float* g, const float* shift, int64_t n,
+                   int64_t c, float* out1, float* out2) {
+  // moments: v - p = x + adj with adj = shift - p, p = x[0] + shift (see above)
+  std::vector<float> adj(shift, shift + c);
+  if (!kDots && n > 0)
+    for (int64_t k = 0; k < c; ++k) adj[k] = shift[k] - (x[k] + shift[k]);
+  const float* sh = adj.data();
+  const int workers = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(max_workers(), n / 4096)));
+  std::vector<double> part(static_cast<size_t>(workers) * 2 * c, 0.0);
+  const int64_t grain = std::max<int64_t>(kStatRows, (n / (8 * workers) + kStatRows - 1) / kStatRows * kStatRows);
+  parallel_for(pool, n, grain, workers, [&](int64_t r0, int64_t r1, int id) {
+    double* d1 = part.data() + static_cast<size_t>(id) * 2 * c;
+    double* d2 = d1 + c;
+    std::vector<float> buf(2 * c);
+    float* a1 = buf.data();
+    float* a2 = a1 + c;
+    for (int64_t b0 = r0; b0 < r1; b0 += kStatRows) {
+      const int64_t b1 = std::min(r1, b0 + kStatRows);
+      std::fill(buf.begin(), buf.end(), 0.f);
+      for (int64_t r = b0; r < b1; ++r) {
+        const float* xr = x + r * c;
+        if constexpr (kDots) {
+          const float* gr = g + r * c;
+          for (int64_t k = 0; k < c; ++k) {
+            a1[k] += gr[k];
+            a2[k] += gr[k] * (xr[k] + sh[k]);
+          }
+        } else {
+          for (int64_t k = 0; k < c; ++k) {
+            const float v = xr[k] + sh[k];
+            a1[k] += v;
+            a2[k] += v * v;
+          }
+        }
+      }
+      for (int64_t k = 0; k < c; ++k) {
+        d1[k] += a1[k];
+        d2[k] += a2[k];
+      }
+    }
+  });
+  for (int64_t k = 0; k < c; ++k) {
+    double s1 = 0.0, s2 = 0.0;
+    for (int w = 0; w < workers; ++w) {
+      s1 += part[static_cast<size_t>(w) * 2 * c + k];
+      s2 += part[static_cast<size_t>(w) * 2 * c + c + k];
+    }
+    if constexpr (kDots) {
+      out1[k] = static_cast<float>(s1);
+      out2[k] = static_cast<float>(s2);
+    } else {  // s1, s2: sums of v - p and (v - p)^2; p = shift - adj
+      out1[k] = static_cast<float>(s1 + static_cast<double>(n) * (static_cast<double>(shift[k]) - adj[k]));
+      out2[k] = static_cast<float>(std::max(0.0, s2 - (n > 0 ? s1 * s1 / n : 0.0)));
+    }
+  }
+}
+
+ffi::Error stats_shape(ffi::Span<const int64_t> xd, ffi::Span<const int64_t> sd, ffi::Span<const int64_t> o1,
+                       ffi::Span<const int64_t> o2, int64_t* n, int64_t* c) {
+  if (xd.size() == 0 || sd.size() != 1 || o1.size() != 1 || o2.size() != 1)
+    return ffi::Error::InvalidArgument("sgf_channel_stats: x must have a channel axis, shift and outputs (C,)");
+  *c = xd[xd.size() - 1];
+  *n = 1;
+  for (size_t i = 0; i + 1 < xd.size(); ++i) *n *= xd[i];
+  if (sd[0] != *c || o1[0] != *c || o2[0] != *c)
+    return ffi::Error::InvalidArgument("sgf_channel_stats: inconsistent channel counts");
+  return ffi::Error::Success();
+}
+
+// x (..., C), shift (C,) -> sum (C,), centred sum of squares (C,) of x + shift.
+ffi::Error MomentsImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> shift,
+                       ffi::ResultBuffer<ffi::F32> s1, ffi::ResultBuffer<ffi::F32> s2) {
+  int64_t n, c;
+  if (auto err = stats_shape(x.dimensions(), shift.dimensions(), s1->dimensions(), s2->dimensions(), &n, &c);
+      err.failure())
+    return err;
+  channel_stats<false>(&pool, x.typed_data(), nullptr, shift.typed_data(), n, c, s1->typed_data(), s2->typed_data());
+  return ffi::Error::Success();
+}
+
+// g (..., C), x (..., C), shift (C,) -> sum of g (C,), sum of g * (x + shift) (C,).
+ffi::Error DotsImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> g, ffi::Buffer<ffi::F32> x,
+                    ffi::Buffer<ffi::F32> shift, ffi::ResultBuffer<ffi::F32> s1, ffi::ResultBuffer<ffi::F32> s2) {
+  int64_t n, c;
+  if (auto err = stats_shape(x.dimensions(), shift.dimensions(), s1->dimensions(), s2->dimensions(), &n, &c);
+      err.failure())
+    return err;
+  auto gd = g.dimensions();
+  auto xd = x.dimensions();
+  if (gd.size() != xd.size() || !std::equal(gd.begin(), gd.end(), xd.begin()))
+    return ffi::Error::InvalidArgument("sgf_channel_dots: g and x must have the same shape");
+  channel_stats<true>(&pool, x.typed_data(), g.typed_data(), shift.typed_data(), n, c, s1->typed_data(),
+                      s2->typed_data());
+  return ffi::Error::Success();
+}
+
 using Dims = ffi::Span<const int64_t>;
 
 ffi::Error shape_of(Dims xd, Dims wd, Dims yd, int64_t padded_out,
@@ -342,5 +456,10 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfConv3d, ConvImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfConv3dWgrad, WgradImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChannelMoments, MomentsImpl,
+                              ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChannelDots, DotsImpl,
+                              ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
 
 extern "C" int sgf_conv3d_vector_width() { return VW; }

@@ -1,9 +1,11 @@
-"""The project's C++ 3D-convolution kernels for XLA:CPU (cpu_conv3d.cc), built on first use.
+"""The project's C++ kernels for XLA:CPU (cpu_conv3d.cc), built on first use.
 
 XLA:CPU runs the voxel CNNs' convolutions (as stacked 2D convolutions, conv3d.py) at about half
-the rate this kind of CPU allows, and their kernel gradients slower still. cpu_conv3d.cc holds two
+the rate this kind of CPU allows, their kernel gradients slower still, and BatchNorm's per-channel
+sums of fused products (x * x, g * (x - mean)) at a few GB/s. cpu_conv3d.cc holds two
 register-blocked direct kernels, the stride-1 convolution of a padded channel-last input and its
-kernel gradient, which conv3d.py's 'direct' lowering calls through the XLA FFI (jax.ffi).
+kernel gradient, which conv3d.py's 'direct' lowering calls through the XLA FFI (jax.ffi), and two
+one-pass per-channel statistics kernels that norm.py's BatchNorm and bias use.
 
 `load()` compiles the source once per machine with the system C++ compiler (``$CXX``, else ``c++``
 / ``g++``) for the host CPU (-march=native), caches the library under $SGF_JAX_CACHE (default
@@ -16,6 +18,8 @@ portable forms).
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import ctypes
 import dataclasses
 import functools
@@ -32,7 +36,33 @@ SOURCE = pathlib.Path(__file__).with_name("cpu_conv3d.cc")
 ENV = "SGF_JAX_CPU_KERNELS"
 CONV_TARGET = "sgf_conv3d"
 WGRAD_TARGET = "sgf_conv3d_wgrad"
+MOMENTS_TARGET = "sgf_channel_moments"
+DOTS_TARGET = "sgf_channel_dots"
 _lock = threading.Lock()
+_portable = contextvars.ContextVar("sgf_jax_cpu_kernels_portable", default=False)
+
+
+@contextlib.contextmanager
+def portable():
+    """Within this context, functions traced make no call into these kernels (pure XLA), which a
+    jax.export artifact cannot carry to another process (the exporter exports inside it). Affects
+    tracing only; conv3d.portable is this context."""
+    token = _portable.set(True)
+    try:
+        yield
+    finally:
+        _portable.reset(token)
+
+
+def usable(dtype) -> bool:
+    """Whether a function traced now may call the kernels on `dtype` arrays: float32, JAX on one
+    CPU device (XLA's SPMD partitioner would run an opaque call on the whole global batch on every
+    device), outside portable(), and the library built."""
+    import jax
+    import jax.numpy as jnp
+
+    return (jnp.dtype(dtype) == jnp.float32 and not _portable.get()
+            and jax.default_backend() == "cpu" and jax.device_count() == 1 and load() is not None)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,9 +150,12 @@ def load() -> Kernels | None:
             width = int(lib.sgf_conv3d_vector_width())
             jax.ffi.register_ffi_target(CONV_TARGET, jax.ffi.pycapsule(lib.SgfConv3d), platform="cpu")
             jax.ffi.register_ffi_target(WGRAD_TARGET, jax.ffi.pycapsule(lib.SgfConv3dWgrad), platform="cpu")
+            jax.ffi.register_ffi_target(MOMENTS_TARGET, jax.ffi.pycapsule(lib.SgfChannelMoments), platform="cpu")
+            jax.ffi.register_ffi_target(DOTS_TARGET, jax.ffi.pycapsule(lib.SgfChannelDots), platform="cpu")
         except (BuildError, OSError, AttributeError) as e:
-            warnings.warn(f"sgf_jax: the C++ CPU convolution kernels are unavailable, using the slower "
-                          f"'stacked2d' lowering instead ({ENV}=0 silences this): {e}", RuntimeWarning,
+            warnings.warn(f"sgf_jax: the C++ CPU kernels are unavailable, using the slower 'stacked2d' "
+                          f"convolutions and XLA's BatchNorm sums instead ({ENV}=0 silences this): {e}",
+                          RuntimeWarning,
                           stacklevel=2)
             return None
     return Kernels(path=path, vector_width=width)

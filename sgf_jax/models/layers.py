@@ -24,6 +24,13 @@ def conv(features: int, kernel: int, dtype, impl: str, name: str | None = None) 
                   impl=impl, name=name)
 
 
+def conv_bn(x, conv_mod, bn_mod):
+    """bn_mod(conv_mod(x)), the conv's bias added inside the BatchNorm (one pass fewer; the same
+    function and parameters: norm.batch_norm_shifted)."""
+    y, bias = conv_mod(x, defer_bias=True)
+    return bn_mod(y, shift=bias)
+
+
 def batch_norm(train: bool, dtype, name: str | None = None) -> BatchNorm:
     """flax's BatchNorm semantics and variables, with channel sums XLA:CPU runs fast (models.norm)."""
     return BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, dtype=dtype,
@@ -39,8 +46,9 @@ class BasicBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x, train: bool):
-        x = conv(self.features, self.kernel, self.dtype, self.impl, "conv")(x)
-        return nn.relu(batch_norm(train, self.dtype, "bn")(x))
+        x = conv_bn(x, conv(self.features, self.kernel, self.dtype, self.impl, "conv"),
+                    batch_norm(train, self.dtype, "bn"))
+        return nn.relu(x)
 
 
 class ResBlock(nn.Module):
@@ -51,13 +59,13 @@ class ResBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x, train: bool):
-        h = conv(self.features, 3, self.dtype, self.impl, "conv1")(x)
-        h = nn.relu(batch_norm(train, self.dtype, "bn1")(h))
-        h = conv(self.features, 3, self.dtype, self.impl, "conv2")(h)
-        h = batch_norm(train, self.dtype, "bn2")(h)
+        h = conv_bn(x, conv(self.features, 3, self.dtype, self.impl, "conv1"),
+                    batch_norm(train, self.dtype, "bn1"))
+        h = conv_bn(nn.relu(h), conv(self.features, 3, self.dtype, self.impl, "conv2"),
+                    batch_norm(train, self.dtype, "bn2"))
         if x.shape[-1] != self.features:
-            x = conv(self.features, 1, self.dtype, self.impl, "skip_conv")(x)
-            x = batch_norm(train, self.dtype, "skip_bn")(x)
+            x = conv_bn(x, conv(self.features, 1, self.dtype, self.impl, "skip_conv"),
+                        batch_norm(train, self.dtype, "skip_bn"))
         return nn.relu(h + x)
 
 
@@ -69,9 +77,9 @@ class UpBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x, train: bool):
-        x = ConvTranspose3D(self.features, 2, 2, kernel_init=v2v_normal, dtype=self.dtype,
-                            impl=self.impl, name="deconv")(x)
-        return nn.relu(batch_norm(train, self.dtype, "bn")(x))
+        up = ConvTranspose3D(self.features, 2, 2, kernel_init=v2v_normal, dtype=self.dtype,
+                             impl=self.impl, name="deconv")
+        return nn.relu(conv_bn(x, up, batch_norm(train, self.dtype, "bn")))
 
 
 class InceptionBlock(nn.Module):

@@ -88,3 +88,85 @@ def test_gradients_through_the_batch_statistics():
     ref = jax.grad(lambda *a: loss(reference, *a), (0, 1, 2))(x, scale, bias)
     for a, b in zip(ours, ref):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+
+
+def _kernels_or_skip():
+    from sgf_jax.models import cpu_kernels
+    if not cpu_kernels.usable(jnp.float32):
+        pytest.skip("the C++ CPU kernels are not in use here (no compiler, GPU, or several devices)")
+    return cpu_kernels
+
+
+def test_statistics_kernels_equal_xla_and_are_in_the_program():
+    """On CPU the batch statistics and the backward's sums are C++ kernels; inside portable() the
+    same function is pure XLA. Values, running statistics and gradients agree, with a conv bias as
+    BatchNorm's shift and a channel count that is not a SIMD multiple."""
+    from sgf_jax.models import conv3d
+    ck = _kernels_or_skip()
+    rng = np.random.default_rng(4)
+    x = jnp.asarray(rng.standard_normal((2, 5, 4, 6, 19)) * 2 + 3, jnp.float32)
+    shift = jnp.asarray(rng.standard_normal(19), jnp.float32)
+    probe = jnp.asarray(rng.standard_normal(x.shape), jnp.float32)
+    params = {"scale": jnp.linspace(0.5, 2.0, 19), "bias": jnp.linspace(-1.0, 1.0, 19)}
+    stats = {"mean": jnp.zeros(19), "var": jnp.ones(19)}
+    bn = norm.BatchNorm(use_running_average=False, momentum=0.9)
+
+    def loss(params, x, shift):
+        y, upd = bn.apply({"params": params, "batch_stats": stats}, x, shift, mutable=["batch_stats"])
+        return jnp.sum(jnp.tanh(y) * probe), upd
+
+    f = jax.jit(jax.value_and_grad(loss, (0, 1, 2), has_aux=True))
+    text = f.lower(params, x, shift).compile().as_text()
+    assert ck.MOMENTS_TARGET in text and ck.DOTS_TARGET in text
+    fast = f(params, x, shift)
+    with conv3d.portable():
+        g = jax.jit(jax.value_and_grad(loss, (0, 1, 2), has_aux=True))
+        assert ck.MOMENTS_TARGET not in g.lower(params, x, shift).compile().as_text()
+        slow = g(params, x, shift)
+    for a, b in zip(jax.tree.leaves(fast), jax.tree.leaves(slow)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+
+
+def test_shift_is_a_bias_added_before_the_batch_norm():
+    """BatchNorm(x, shift=b) == BatchNorm(x + b): outputs, running statistics (eval mode too) and
+    gradients; b's gradient is the sum of x + b's, which is 0 up to round-off for the output."""
+    rng = np.random.default_rng(5)
+    x = jnp.asarray(rng.standard_normal((2, 4, 3, 5, 8)), jnp.float32)
+    b = jnp.asarray(rng.standard_normal(8) * 3, jnp.float32)
+    probe = jnp.asarray(rng.standard_normal(x.shape), jnp.float32)
+    params = {"scale": jnp.linspace(0.5, 2.0, 8), "bias": jnp.linspace(-1.0, 1.0, 8)}
+    stats = {"mean": jnp.linspace(-0.2, 0.2, 8), "var": jnp.linspace(0.5, 1.5, 8)}
+
+    def loss(train, params, x, b, shifted):
+        bn = norm.BatchNorm(use_running_average=not train, momentum=0.9)
+        v = {"params": params, "batch_stats": stats}
+        y, upd = (bn.apply(v, x, b, mutable=["batch_stats"]) if shifted
+                  else bn.apply(v, x + b, mutable=["batch_stats"]))
+        return jnp.sum(jnp.sin(y) * probe), upd
+
+    for train in (True, False):
+        (l1, u1), g1 = jax.value_and_grad(lambda *a: loss(train, *a, True), (0, 1, 2), has_aux=True)(params, x, b)
+        (l2, u2), g2 = jax.value_and_grad(lambda *a: loss(train, *a, False), (0, 1, 2), has_aux=True)(params, x, b)
+        np.testing.assert_allclose(float(l1), float(l2), rtol=1e-5)
+        for a, c in zip(jax.tree.leaves((u1, g1)), jax.tree.leaves((u2, g2))):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="shift must be"):
+        norm.BatchNorm(use_running_average=False).init(jax.random.PRNGKey(0), x, jnp.zeros(3))
+
+
+def test_kernel_statistics_are_centred_and_sums_differentiable():
+    """A large mean: the kernel's variance is centred (no E[x^2] - E[x]^2 cancellation in float32);
+    channel_sum by the kernel has the gradient of a sum."""
+    _kernels_or_skip()
+    rng = np.random.default_rng(6)
+    x = rng.standard_normal((1, 20, 20, 20, 16)) * 0.01 + 100.0
+    mean, var, _ = jax.jit(lambda x: norm._stats(x, jnp.zeros(16, jnp.float32)))(jnp.asarray(x, jnp.float32))
+    x32 = np.asarray(x, np.float32).astype(np.float64).reshape(-1, 16)  # what the kernel saw
+    np.testing.assert_allclose(np.asarray(mean), x32.mean(0), rtol=3e-7)
+    np.testing.assert_allclose(np.asarray(var), x32.var(0), rtol=1e-3)
+    y = jnp.asarray(rng.standard_normal((3, 4, 5, 7)), jnp.float32)
+    p = jnp.asarray(rng.standard_normal(7), jnp.float32)
+    g = jax.jit(jax.grad(lambda y: jnp.sum(norm.channel_sum(y) * p)))(y)
+    np.testing.assert_allclose(np.asarray(g), np.broadcast_to(np.asarray(p), y.shape), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(jax.jit(norm.channel_sum)(y)), np.asarray(y).reshape(-1, 7).sum(0),
+                               rtol=1e-5, atol=1e-5)
