@@ -1,14 +1,14 @@
-"""glibc malloc settings (sgf_jax.runtime.configure_malloc) on vs off, in alternating processes.
+"""glibc malloc settings (sgf_jax.runtime.configure_malloc, opt-in) on vs off, in alternating processes.
 
     python benchmarks/malloc.py                                  # PoseNet 88^3 b1, 'direct' and PyTorch
     python benchmarks/malloc.py --net voxelnet --grid 44 --pairs 4 --impls direct
     python benchmarks/malloc.py --script "benchmarks/chebconv.py --reps 10" --grep "layer|basis" --pairs 2
 
 The setting is process-wide and made when sgf_jax is imported, so each measurement is a fresh
-process: SGF_JAX_MALLOC=0 ('off', glibc's defaults) or unset ('on', the default). Processes run in
+process: SGF_JAX_MALLOC unset ('off', glibc's defaults, sgf_jax's default) or =1 ('on'). Processes run in
 pairs, the order alternating (off/on, on/off, ...) so the machine's drifts in speed hit both alike.
 Each process times --reps training-mode fwd+bwd steps of benchmarks/networks.py (after one warm-up
-step) and reports its median seconds per step, the minor page faults per step (getrusage; the
+step) and reports its setup (compile) seconds, its median seconds per step, the minor page faults per step (getrusage; the
 kernel zero-filling freshly mapped memory) and its peak resident size. Printed: every process, the
 medians over processes and the ratio off/on measured in this run. The PyTorch entry ('torch') runs in
 the same processes: the setting is made for the whole process, PyTorch's allocations included.
@@ -32,7 +32,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 def child(args) -> None:
-    import sgf_jax  # noqa: F401  (makes, or with SGF_JAX_MALLOC=0 skips, the malloc settings)
+    import sgf_jax  # noqa: F401  (makes the malloc settings when SGF_JAX_MALLOC=1)
     from sgf_jax import runtime
 
     sys.path.insert(0, HERE)
@@ -43,9 +43,9 @@ def child(args) -> None:
         if impl == "torch":
             import torch
             torch.set_num_threads(os.cpu_count() or 1)
-            _, step = networks.torch_step(args.net, args.grid, args.batch)
+            setup, step = networks.torch_step(args.net, args.grid, args.batch)
         else:
-            _, step = networks.jax_step(args.net, args.grid, args.batch, impl)
+            setup, step = networks.jax_step(args.net, args.grid, args.batch, impl)
         step()
         times, faults = [], []
         for _ in range(args.reps):
@@ -54,7 +54,7 @@ def child(args) -> None:
             step()
             times.append(time.perf_counter() - t)
             faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
-        out[impl] = {"s": statistics.median(times), "faults": statistics.median(faults)}
+        out[impl] = {"s": statistics.median(times), "faults": statistics.median(faults), "setup": setup}
     out["maxrss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     print("RESULT " + json.dumps(out), flush=True)
 
@@ -62,8 +62,8 @@ def child(args) -> None:
 def _env(mode: str) -> dict:
     env = dict(os.environ)
     env.pop("SGF_JAX_MALLOC", None)
-    if mode == "off":
-        env["SGF_JAX_MALLOC"] = "0"
+    if mode == "on":
+        env["SGF_JAX_MALLOC"] = "1"
     return env
 
 
@@ -120,7 +120,8 @@ def main(argv=None) -> None:
                 sys.exit(f"child process ({mode}) failed, rc {r.returncode}:\n{r.stdout}\n{r.stderr}")
             res = json.loads(line[-1][len("RESULT "):])
             results[mode].append(res)
-            cells = "  ".join(f"{impl} {res[impl]['s']:.3f} s ({res[impl]['faults']:.0f} faults/step)"
+            cells = "  ".join(f"{impl} {res[impl]['s']:.3f} s ({res[impl]['faults']:.0f} faults/step, "
+                              f"setup {res[impl]['setup']:.1f} s)"
                               for impl in impls)
             print(f"  pair {i + 1} malloc {mode:3s}: {cells}  peak RSS {res['maxrss_gib']:.2f} GiB"
                   f"  settings {res['settings'] or '-'}", flush=True)
@@ -130,6 +131,8 @@ def main(argv=None) -> None:
         flt = {m: statistics.median(r[impl]["faults"] for r in results[m]) for m in results}
         print(f"  {impl:9s} off {med['off']:.3f} s ({flt['off']:.0f})  on {med['on']:.3f} s ({flt['on']:.0f})"
               f"  -> {med['off'] / med['on']:.2f}x faster with the settings")
+        setup = {m: statistics.median(r[impl]["setup"] for r in results[m]) for m in results}
+        print(f"  {impl:9s} setup (compile / warm-up) off {setup['off']:.1f} s, on {setup['on']:.1f} s")
     rss = {m: statistics.median(r["maxrss_gib"] for r in results[m]) for m in results}
     print(f"  peak RSS off {rss['off']:.2f} GiB, on {rss['on']:.2f} GiB")
 

@@ -19,20 +19,23 @@ succeeded for the installed jaxlib; the answer is cached under $SGF_JAX_CACHE (d
 SGF_JAX_XLA_CPU_FLAGS=0 turns this off, =1 skips the probe. Flags the user already set in
 XLA_FLAGS (the same names) are left alone; if JAX's backends are already running, nothing changes.
 
-**malloc.** XLA:CPU takes each executable's temporary buffer (449 MB for the PoseNet 88^3
-train step) from malloc on every run and frees it after. glibc serves any block above 32 MB with a
-fresh `mmap` and returns it with `munmap`, so the kernel zero-fills and page-faults all of it
-again each step (115,000 minor faults per PoseNet step here). `configure_malloc()` asks glibc
-(`mallopt`) to keep freed memory instead: one arena (only the main arena can grow past 64 MB
-without `mmap`; XLA's worker threads would otherwise get arenas of their own), no `mmap` for
-large blocks, and no trimming of the heap's top. Memory freed is then reused by the next step,
-as a caching allocator (tcmalloc, jemalloc, PyTorch's CUDA allocator) would; the process's
-resident size stays at its peak instead of falling between steps. Figures: benchmarks/malloc.py
-and benchmarks/README.md.
+**malloc (opt-in: SGF_JAX_MALLOC=1).** XLA:CPU takes each executable's temporary buffer (449 MB
+for the PoseNet 88^3 train step) from malloc on every run and frees it after. glibc serves any
+block above 32 MB with a fresh `mmap` and returns it with `munmap`, so the kernel zero-fills and
+page-faults all of it again each step (112,000 minor faults per PoseNet step here).
+`configure_malloc()` asks glibc (`mallopt`) to keep freed memory instead: one arena (only the main
+arena can grow past 64 MB without `mmap`; XLA's worker threads would otherwise get arenas of
+their own, which `mmap` such blocks whatever the settings), no `mmap` for large blocks, and no
+trimming of the heap's top. Freed memory is then reused by the next step, as a caching allocator
+would; the resident size stays at its peak. The price is the one arena: XLA's compiler threads
+contend for it, and compiling took ~30-40% longer here, so it pays only for long runs at large
+sizes (benchmarks/malloc.py: PoseNet 88^3 step 1.03x faster, the ChebConv layer at batch 8 ~1.3x;
+figures in benchmarks/README.md). Hence opt-in.
 
 It is glibc-only (elsewhere it does nothing), must run before the first computation (the thread
-pool's arenas are created at its threads' first malloc), and leaves alone any `MALLOC_*`
-variable the user set (glibc read those at start). SGF_JAX_MALLOC=0 turns it off.
+pool's arenas are created at its threads' first malloc; sgf_jax does it at import when
+SGF_JAX_MALLOC=1), and leaves alone any `MALLOC_*` variable the user set (glibc read those at
+start).
 """
 from __future__ import annotations
 
@@ -159,15 +162,16 @@ def _libc():
 def configure_malloc() -> list[str]:
     """Keep freed memory in the process (glibc mallopt, above); returns the settings made.
 
-    Runs once per process; does nothing when SGF_JAX_MALLOC=0, off glibc, or once JAX's backends
-    run (their threads may already own arenas). A `MALLOC_*` variable in the environment wins.
+    Runs once per process; does nothing unless SGF_JAX_MALLOC=1 (opt-in: module docstring), off
+    glibc, or once JAX's backends run (their threads may already own arenas). A `MALLOC_*`
+    variable in the environment wins.
     """
     global _malloc_configured
     if _malloc_configured is not None:
         return list(_malloc_configured)
     done: list[str] = []
-    mode = os.environ.get(MALLOC_ENV, "auto").strip().lower()
-    libc = None if mode in ("0", "false", "off", "no") or _backends_started() else _libc()
+    mode = os.environ.get(MALLOC_ENV, "0").strip().lower()
+    libc = _libc() if mode in ("1", "true", "on", "yes") and not _backends_started() else None
     if libc is not None:
         for param, value, env in MALLOC_SETTINGS:
             if env in os.environ:

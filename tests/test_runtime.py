@@ -42,14 +42,16 @@ f = jax.jit(lambda x: x * 2.0 + 1.0)
 x = jnp.ones((64, 2**18), jnp.float32)  # 64 MiB in and out: above glibc's largest mmap threshold
 for _ in range(12):  # the heap grows to its working size over the first calls
     f(x).block_until_ready()
-f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for _ in range(5):
+faults = []
+for _ in range(6):
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     f(x).block_until_ready()
-print(runtime.configure_malloc(), (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) // 5)
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
+print(runtime.configure_malloc(), min(faults))
 """
 
 
-def _faults_per_call(**env):
+def _faults_per_call(**env):  # the fewest minor page faults of one call
     e = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != runtime.MALLOC_ENV}
     e.update(env)
     out = subprocess.run([sys.executable, "-c", FAULTS], env=e, capture_output=True, text=True, check=True)
@@ -58,16 +60,16 @@ def _faults_per_call(**env):
 
 
 def test_malloc_keeps_large_buffers_mapped():
-    """With the settings each call's 64 MiB output reuses freed memory; without (SGF_JAX_MALLOC=0,
-    glibc's defaults) every call maps and page-faults it afresh."""
+    """With the settings (SGF_JAX_MALLOC=1) each call's 64 MiB output reuses freed memory; without
+    (the default: glibc's own) every call maps and page-faults it afresh."""
     import platform
     import pytest
     if not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc":
         pytest.skip("the malloc settings are glibc's")
-    on, faults_on = _faults_per_call()
-    off, faults_off = _faults_per_call(**{runtime.MALLOC_ENV: "0"})
+    on, faults_on = _faults_per_call(**{runtime.MALLOC_ENV: "1"})
+    off, faults_off = _faults_per_call()
     assert "MALLOC_ARENA_MAX=1" in on and "MALLOC_MMAP_MAX_=0" in on and off == "[]"
     assert faults_off > 10_000 > 1_000 > faults_on  # 64 MiB = 16,384 pages of 4 KiB
     # a variable the user set is left to glibc (read at start), the others still made
-    mine, _ = _faults_per_call(MALLOC_ARENA_MAX="4")
+    mine, _ = _faults_per_call(MALLOC_ARENA_MAX="4", **{runtime.MALLOC_ENV: "1"})
     assert "MALLOC_ARENA_MAX" not in mine and "MALLOC_MMAP_MAX_=0" in mine
