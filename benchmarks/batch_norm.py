@@ -1,18 +1,23 @@
 """BatchNorm and conv bias: flax's (autodiff of nn.BatchNorm, `y + bias`) vs sgf_jax.models.norm's
-(custom backward, per-channel sums in XLA:CPU's fast row layout), in the voxel CNNs' train step.
+(custom backward; the conv bias added inside the BatchNorm), its per-channel sums either in XLA:CPU's
+fast row layout (pure XLA, as exports run it) or on the project's C++ statistics kernels (the
+default on one CPU device), in the voxel CNNs' train step.
 
     python benchmarks/batch_norm.py                      # tiny (32^3 / 16^3, batch 8) and paper (88^3 / 44^3, batch 1)
     python benchmarks/batch_norm.py --configs tiny --reps 7
 
 One training-mode fwd+bwd step of PoseNet / VoxelNet ('stacked2d' convolutions, as benchmarks/
-networks.py times it), built once with flax's layers (the baseline: what sgf_jax used before) and
-once as shipped, compiled ahead of time, timed in turns (one step of each per round); prints the
-medians, the ratio, and how far the two steps' gradients are apart (relative L2 over all
-parameters). Also the per-channel sum alone: jnp.sum over (B, X, Y, Z) vs models.norm.channel_sum.
+networks.py times it), built with flax's layers (the baseline: what sgf_jax used before session 5),
+with models.norm in pure XLA (traced inside conv3d.portable()) and as shipped (C++ kernels),
+compiled ahead of time, timed in turns (one step of each per round); prints the medians, the
+ratios against flax's, and how far each step's gradients are from flax's (relative L2 over all
+parameters). Also the per-channel sum alone: jnp.sum over (B, X, Y, Z) vs models.norm.channel_sum
+(the kernel where it runs).
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import statistics
 import time
@@ -37,9 +42,11 @@ def flax_batch_norm(train, dtype, name=None):
 
 def _build(net: str, grid: int, batch: int, variant: str):
     """Compiled fwd+bwd step and its arguments, the layers patched to `variant` while tracing."""
-    shipped = (layers.batch_norm, conv3d.add_bias)
+    shipped = (layers.batch_norm, conv3d.add_bias, layers.conv_bn)
     if variant == "flax":
         layers.batch_norm, conv3d.add_bias = flax_batch_norm, lambda y, b: y + b
+        layers.conv_bn = lambda x, conv_mod, bn_mod: bn_mod(conv_mod(x))
+    context = conv3d.portable() if variant == "xla" else contextlib.nullcontext()
     try:
         model = (PoseNet(PoseNetConfig(grid=grid, conv_impl="stacked2d")) if net == "posenet"
                  else VoxelNet(VoxelNetConfig(grid=grid, conv_impl="stacked2d")))
@@ -56,9 +63,10 @@ def _build(net: str, grid: int, batch: int, variant: str):
             return sum(jnp.mean(jnp.square(o)) for o in jax.tree.leaves(out))
 
         args = (variables["params"], variables["batch_stats"], x)
-        compiled = jax.jit(jax.grad(loss)).lower(*args).compile()
+        with context:
+            compiled = jax.jit(jax.grad(loss)).lower(*args).compile()
     finally:
-        layers.batch_norm, conv3d.add_bias = shipped
+        layers.batch_norm, conv3d.add_bias, layers.conv_bn = shipped
     return compiled, args
 
 
@@ -75,19 +83,27 @@ def _time(fn, *args) -> float:
 
 
 def channel_sums(reps: int) -> None:
+    """Per-channel sums alone, and BatchNorm's batch statistics (mean and variance of x + shift)."""
     for shape in [(8, 32, 32, 32, 8), (8, 16, 16, 16, 32), (1, 88, 88, 88, 16), (1, 44, 44, 44, 32)]:
         x = jnp.asarray(np.random.default_rng(0).random(shape, np.float32))
-        plain = jax.jit(lambda x: jnp.sum(x, axis=(0, 1, 2, 3)))
-        ours = jax.jit(norm.channel_sum)
-        for f in (plain, ours):
+        shift = jnp.zeros(shape[-1:], jnp.float32)
+        fns = {"jnp.sum": jax.jit(lambda x: jnp.sum(x, axis=(0, 1, 2, 3)))}
+        with conv3d.portable():  # pure XLA: the row-layout sums
+            fns["channel_sum XLA"] = jax.jit(norm.channel_sum).lower(x).compile()
+            fns["stats XLA"] = jax.jit(lambda x: norm._stats(x, shift)[:2]).lower(x).compile()
+        fns["channel_sum C++"] = jax.jit(norm.channel_sum).lower(x).compile()
+        fns["stats C++"] = jax.jit(lambda x: norm._stats(x, shift)[:2]).lower(x).compile()
+        for f in fns.values():
             jax.block_until_ready(f(x))
-        tp, to = [], []
+        times = {k: [] for k in fns}
         for _ in range(reps):
-            tp.append(_time(plain, x))
-            to.append(_time(ours, x))
-        p, o = statistics.median(tp), statistics.median(to)
-        print(f"channel sum {str(shape):22s} jnp.sum {p * 1e3:7.2f} ms   channel_sum {o * 1e3:7.2f} ms"
-              f"   {p / o:5.2f}x", flush=True)
+            for k, f in fns.items():
+                times[k].append(_time(f, x))
+        m = {k: statistics.median(t) * 1e3 for k, t in times.items()}
+        print(f"{str(shape):20s} sum: jnp.sum {m['jnp.sum']:6.2f} ms  row layout {m['channel_sum XLA']:6.2f} ms"
+              f"  C++ {m['channel_sum C++']:6.2f} ms ({m['jnp.sum'] / m['channel_sum C++']:5.2f}x jnp.sum)   "
+              f"mean + var: XLA {m['stats XLA']:6.2f} ms  C++ {m['stats C++']:6.2f} ms"
+              f" ({m['stats XLA'] / m['stats C++']:5.2f}x)", flush=True)
 
 
 def main(argv=None) -> None:
@@ -103,16 +119,19 @@ def main(argv=None) -> None:
     for config in args.configs.split(","):
         for net in args.nets.split(","):
             grid, batch = CONFIGS[config][net]
-            base, base_args = _build(net, grid, batch, "flax")
-            ours, ours_args = _build(net, grid, batch, "sgf_jax")
-            grads = base(*base_args), ours(*ours_args)  # warm-up, and the gradients compared
-            tb, to = [], []
+            variants = ("flax", "xla", "kernels")
+            built = {v: _build(net, grid, batch, v) for v in variants}
+            grads = {v: f(*a) for v, (f, a) in built.items()}  # warm-up, and the gradients compared
+            times = {v: [] for v in variants}
             for _ in range(args.reps):
-                tb.append(_time(base, *base_args))
-                to.append(_time(ours, *ours_args))
-            b, o = statistics.median(tb), statistics.median(to)
-            print(f"{net:8s} {config:5s} {grid}^3 b{batch}  fwd+bwd  flax BatchNorm + bias {b:7.3f} s"
-                  f"   models.norm {o:7.3f} s   {b / o:5.2f}x   gradients rel. L2 {_rel_l2(*grads):.1e}"
+                for v, (f, a) in built.items():
+                    times[v].append(_time(f, *a))
+            med = {v: statistics.median(t) for v, t in times.items()}
+            print(f"{net:8s} {config:5s} {grid}^3 b{batch}  fwd+bwd  flax BatchNorm + bias {med['flax']:7.3f} s"
+                  f"   models.norm XLA sums {med['xla']:7.3f} s ({med['flax'] / med['xla']:4.2f}x)"
+                  f"   C++ statistics {med['kernels']:7.3f} s ({med['flax'] / med['kernels']:4.2f}x, "
+                  f"{med['xla'] / med['kernels']:4.2f}x vs XLA sums)   gradients rel. L2 vs flax "
+                  f"{_rel_l2(grads['xla'], grads['flax']):.1e} / {_rel_l2(grads['kernels'], grads['flax']):.1e}"
                   f"  [load {os.getloadavg()[0]:.1f}]", flush=True)
     print(f"load average {os.getloadavg()[0]:.2f} at end")
 

@@ -27,6 +27,7 @@ from typing import Any, Callable, Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from sgf_jax.models import cpu_kernels
@@ -133,20 +134,28 @@ def direct_supported(x_dtype, kernel_shape, strides) -> bool:
     return tuple(strides) == (1, 1, 1) and cpu_kernels.usable(x_dtype)
 
 
-def _ffi_conv(xp: Array, kernel: Array) -> Array:
-    """VALID stride-1 conv of the padded xp by the C++ kernel (output channels padded to its vector width)."""
+def _zero_rows(pads) -> dict:
+    """The kernels' attributes: rows of padding (zeros) at each end of x and y, whose taps they skip."""
+    (xl, xh), (yl, yh) = pads[0], pads[1]
+    return dict(x_lo=np.int64(max(xl, 0)), x_hi=np.int64(max(xh, 0)), y_lo=np.int64(max(yl, 0)),
+                y_hi=np.int64(max(yh, 0)))
+
+
+def _ffi_conv(xp: Array, kernel: Array, pads) -> Array:
+    """VALID stride-1 conv of xp (padded by `pads`, ((lo, hi),) * 3) by the C++ kernel (output
+    channels padded to its vector width)."""
     width = cpu_kernels.load().vector_width
     kx, ky, kz, _, cout = kernel.shape
     pad = -cout % width
     kp = jnp.pad(kernel, ((0, 0),) * 4 + ((0, pad),)) if pad else kernel
     b, px, py, pz, _ = xp.shape
     out = jax.ShapeDtypeStruct((b, px - kx + 1, py - ky + 1, pz - kz + 1, cout), jnp.float32)
-    return jax.ffi.ffi_call(cpu_kernels.CONV_TARGET, out, vmap_method="sequential")(xp, kp)
+    return jax.ffi.ffi_call(cpu_kernels.CONV_TARGET, out, vmap_method="sequential")(xp, kp, **_zero_rows(pads))
 
 
 def _direct_fwd(x, kernel, pads):
     xp = jnp.pad(x, ((0, 0),) + pads + ((0, 0),))
-    return _ffi_conv(xp, kernel), (xp, kernel)
+    return _ffi_conv(xp, kernel, pads), (xp, kernel)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
@@ -158,7 +167,7 @@ def _direct_bwd(pads, res, g):
     xp, kernel = res
     ks = kernel.shape[:3]
     dk = jax.ffi.ffi_call(cpu_kernels.WGRAD_TARGET, jax.ShapeDtypeStruct(kernel.shape, jnp.float32),
-                          vmap_method="sequential")(xp, g)
+                          vmap_method="sequential")(xp, g, **_zero_rows(pads))
     cin = kernel.shape[3]
     if 2 * cin <= cpu_kernels.load().vector_width:
         # few input channels (the 1-channel front conv): the kernel would compute mostly padding
@@ -168,8 +177,9 @@ def _direct_bwd(pads, res, g):
         return dx, dk
     # the input gradient: the full correlation of g with the flipped kernel, channels swapped,
     # cropped to the unpadded input (pads (k-1-lo, k-1-hi))
-    gp = jnp.pad(g, ((0, 0),) + tuple((k - 1 - lo, k - 1 - hi) for k, (lo, hi) in zip(ks, pads)) + ((0, 0),))
-    dx = _ffi_conv(gp, jnp.swapaxes(kernel[::-1, ::-1, ::-1], 3, 4))
+    gpads = tuple((k - 1 - lo, k - 1 - hi) for k, (lo, hi) in zip(ks, pads))
+    gp = jnp.pad(g, ((0, 0),) + gpads + ((0, 0),))
+    dx = _ffi_conv(gp, jnp.swapaxes(kernel[::-1, ::-1, ::-1], 3, 4), gpads)
     return dx, dk
 
 

@@ -132,6 +132,9 @@ struct ConvShape {
   int64_t B, Xp, Yp, Zp, C;   // padded input
   int64_t kx, ky, kz, O, OP;  // kernel; O output channels, OP padded to a multiple of VW
   int64_t Xo, Yo, Zo;         // output
+  // input rows (x, y) outside [x_lo, x_hi) x [y_lo, y_hi) are known to be zero (the caller's
+  // padding): their taps are skipped, in both kernels
+  int64_t x_lo, x_hi, y_lo, y_hi;
 };
 
 // ---- forward -------------------------------------------------------------------------------
@@ -147,7 +150,9 @@ void conv_block(const ConvShape& s, const float* xp, const float* w, float* y, i
     _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] = vf{};
   const int64_t T = s.kz * s.C, C = s.C, OP = s.OP;
   for (int64_t i = 0; i < s.kx; ++i) {
+    if (x + i < s.x_lo || x + i >= s.x_hi) continue;
     for (int64_t j = 0; j < s.ky; ++j) {
+      if (yy + j < s.y_lo || yy + j >= s.y_hi) continue;
       const float* xr = xp + (((b * s.Xp + x + i) * s.Yp + yy + j) * s.Zp + z0) * C;
       const float* wr = w + (i * s.ky + j) * T * OP + v0 * VW;
       for (int64_t t = 0; t < T; ++t) {
@@ -213,7 +218,7 @@ void conv_forward(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, co
 // dw_ij[(t0 + r) * OP + v * VW] += sum_{rows, z} xrow_ij[z * C + t0 + r] * g[z * OP + v * VW] for
 // r < RT taps of the tap row (i, j) and NV channel vectors, over a chunk of output rows.
 template <int RT, int NV>
-void wgrad_block(const ConvShape& s, const float* const* xrows, const float* gchunk, int64_t nrows,
+void wgrad_block(const ConvShape& s, const float* const* xrows, const float* const* grows, int64_t nrows,
                  float* dw_ij, int64_t t0, int64_t v0) {
   vf acc[RT][NV];
   const int64_t C = s.C, OP = s.OP;
@@ -222,7 +227,7 @@ void wgrad_block(const ConvShape& s, const float* const* xrows, const float* gch
     _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] = *reinterpret_cast<const vf*>(d + r * OP + v * VW);
   for (int64_t k = 0; k < nrows; ++k) {
     const float* x = xrows[k] + t0;
-    const float* g = gchunk + k * s.Zo * OP + v0 * VW;
+    const float* g = grows[k] + v0 * VW;
     for (int64_t z = 0; z < s.Zo; ++z) {
       vf gv[NV];
       _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) gv[v] = *reinterpret_cast<const vf*>(g + z * OP + v * VW);
@@ -236,7 +241,8 @@ void wgrad_block(const ConvShape& s, const float* const* xrows, const float* gch
     _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) *reinterpret_cast<vf*>(d + r * OP + v * VW) = acc[r][v];
 }
 
-using WgradBlockFn = void (*)(const ConvShape&, const float* const*, const float*, int64_t, float*, int64_t, int64_t);
+using WgradBlockFn = void (*)(const ConvShape&, const float* const*, const float* const*, int64_t, float*, int64_t,
+                              int64_t);
 template <int NV> struct WgradBlocks {
   template <int R> struct Make { static constexpr WgradBlockFn value = &wgrad_block<R, NV>; };
   static constexpr int kMost = kRegs / NV;
@@ -276,16 +282,21 @@ void conv_wgrad(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, cons
       for (int64_t z = 0; z < s.Zo; ++z)
         std::memcpy(gc + (k * s.Zo + z) * s.OP, g + ((r0 + k) * s.Zo + z) * s.O, s.O * 4);
     const float* xrows[kWgradRows];
+    const float* grows[kWgradRows];
     for (int64_t i = 0; i < s.kx; ++i) {
       for (int64_t j = 0; j < s.ky; ++j) {
+        int64_t m = 0;  // the chunk's rows whose input row for this (i, j) is not padding
         for (int64_t k = 0; k < n; ++k) {
           const int64_t row = r0 + k, yy = row % s.Yo, x = (row / s.Yo) % s.Xo, b = row / (s.Yo * s.Xo);
-          xrows[k] = xp + (((b * s.Xp + x + i) * s.Yp + yy + j) * s.Zp) * s.C;
+          if (x + i < s.x_lo || x + i >= s.x_hi || yy + j < s.y_lo || yy + j >= s.y_hi) continue;
+          xrows[m] = xp + (((b * s.Xp + x + i) * s.Yp + yy + j) * s.Zp) * s.C;
+          grows[m++] = gc + k * s.Zo * s.OP;
         }
+        if (m == 0) continue;
         float* dij = acc + (i * s.ky + j) * T * s.OP;
         vector_groups(s.OP / VW, [&](auto nv, int64_t v0) {
-          balanced_blocks(T, WgradBlocks<nv()>::kMost, [&](int64_t t0, int64_t m) {
-            WgradBlocks<nv()>::table[m - 1](s, xrows, gc, n, dij, t0, v0);
+          balanced_blocks(T, WgradBlocks<nv()>::kMost, [&](int64_t t0, int64_t nb) {
+            WgradBlocks<nv()>::table[nb - 1](s, xrows, grows, m, dij, t0, v0);
           });
         });
       }
@@ -415,12 +426,15 @@ ffi::Error DotsImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> g, ffi::Buffer<f
 
 using Dims = ffi::Span<const int64_t>;
 
-ffi::Error shape_of(Dims xd, Dims wd, Dims yd, int64_t padded_out,
+// zero: (x_lo, x_hi, y_lo, y_hi) of ConvShape as rows of padding at each end (lo x, hi x, lo y, hi y)
+ffi::Error shape_of(Dims xd, Dims wd, Dims yd, int64_t padded_out, std::array<int64_t, 4> zero,
                     ConvShape* s) {
   if (xd.size() != 5 || wd.size() != 5 || yd.size() != 5)
     return ffi::Error::InvalidArgument("sgf_conv3d: input, kernel and output must be 5-D");
   *s = ConvShape{xd[0], xd[1], xd[2], xd[3], xd[4], wd[0], wd[1], wd[2], yd[4], padded_out,
-                 yd[1], yd[2], yd[3]};
+                 yd[1], yd[2], yd[3], zero[0], xd[1] - zero[1], zero[2], xd[2] - zero[3]};
+  if (*std::min_element(zero.begin(), zero.end()) < 0 || s->x_lo > s->x_hi || s->y_lo > s->y_hi)
+    return ffi::Error::InvalidArgument("sgf_conv3d: padding rows out of range");
   if (wd[3] != s->C || s->OP % VW != 0 || s->O > s->OP || yd[0] != s->B || s->Xo != s->Xp - s->kx + 1 ||
       s->Yo != s->Yp - s->ky + 1 || s->Zo != s->Zp - s->kz + 1)
     return ffi::Error::InvalidArgument("sgf_conv3d: inconsistent shapes");
@@ -429,21 +443,26 @@ ffi::Error shape_of(Dims xd, Dims wd, Dims yd, int64_t padded_out,
 
 // xp (B, Xp, Yp, Zp, C), w (kx, ky, kz, C, OP) -> y (B, Xo, Yo, Zo, O): w's output channels are
 // padded with zeros to a multiple of the vector width (OP >= O).
-ffi::Error ConvImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Buffer<ffi::F32> w, ffi::ResultBuffer<ffi::F32> y) {
+// Attributes x_lo, x_hi, y_lo, y_hi: rows of xp at each end of x and y known to be zero (padding).
+ffi::Error ConvImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Buffer<ffi::F32> w, ffi::ResultBuffer<ffi::F32> y,
+                    int64_t x_hi, int64_t x_lo, int64_t y_hi, int64_t y_lo) {
   ConvShape s;
   auto wd = w.dimensions();
-  if (auto err = shape_of(xp.dimensions(), wd, y->dimensions(), wd.size() == 5 ? wd[4] : 0, &s); err.failure())
+  if (auto err = shape_of(xp.dimensions(), wd, y->dimensions(), wd.size() == 5 ? wd[4] : 0, {x_lo, x_hi, y_lo, y_hi}, &s);
+      err.failure())
     return err;
   conv_forward(&pool, s, xp.typed_data(), w.typed_data(), y->typed_data());
   return ffi::Error::Success();
 }
 
 // xp (B, Xp, Yp, Zp, C), g (B, Xo, Yo, Zo, O) -> dw (kx, ky, kz, C, O).
-ffi::Error WgradImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Buffer<ffi::F32> g, ffi::ResultBuffer<ffi::F32> dw) {
+ffi::Error WgradImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Buffer<ffi::F32> g, ffi::ResultBuffer<ffi::F32> dw,
+                     int64_t x_hi, int64_t x_lo, int64_t y_hi, int64_t y_lo) {
   ConvShape s;
   auto gd = g.dimensions();
   const int64_t o = gd.size() == 5 ? gd[4] : 0;
-  if (auto err = shape_of(xp.dimensions(), dw->dimensions(), gd, (o + VW - 1) / VW * VW, &s); err.failure())
+  if (auto err = shape_of(xp.dimensions(), dw->dimensions(), gd, (o + VW - 1) / VW * VW, {x_lo, x_hi, y_lo, y_hi}, &s);
+      err.failure())
     return err;
   if (dw->dimensions()[4] != o) return ffi::Error::InvalidArgument("sgf_conv3d_wgrad: inconsistent shapes");
   conv_wgrad(&pool, s, xp.typed_data(), g.typed_data(), dw->typed_data());
@@ -452,10 +471,13 @@ ffi::Error WgradImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Buffer
 
 }  // namespace
 
+// (attributes in name order)
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfConv3d, ConvImpl,
-                              ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
+                              ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
+                                  .Attr<int64_t>("x_hi").Attr<int64_t>("x_lo").Attr<int64_t>("y_hi").Attr<int64_t>("y_lo"));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfConv3dWgrad, WgradImpl,
-                              ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
+                              ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
+                                  .Attr<int64_t>("x_hi").Attr<int64_t>("x_lo").Attr<int64_t>("y_hi").Attr<int64_t>("y_lo"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChannelMoments, MomentsImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());

@@ -172,6 +172,18 @@ def test_direct_under_vmap_and_explicit_padding():
     _close(jax.jit(f("direct"))(x), f("xla")(x))
 
 
+@pytest.mark.parametrize("pads", [3, ((3, 0), (0, 4), (1, 1))])
+def test_direct_with_padding_wider_than_the_kernel(pads):
+    """The kernels skip the taps of padding rows (passed as attributes), also where the padding is
+    wider than k - 1 (the input gradient's padding goes negative: a crop)."""
+    _kernels_or_skip()
+    x, w = _randn(0, (2, 5, 6, 7, 8)), _randn(1, (3, 3, 3, 8, 16))
+    fn = lambda i: jax.jit(lambda x, w: _grads(lambda a, b: c3.conv3d(a, b, 1, pads, i), x, w))
+    assert cpu_kernels.CONV_TARGET in fn("direct").lower(x, w).compile().as_text()
+    for g, r in zip(fn("direct")(x, w), fn("xla")(x, w)):
+        _close(g, r)
+
+
 def test_direct_falls_back_without_kernels(monkeypatch):
     """No compiler (or a failed build): 'direct' and 'auto' run the stacked form, same values."""
     monkeypatch.setattr(cpu_kernels, "load", lambda: None)
