@@ -6,9 +6,10 @@ default on one CPU device), in the voxel CNNs' train step.
     python benchmarks/batch_norm.py                      # tiny (32^3 / 16^3, batch 8) and paper (88^3 / 44^3, batch 1)
     python benchmarks/batch_norm.py --configs tiny --reps 7
 
-One training-mode fwd+bwd step of PoseNet / VoxelNet ('stacked2d' convolutions, as benchmarks/
-networks.py times it), built with flax's layers (the baseline: what sgf_jax used before session 5),
-with models.norm in pure XLA (traced inside conv3d.portable()) and as shipped (C++ kernels),
+One training-mode fwd+bwd step of PoseNet / VoxelNet (--conv-impl convolutions, as benchmarks/
+networks.py times it; 'direct' is what 'auto' runs on CPU), built with flax's layers (the baseline:
+what sgf_jax used before session 5), with models.norm's sums in pure XLA (its kernels switched off
+while tracing) and as shipped (C++ kernels),
 compiled ahead of time, timed in turns (one step of each per round); prints the medians, the
 ratios against flax's, and how far each step's gradients are from flax's (relative L2 over all
 parameters). Also the per-channel sum alone: jnp.sum over (B, X, Y, Z) vs models.norm.channel_sum
@@ -17,7 +18,6 @@ parameters). Also the per-channel sum alone: jnp.sum over (B, X, Y, Z) vs models
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import statistics
 import time
@@ -40,16 +40,17 @@ def flax_batch_norm(train, dtype, name=None):
                         name=name)
 
 
-def _build(net: str, grid: int, batch: int, variant: str):
+def _build(net: str, grid: int, batch: int, variant: str, conv_impl: str):
     """Compiled fwd+bwd step and its arguments, the layers patched to `variant` while tracing."""
-    shipped = (layers.batch_norm, conv3d.add_bias, layers.conv_bn)
+    shipped = (layers.batch_norm, conv3d.add_bias, layers.conv_bn, norm._kernels)
     if variant == "flax":
         layers.batch_norm, conv3d.add_bias = flax_batch_norm, lambda y, b: y + b
         layers.conv_bn = lambda x, conv_mod, bn_mod: bn_mod(conv_mod(x))
-    context = conv3d.portable() if variant == "xla" else contextlib.nullcontext()
+    if variant == "xla":
+        norm._kernels = lambda x: False
     try:
-        model = (PoseNet(PoseNetConfig(grid=grid, conv_impl="stacked2d")) if net == "posenet"
-                 else VoxelNet(VoxelNetConfig(grid=grid, conv_impl="stacked2d")))
+        model = (PoseNet(PoseNetConfig(grid=grid, conv_impl=conv_impl)) if net == "posenet"
+                 else VoxelNet(VoxelNetConfig(grid=grid, conv_impl=conv_impl)))
         rng = np.random.default_rng(0)
         vd = (rng.random((batch, grid, grid, grid, 1)) < 0.03).astype(np.float32)
         x = jnp.asarray(vd if net == "posenet" else np.concatenate(
@@ -63,10 +64,9 @@ def _build(net: str, grid: int, batch: int, variant: str):
             return sum(jnp.mean(jnp.square(o)) for o in jax.tree.leaves(out))
 
         args = (variables["params"], variables["batch_stats"], x)
-        with context:
-            compiled = jax.jit(jax.grad(loss)).lower(*args).compile()
+        compiled = jax.jit(jax.grad(loss)).lower(*args).compile()
     finally:
-        layers.batch_norm, conv3d.add_bias, layers.conv_bn = shipped
+        layers.batch_norm, conv3d.add_bias, layers.conv_bn, norm._kernels = shipped
     return compiled, args
 
 
@@ -111,23 +111,26 @@ def main(argv=None) -> None:
     p.add_argument("--configs", default="tiny,paper")
     p.add_argument("--nets", default="posenet,voxelnet")
     p.add_argument("--reps", type=int, default=5)
+    p.add_argument("--conv-impl", default="direct", help="the networks' conv3d impl (direct, stacked2d, ...)")
+    p.add_argument("--no-sums", action="store_true", help="skip the per-channel sums alone")
     args = p.parse_args(argv)
     print(f"jax {jax.__version__} backend {jax.default_backend()}, "
           f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, {os.cpu_count()} CPUs, "
           f"load average {os.getloadavg()[0]:.2f} at start")
-    channel_sums(max(args.reps, 10))
+    if not args.no_sums:
+        channel_sums(max(args.reps, 10))
     for config in args.configs.split(","):
         for net in args.nets.split(","):
             grid, batch = CONFIGS[config][net]
             variants = ("flax", "xla", "kernels")
-            built = {v: _build(net, grid, batch, v) for v in variants}
+            built = {v: _build(net, grid, batch, v, args.conv_impl) for v in variants}
             grads = {v: f(*a) for v, (f, a) in built.items()}  # warm-up, and the gradients compared
             times = {v: [] for v in variants}
             for _ in range(args.reps):
                 for v, (f, a) in built.items():
                     times[v].append(_time(f, *a))
             med = {v: statistics.median(t) for v, t in times.items()}
-            print(f"{net:8s} {config:5s} {grid}^3 b{batch}  fwd+bwd  flax BatchNorm + bias {med['flax']:7.3f} s"
+            print(f"{net:8s} {config:5s} {grid}^3 b{batch}  {args.conv_impl} fwd+bwd  flax BatchNorm + bias {med['flax']:7.3f} s"
                   f"   models.norm XLA sums {med['xla']:7.3f} s ({med['flax'] / med['xla']:4.2f}x)"
                   f"   C++ statistics {med['kernels']:7.3f} s ({med['flax'] / med['kernels']:4.2f}x, "
                   f"{med['xla'] / med['kernels']:4.2f}x vs XLA sums)   gradients rel. L2 vs flax "
