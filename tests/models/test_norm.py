@@ -170,3 +170,56 @@ def test_kernel_statistics_are_centred_and_sums_differentiable():
     np.testing.assert_allclose(np.asarray(g), np.broadcast_to(np.asarray(p), y.shape), rtol=1e-6)
     np.testing.assert_allclose(np.asarray(jax.jit(norm.channel_sum)(y)), np.asarray(y).reshape(-1, 7).sum(0),
                                rtol=1e-5, atol=1e-5)
+
+
+class _FlaxResBlock(nn.Module):
+    """layers.ResBlock written with flax's own Conv and BatchNorm (conv + bias, then BatchNorm)."""
+    features: int
+
+    @nn.compact
+    def __call__(self, x, train: bool):
+        bn = lambda name: nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, name=name)
+        conv = lambda k, name: nn.Conv(self.features, (k, k, k), padding="SAME", name=name)
+        h = nn.relu(bn("bn1")(conv(3, "conv1")(x)))
+        h = bn("bn2")(conv(3, "conv2")(h))
+        x = bn("skip_bn")(conv(1, "skip_conv")(x))
+        return nn.relu(h + x)
+
+
+class _FlaxUpBlock(nn.Module):
+    features: int
+
+    @nn.compact
+    def __call__(self, x, train: bool):
+        y = nn.ConvTranspose(self.features, (2, 2, 2), (2, 2, 2), padding="VALID", name="deconv")(x)
+        return nn.relu(nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, name="bn")(y))
+
+
+@pytest.mark.parametrize("which", ["res", "up"])
+def test_blocks_with_the_bias_in_the_batch_norm_equal_flax_layers(which):
+    """layers.ResBlock / UpBlock (conv bias added inside the BatchNorm, the C++ kernels on CPU) ==
+    the same blocks of flax's Conv + BatchNorm with the same variables: outputs, running statistics
+    and every gradient (a conv bias's is 0 up to round-off in both), train and eval mode."""
+    from sgf_jax.models import layers
+    rng = np.random.default_rng(7)
+    x = jnp.asarray(rng.standard_normal((2, 6, 6, 6, 5)), jnp.float32)
+    ours, ref = ((layers.ResBlock(8), _FlaxResBlock(8)) if which == "res"
+                 else (layers.UpBlock(8), _FlaxUpBlock(8)))
+    variables = ref.init(jax.random.PRNGKey(0), x, True)
+    params = jax.tree.map(lambda p: p + 0.1 * jnp.asarray(rng.standard_normal(p.shape), p.dtype),
+                          variables["params"])  # non-zero biases, scales away from 1
+    assert jax.tree.structure(ours.init(jax.random.PRNGKey(0), x, True)) == jax.tree.structure(variables)
+    probe = jnp.asarray(rng.standard_normal(ref.apply(variables, x, False).shape), jnp.float32)
+
+    def loss(model, params, x, train):
+        v = {"params": params, "batch_stats": variables["batch_stats"]}
+        y, upd = model.apply(v, x, train, mutable=["batch_stats"])
+        return jnp.sum(jnp.sin(y) * probe), upd
+
+    for train in (True, False):
+        (l1, u1), g1 = jax.jit(jax.value_and_grad(lambda p, x: loss(ours, p, x, train), (0, 1), has_aux=True))(params, x)
+        (l2, u2), g2 = jax.jit(jax.value_and_grad(lambda p, x: loss(ref, p, x, train), (0, 1), has_aux=True))(params, x)
+        np.testing.assert_allclose(float(l1), float(l2), rtol=1e-5, atol=1e-5)
+        scale = max(float(jnp.max(jnp.abs(t))) for t in jax.tree.leaves(g2))  # round-off scale
+        for a, b in zip(jax.tree.leaves((u1, g1)), jax.tree.leaves((u2, g2))):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=2e-5 + 1e-5 * scale)
