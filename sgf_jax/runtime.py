@@ -28,7 +28,7 @@ arena can grow past 64 MB without `mmap`; XLA's worker threads would otherwise g
 their own, which `mmap` such blocks whatever the settings), no `mmap` for large blocks, and no
 trimming of the heap's top. Freed memory is then reused by the next step, as a caching allocator
 would; the resident size stays at its peak. The price is the one arena: XLA's compiler threads
-contend for it, and compiling took ~30-40% longer here, so it pays only for long runs at large
+contend for it, and compiling took 30-50% longer here, so it pays only for long runs at large
 sizes (benchmarks/malloc.py: PoseNet 88^3 step 1.03x faster, the ChebConv layer at batch 8 ~1.3x;
 figures in benchmarks/README.md). Hence opt-in.
 

@@ -1,8 +1,12 @@
-"""sgf_jax.runtime: the XLA:CPU flag is added only when safe, once, and can be turned off."""
+"""sgf_jax.runtime: the XLA:CPU flag is added only when safe, once, and can be turned off; the opt-in
+malloc settings keep large buffers mapped."""
 import json
 import os
+import platform
 import subprocess
 import sys
+
+import pytest
 
 from sgf_jax import runtime
 
@@ -62,8 +66,6 @@ def _faults_per_call(**env):  # the fewest minor page faults of one call
 def test_malloc_keeps_large_buffers_mapped():
     """With the settings (SGF_JAX_MALLOC=1) each call's 64 MiB output reuses freed memory; without
     (the default: glibc's own) every call maps and page-faults it afresh."""
-    import platform
-    import pytest
     if not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc":
         pytest.skip("the malloc settings are glibc's")
     on, faults_on = _faults_per_call(**{runtime.MALLOC_ENV: "1"})

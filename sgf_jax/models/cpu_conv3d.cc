@@ -3,9 +3,9 @@
 // end of this file).
 //
 // XLA's CPU backend has no fast 3D convolution (issue 8) and its 2D convolution and GEMM kernels
-// run the voxel CNNs' layers at about half of what this CPU can do. These two kernels compute
-// the stride-1 "VALID" cross-correlation of a pre-padded channel-last input and its kernel
-// gradient; the input gradient is the forward kernel applied to the padded output gradient with
+// run the voxel CNNs' layers at about half of what this CPU can do. The two convolution kernels
+// compute the stride-1 "VALID" cross-correlation of a pre-padded channel-last input and its kernel
+// gradient (skipping the taps of the rows the caller says are padding); the input gradient is the forward kernel applied to the padded output gradient with
 // the flipped, transposed kernel (done in JAX). float32 only.
 //
 //   conv  : y[b, x, y, z, o] = sum_{i,j,k,c} xp[b, x+i, y+j, z+k, c] * w[i, j, k, c, o]
