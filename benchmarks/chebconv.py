@@ -1,12 +1,15 @@
-"""ChebConv forms side by side: dense vs segment_sum vs sorted segments vs padded-neighbour gather.
+"""ChebConv forms side by side: dense vs segment_sum vs sorted segments vs padded-neighbour gather vs
+the C++ kernel (cpu_kernel: each Chebyshev term one pass over A's CSR rows, graph_ops.chebyshev_basis).
 
     python benchmarks/chebconv.py [--reps 15] [--batch 8] [--features 128]
 
 Graph: the union of the level-4 icosphere (2562 vertices) and the procedural hand (780 vertices,
 the ~778-vertex MANO stand-in) = 3342 nodes, A_hat of geometry.graph. K = 2 (three terms).
 Two measurements per form, each fwd and fwd+bwd (gradient w.r.t. the input), jitted, medians:
-  'basis': the sparse part alone, T1 X = L X and T2 X = 2 L T1 X - X (two propagations);
-  'layer': the whole ChebConv layer F -> F (basis + the (K+1) F x F projections + bias).
+  'basis': the sparse part alone, [X, T1 X, T2 X] with T1 X = L X and T2 X = 2 L T1 X - X
+           (two propagations; graph_ops.chebyshev_basis);
+  'layer': the whole ChebConv layer F -> F (basis + the (K+1) F x F projections + bias); its
+           fwd+bwd also with the gradients w.r.t. the kernel and bias (as in training).
 Ratios are against segment_sum and dense measured in the same run; the forms are timed in turns
 (one call of each per round) so a shared machine's changing load hits all of them alike. All forms must agree
 (checked here too, max abs difference printed).
@@ -56,7 +59,7 @@ def main():
     ap.add_argument("--reps", type=int, default=15)
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--features", type=int, default=128)
-    ap.add_argument("--forms", default="dense,segment_sum,sorted_segment,gather")
+    ap.add_argument("--forms", default="dense,segment_sum,sorted_segment,gather,cpu_kernel")
     args = ap.parse_args()
 
     from sgf_jax.models import graph_ops
@@ -72,11 +75,7 @@ def main():
     w = graph.weights
 
     def basis(impl):
-        def fn(x):
-            lap = lambda v: v - graph_ops.propagate(v, w, tables, impl)
-            t1 = lap(x)
-            return jnp.stack([t1, 2.0 * lap(t1) - x])
-        return fn
+        return lambda x: graph_ops.chebyshev_basis(x, w, tables, 2, impl)  # [X, T1 X, T2 X]
 
     forms = args.forms.split(",")
     fns, outs = {}, {}
@@ -89,10 +88,15 @@ def main():
             bwd = jax.jit(jax.grad(lambda x, fn=fn: jnp.sum(jnp.square(fn(x)))))
             outs[impl, kind] = (np.asarray(fwd(x)), np.asarray(bwd(x)))
             fns[impl, kind, "fwd"], fns[impl, kind, "bwd"] = fwd, bwd
+        # as in training: the gradients w.r.t. the input and the layer's kernel and bias
+        train = jax.jit(jax.grad(lambda p, x, conv=conv: jnp.sum(jnp.square(conv.apply(p, x))), argnums=(0, 1)))
+        fns[impl, "layer", "train"] = lambda x, train=train, params=params: train(params, x)
+        outs[impl, "train"] = jax.tree.leaves(fns[impl, "layer", "train"](x))
     med = _round_robin(fns, x, args.reps)
     results = {(i, k): (med[i, k, "fwd"], med[i, k, "bwd"]) for i in forms for k in ("basis", "layer")}
     for (impl, kind), (tf, tb) in results.items():
-        print(f"  {impl:15s} {kind}: fwd {tf:8.1f} ms   fwd+bwd {tb:8.1f} ms")
+        extra = f"   fwd+bwd with the param grads {med[impl, kind, 'train']:8.1f} ms" if kind == "layer" else ""
+        print(f"  {impl:15s} {kind}: fwd {tf:8.1f} ms   fwd+bwd {tb:8.1f} ms{extra}")
 
     ref = forms[0]
     print(f"\nagreement with {ref} (max abs diff, fwd / grad):")
@@ -101,6 +105,8 @@ def main():
             (a, ga), (c, gc) = outs[ref, kind], outs[impl, kind]
             print(f"  {impl:15s} {kind}: {np.abs(a - c).max():.2e} / {np.abs(ga - gc).max():.2e} "
                   f"(scale {np.abs(a).max():.1e} / {np.abs(ga).max():.1e})")
+        rel = max(float(np.abs(u - v).max() / np.abs(v).max()) for u, v in zip(outs[impl, "train"], outs[ref, "train"]))
+        print(f"  {impl:15s} layer grads of x, kernel, bias: max relative diff {rel:.2e}")
     print("\nspeed-up of each form (fwd / fwd+bwd):")
     for base in ("segment_sum", "dense"):
         if base not in forms:
@@ -110,7 +116,9 @@ def main():
                 continue
             for kind in ("basis", "layer"):
                 (bf, bb), (tf, tb) = results[base, kind], results[impl, kind]
-                print(f"  {impl:15s} vs {base:11s} {kind}: {bf / tf:5.1f}x / {bb / tb:5.1f}x")
+                extra = (f" / with param grads {med[base, kind, 'train'] / med[impl, kind, 'train']:5.1f}x"
+                         if kind == "layer" else "")
+                print(f"  {impl:15s} vs {base:11s} {kind}: {bf / tf:5.1f}x / {bb / tb:5.1f}x{extra}")
 
 
 if __name__ == "__main__":

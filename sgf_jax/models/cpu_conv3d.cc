@@ -31,6 +31,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <thread>
+#include <tuple>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
@@ -469,6 +470,334 @@ ffi::Error WgradImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Buffer
   return ffi::Error::Success();
 }
 
+// ---- Chebyshev graph convolution (the GraFormers' ChebConv, graph_ops.py) -------------------
+//
+// A graph's propagation matrix A in CSR form, rows = receivers: rowptr (N + 1), col (E), val (E);
+// L = I - A. Two kernels over features v (M, N, F) (M = the flattened leading axes):
+//
+//   basis : out (M, N, (K + 1) F), slot k = T_k(L) v   (T0 = I, T1 = L, T_k = 2 L T_{k-1} - T_{k-2})
+//   sum   : y (M, N, (K + 1) F) -> out (M, N, F) = sum_k T_k(L) y_k   (Clenshaw's recurrence)
+//
+// each the other's transpose: the gradient of `basis` over A is `sum` over A^T, and vice versa
+// (the caller passes A^T's CSR). K propagations either way, each one pass over the rows:
+//   dst[i] = alpha * (s[i] - sum_e val[e] * s[col[e]]) + beta * p[i] + q[i]
+// whose neighbour rows s[col[e]] are F contiguous floats (mesh neighbours are close in memory).
+// Work is shared out by batch item (each runs its K steps alone: no synchronisation) when the
+// items divide evenly among the workers, else step by step over node rows.
+
+struct Csr {
+  const int32_t* ptr;
+  const int32_t* col;
+  const float* val;
+  int64_t n;
+};
+
+// One feature block [f0, f0 + NV * VW) of rows [i0, i1) (lap_rows); s, p, q, dst row strides in floats.
+template <int NV>
+inline void lap_block(const Csr& a, const float* s, int64_t ss, const float* p, int64_t ps, float beta,
+                      const float* q, int64_t qs, float alpha, float* dst, int64_t ds, int64_t f0, int64_t i0,
+                      int64_t i1) {
+  for (int64_t i = i0; i < i1; ++i) {
+    vf acc[NV];
+    _Pragma("GCC unroll 8") for (int v = 0; v < NV; ++v) acc[v] = vf{};
+    for (int32_t e = a.ptr[i]; e < a.ptr[i + 1]; ++e) {
+      const float w = a.val[e];
+      const float* src = s + a.col[e] * ss + f0;
+      _Pragma("GCC unroll 8") for (int v = 0; v < NV; ++v) acc[v] += w * *reinterpret_cast<const vfu*>(src + v * VW);
+    }
+    _Pragma("GCC unroll 8") for (int v = 0; v < NV; ++v) {
+      const int64_t f = f0 + v * VW;
+      vf r = alpha * (*reinterpret_cast<const vfu*>(s + i * ss + f) - acc[v]);
+      if (p) r += beta * *reinterpret_cast<const vfu*>(p + i * ps + f);
+      if (q) r += *reinterpret_cast<const vfu*>(q + (i - i0) * qs + f);
+      *reinterpret_cast<vfu*>(dst + (i - i0) * ds + f) = r;
+    }
+  }
+}
+
+// dst[i - i0] = alpha * (s[i] - (A s)[i]) + beta * p[i] + q[i - i0] for rows i in [i0, i1),
+// features [0, F): s and p are indexed by node, q and dst from row i0 (a block of rows). p, q may
+// be null. p may alias dst (read at the same row before it is written), s may not.
+void lap_rows(const Csr& a, const float* s, int64_t ss, const float* p, int64_t ps, float beta, const float* q,
+              int64_t qs, float alpha, float* dst, int64_t ds, int64_t F, int64_t i0, int64_t i1) {
+  int64_t f = 0;
+  for (; f + 8 * VW <= F; f += 8 * VW) lap_block<8>(a, s, ss, p, ps, beta, q, qs, alpha, dst, ds, f, i0, i1);
+  for (; f + 4 * VW <= F; f += 4 * VW) lap_block<4>(a, s, ss, p, ps, beta, q, qs, alpha, dst, ds, f, i0, i1);
+  for (; f + VW <= F; f += VW) lap_block<1>(a, s, ss, p, ps, beta, q, qs, alpha, dst, ds, f, i0, i1);
+  if (f == F) return;
+  for (int64_t i = i0; i < i1; ++i) {  // the last F % VW features
+    for (int64_t c = f; c < F; ++c) {
+      float acc = 0.f;
+      for (int32_t e = a.ptr[i]; e < a.ptr[i + 1]; ++e) acc += a.val[e] * s[a.col[e] * ss + c];
+      float r = alpha * (s[i * ss + c] - acc);
+      if (p) r += beta * p[i * ps + c];
+      if (q) r += q[(i - i0) * qs + c];
+      dst[(i - i0) * ds + c] = r;
+    }
+  }
+}
+
+// Runs step(k, m, i0, i1, whole) for k = 0 .. steps - 1 (in order: step k reads what step k - 1
+// wrote for the same item m, at any row) for every item m of M, rows [0, N). whole: this thread
+// runs all the steps of item m, one after the other (so they may share thread-local buffers).
+template <typename Step>
+void run_steps(ffi::ThreadPool* pool, int64_t M, int64_t N, int64_t steps, int64_t work_per_row, Step step) {
+  const int64_t total = M * N * steps * work_per_row;
+  const int workers = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(max_workers(), total / 200000)));
+  if (workers == 1 || M % workers == 0 || M >= 4 * workers) {
+    parallel_for(pool, M, 1, workers, [&](int64_t m0, int64_t m1, int) {
+      for (int64_t m = m0; m < m1; ++m)
+        for (int64_t k = 0; k < steps; ++k) step(k, m, 0, N, true);
+    });
+    return;
+  }
+  const int64_t grain = std::max<int64_t>(16, N / (8 * workers));
+  for (int64_t m = 0; m < M; ++m)
+    for (int64_t k = 0; k < steps; ++k)
+      parallel_for(pool, N, grain, workers, [&](int64_t i0, int64_t i1, int) { step(k, m, i0, i1, false); });
+}
+
+// v (M, N, F) -> out (M, N, (K + 1) F) = [T_0(L) v, ..., T_K(L) v] along the last axis.
+void cheb_basis(ffi::ThreadPool* pool, const Csr& a, const float* v, float* out, int64_t M, int64_t F,
+                int64_t K) {
+  const int64_t N = a.n, W = (K + 1) * F;
+  run_steps(pool, M, N, K + 1, F * (1 + a.ptr[N] / std::max<int64_t>(N, 1)), [&](int64_t k, int64_t m, int64_t i0, int64_t i1, bool) {
+    const float* vm = v + m * N * F;
+    float* om = out + m * N * W;
+    if (k == 0) {
+      for (int64_t i = i0; i < i1; ++i) std::memcpy(om + i * W, vm + i * F, F * sizeof(float));
+    } else if (k == 1) {
+      lap_rows(a, vm, F, nullptr, 0, 0.f, nullptr, 0, 1.f, om + i0 * W + F, W, F, i0, i1);
+    } else {  // T_k = 2 L T_{k-1} - T_{k-2}
+      lap_rows(a, om + (k - 1) * F, W, om + (k - 2) * F, W, -1.f, nullptr, 0, 2.f, om + i0 * W + k * F, W, F, i0,
+               i1);
+    }
+  });
+}
+
+// y (M, N, (K + 1) F) -> out (M, N, F) = sum_k T_k(L) y_k by Clenshaw's recurrence:
+//   b_K = y_K;  b_k = y_k + 2 L b_{k+1} - b_{k+2} (k = K-1 .. 1);  out = y_0 + L b_1 - b_2.
+// scratch: (min(K - 1, 2), M, N, F) (b_k for k < K: buffer (K - 1 - k) % 2, written over b_{k+2}).
+void cheb_sum(ffi::ThreadPool* pool, const Csr& a, const float* y, float* out, float* scratch, int64_t M,
+              int64_t F, int64_t K) {
+  const int64_t N = a.n, W = (K + 1) * F, MNF = M * N * F;
+  if (K == 0) {
+    std::memcpy(out, y, MNF * sizeof(float));
+    return;
+  }
+  // b_j of item m: pointer and row stride
+  auto b = [&](int64_t j, int64_t m) -> std::pair<float*, int64_t> {
+    if (j == K) return {const_cast<float*>(y) + m * N * W + K * F, W};
+    return {scratch + ((K - 1 - j) % 2) * MNF + m * N * F, F};
+  };
+  run_steps(pool, M, N, K, F * (1 + a.ptr[N] / std::max<int64_t>(N, 1)), [&](int64_t step, int64_t m, int64_t i0, int64_t i1, bool) {
+    const int64_t k = K - 1 - step;  // b_k from b_{k+1} (and b_{k+2}); k = 0 writes out
+    const float* yk = y + m * N * W + k * F;
+    auto [s, ss] = b(k + 1, m);
+    const float* p = nullptr;
+    int64_t ps = 0;
+    if (k + 2 <= K) std::tie(p, ps) = b(k + 2, m);
+    if (k == 0) {
+      lap_rows(a, s, ss, p, ps, -1.f, yk + i0 * W, W, 1.f, out + (m * N + i0) * F, F, F, i0, i1);
+    } else {
+      auto [d, ds] = b(k, m);
+      lap_rows(a, s, ss, p, ps, -1.f, yk + i0 * W, W, 2.f, d + i0 * ds, ds, F, i0, i1);
+    }
+  });
+}
+
+// ---- the whole ChebConv layer: out = sum_k T_k(L) v W_k + bias, with the projections inside ---
+//
+// v (M, N, F), w (K + 1, F, OP) (W_k with output channels padded to OP, a multiple of VW),
+// bias (O,) -> out (M, N, O). The projections run through the convolution's register-blocked
+// micro-kernel (a 1^3 convolution over a block of rows) on blocks of kLayerRows rows held in
+// cache, so neither the (M, N, (K + 1) F) basis nor the projected features are ever written out:
+//   basis first (F <= O):   T_1 .. T_{K-1} of v in scratch (K - 1 passes), then per row block
+//                           [v | T_1 | .. | T_K] (T_K computed there) @ [W_0; ..; W_K]
+//   project first (F > O):  Clenshaw on O features, y_k = v W_k computed per row block:
+//                           b_K = y_K, b_k = y_k + 2 L b_{k+1} - b_{k+2}, out = y_0 + L b_1 - b_2
+//                           (b_j in scratch buffer (K - j) % 2, written over b_{j+2}).
+// Both compute the same function (K = 0 always projects first); the caller picks the one whose
+// propagations run on fewer features. The input gradient is this layer again over A^T with the transposed W_k, bias 0.
+constexpr int64_t kLayerRows = 32;
+
+// out rows (n, O) = rows (n, C) @ w (C, OP)
+void project_rows(const float* rows, int64_t n, int64_t C, const float* w, int64_t O, int64_t OP, float* out) {
+  const ConvShape s{1, 1, 1, n, C, 1, 1, 1, O, OP, 1, 1, n, 0, 1, 0, 1};
+  vector_groups(OP / VW, [&](auto nv, int64_t v0) { conv_rows<nv()>(s, rows, w, out, v0, 0, 1); });
+}
+
+void add_bias(float* out, int64_t n, int64_t O, const float* bias) {
+  if (!bias) return;
+  for (int64_t i = 0; i < n; ++i)
+    for (int64_t o = 0; o < O; ++o) out[i * O + o] += bias[o];
+}
+
+// This thread's buffers (kept between calls): a block of rows, and one item's intermediate terms.
+float* block_buffer(int64_t floats) {
+  static thread_local std::vector<float> buf;
+  if (static_cast<int64_t>(buf.size()) < floats) buf.resize(floats);
+  return buf.data();
+}
+
+float* item_buffer(int64_t floats) {
+  static thread_local std::vector<float> buf;
+  if (static_cast<int64_t>(buf.size()) < floats) buf.resize(floats);
+  return buf.data();
+}
+
+void cheb_layer(ffi::ThreadPool* pool, const Csr& a, const float* v, const float* w, const float* bias,
+                float* out, float* scratch, int64_t M, int64_t F, int64_t O, int64_t OP, int64_t K,
+                bool project_first) {
+  const int64_t N = a.n, nnz = 1 + a.ptr[N] / std::max<int64_t>(N, 1);
+  if (!project_first && K >= 1) {
+    const int64_t W = (K + 1) * F, SW = std::max<int64_t>(K - 1, 0) * F;  // basis row, scratch row
+    run_steps(pool, M, N, K, F * nnz + W * OP / 8, [&](int64_t step, int64_t m, int64_t i0, int64_t i1, bool whole) {
+      // T_1 .. T_{K-1} of item m: in this thread's buffer (cache-resident) when it runs the whole
+      // item, else in the shared scratch
+      float* tm = whole ? item_buffer(N * SW) : scratch + m * N * SW;
+      auto t = [&](int64_t j) -> std::pair<const float*, int64_t> {  // T_j: pointer, row stride
+        if (j == 0) return {v + m * N * F, F};
+        return {tm + (j - 1) * F, SW};
+      };
+      const int64_t j = step + 1;  // T_j; j == K: the row blocks and their projection
+      if (j < K) {
+        auto [s, ss] = t(j - 1);
+        const float* p = nullptr;
+        int64_t ps = 0;
+        if (j >= 2) std::tie(p, ps) = t(j - 2);
+        float* d = tm + i0 * SW + (j - 1) * F;
+        lap_rows(a, s, ss, p, ps, -1.f, nullptr, 0, j == 1 ? 1.f : 2.f, d, SW, F, i0, i1);
+        return;
+      }
+      float* block = block_buffer(kLayerRows * W);
+      for (int64_t r0 = i0; r0 < i1; r0 += kLayerRows) {
+        const int64_t r1 = std::min(i1, r0 + kLayerRows), n = r1 - r0;
+        for (int64_t jj = 0; jj < K; ++jj) {
+          auto [s, ss] = t(jj);
+          for (int64_t i = r0; i < r1; ++i) std::memcpy(block + (i - r0) * W + jj * F, s + i * ss, F * sizeof(float));
+        }
+        auto [s, ss] = t(K - 1);
+        const float* p = nullptr;
+        int64_t ps = 0;
+        if (K >= 2) std::tie(p, ps) = t(K - 2);
+        lap_rows(a, s, ss, p, ps, -1.f, nullptr, 0, K == 1 ? 1.f : 2.f, block + K * F, W, F, r0, r1);
+        float* o = out + (m * N + r0) * O;
+        project_rows(block, n, W, w, O, OP, o);
+        add_bias(o, n, O, bias);
+      }
+    });
+    return;
+  }
+  const int64_t MNO = M * N * O;
+  run_steps(pool, M, N, K + 1, F * OP / 8 + O * nnz, [&](int64_t step, int64_t m, int64_t i0, int64_t i1, bool whole) {
+    // b_j of item m (rows of O): this thread's buffers when it runs the whole item, else scratch
+    float* bm = whole ? item_buffer(std::min<int64_t>(K, 2) * N * O) : nullptr;
+    auto b = [&](int64_t j, int64_t m) {
+      return whole ? bm + ((K - j) % 2) * N * O : scratch + ((K - j) % 2) * MNO + m * N * O;
+    };
+    const int64_t k = K - step;  // b_k (k == 0: out)
+    float* block = block_buffer(kLayerRows * O);
+    for (int64_t r0 = i0; r0 < i1; r0 += kLayerRows) {
+      const int64_t r1 = std::min(i1, r0 + kLayerRows), n = r1 - r0;
+      const float* vr = v + (m * N + r0) * F;
+      float* dst = k == 0 ? out + (m * N + r0) * O : b(k, m) + r0 * O;
+      if (k == K) {  // b_K = y_K (or out = y_0 + bias when K == 0)
+        project_rows(vr, n, F, w + k * F * OP, O, OP, dst);
+      } else {
+        project_rows(vr, n, F, w + k * F * OP, O, OP, block);  // y_k rows
+        const float* p = k + 2 <= K ? b(k + 2, m) : nullptr;
+        lap_rows(a, b(k + 1, m), O, p, O, -1.f, block, O, k == 0 ? 1.f : 2.f, dst, O, O, r0, r1);
+      }
+      if (k == 0) add_bias(dst, n, O, bias);
+    }
+  });
+}
+
+// Checks a CSR operand triple against N nodes; fills `a`.
+ffi::Error csr_of(ffi::Buffer<ffi::S32>& ptr, ffi::Buffer<ffi::S32>& col, ffi::Buffer<ffi::F32>& val, int64_t n,
+                  Csr* a) {
+  if (static_cast<int64_t>(ptr.element_count()) != n + 1)
+    return ffi::Error::InvalidArgument("sgf_cheb: rowptr must have N + 1 entries");
+  const int32_t* p = ptr.typed_data();
+  const int64_t e = static_cast<int64_t>(col.element_count());
+  if (static_cast<int64_t>(val.element_count()) != e || p[0] != 0 || p[n] != e)
+    return ffi::Error::InvalidArgument("sgf_cheb: col and val must have rowptr[N] entries");
+  for (int64_t i = 0; i < n; ++i)
+    if (p[i] > p[i + 1]) return ffi::Error::InvalidArgument("sgf_cheb: rowptr must be non-decreasing");
+  const int32_t* c = col.typed_data();
+  for (int64_t i = 0; i < e; ++i)
+    if (c[i] < 0 || c[i] >= n) return ffi::Error::InvalidArgument("sgf_cheb: column index out of range");
+  *a = Csr{p, c, val.typed_data(), n};
+  return ffi::Error::Success();
+}
+
+// Leading items M, nodes N, features F of a (..., N, F) array.
+bool items_of(Dims d, int64_t* m, int64_t* n, int64_t* f) {
+  if (d.size() < 2) return false;
+  *f = d[d.size() - 1];
+  *n = d[d.size() - 2];
+  *m = 1;
+  for (size_t i = 0; i + 2 < d.size(); ++i) *m *= d[i];
+  return true;
+}
+
+// v (..., N, F), A's CSR -> out (..., N, (K + 1) F).
+ffi::Error ChebBasisImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> v, ffi::Buffer<ffi::S32> ptr,
+                         ffi::Buffer<ffi::S32> col, ffi::Buffer<ffi::F32> val, ffi::ResultBuffer<ffi::F32> out) {
+  int64_t m, n, f, mo, no, fo;
+  if (!items_of(v.dimensions(), &m, &n, &f) || !items_of(out->dimensions(), &mo, &no, &fo) || mo != m ||
+      no != n || f == 0 || fo % f != 0 || fo == 0)
+    return ffi::Error::InvalidArgument("sgf_cheb_basis: v must be (..., N, F) and out (..., N, (K + 1) F)");
+  Csr a;
+  if (auto err = csr_of(ptr, col, val, n, &a); err.failure()) return err;
+  cheb_basis(&pool, a, v.typed_data(), out->typed_data(), m, f, fo / f - 1);
+  return ffi::Error::Success();
+}
+
+// y (..., N, (K + 1) F), A's CSR -> out (..., N, F), scratch (min(K - 1, 2) or 1, ..., N, F).
+ffi::Error ChebSumImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::S32> ptr,
+                       ffi::Buffer<ffi::S32> col, ffi::Buffer<ffi::F32> val, ffi::ResultBuffer<ffi::F32> out,
+                       ffi::ResultBuffer<ffi::F32> scratch) {
+  int64_t m, n, fy, mo, no, f;
+  if (!items_of(y.dimensions(), &m, &n, &fy) || !items_of(out->dimensions(), &mo, &no, &f) || mo != m ||
+      no != n || f == 0 || fy % f != 0 || fy == 0)
+    return ffi::Error::InvalidArgument("sgf_cheb_sum: y must be (..., N, (K + 1) F) and out (..., N, F)");
+  const int64_t k = fy / f - 1;
+  if (static_cast<int64_t>(scratch->element_count()) < std::min<int64_t>(std::max<int64_t>(k - 1, 0), 2) * m * n * f)
+    return ffi::Error::InvalidArgument("sgf_cheb_sum: scratch too small");
+  Csr a;
+  if (auto err = csr_of(ptr, col, val, n, &a); err.failure()) return err;
+  cheb_sum(&pool, a, y.typed_data(), out->typed_data(), scratch->typed_data(), m, f, k);
+  return ffi::Error::Success();
+}
+
+// v (..., N, F), A's CSR, w (K + 1, F, OP), bias (O,) -> out (..., N, O), scratch (see cheb_layer:
+// basis first (M, N, (K - 1) F), project first (min(K, 2), M, N, O); at least 1 element).
+// Attribute project_first: 0 or 1.
+ffi::Error ChebLayerImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> v, ffi::Buffer<ffi::S32> ptr,
+                         ffi::Buffer<ffi::S32> col, ffi::Buffer<ffi::F32> val, ffi::Buffer<ffi::F32> w,
+                         ffi::Buffer<ffi::F32> bias, ffi::ResultBuffer<ffi::F32> out,
+                         ffi::ResultBuffer<ffi::F32> scratch, int64_t project_first) {
+  int64_t m, n, f, mo, no, o;
+  auto wd = w.dimensions();
+  if (!items_of(v.dimensions(), &m, &n, &f) || !items_of(out->dimensions(), &mo, &no, &o) || mo != m || no != n ||
+      wd.size() != 3 || wd[1] != f || wd[2] % VW != 0 || wd[2] < o || wd[0] < 1 ||
+      static_cast<int64_t>(bias.element_count()) != o)
+    return ffi::Error::InvalidArgument(
+        "sgf_cheb_layer: v must be (..., N, F), w (K + 1, F, OP) with OP >= O a multiple of the vector width, "
+        "bias (O,) and out (..., N, O)");
+  const int64_t k = wd[0] - 1;
+  const int64_t need = project_first ? std::min<int64_t>(k, 2) * m * n * o : std::max<int64_t>(k - 1, 0) * m * n * f;
+  if (static_cast<int64_t>(scratch->element_count()) < need)
+    return ffi::Error::InvalidArgument("sgf_cheb_layer: scratch too small");
+  Csr a;
+  if (auto err = csr_of(ptr, col, val, n, &a); err.failure()) return err;
+  cheb_layer(&pool, a, v.typed_data(), w.typed_data(), bias.typed_data(), out->typed_data(), scratch->typed_data(),
+             m, f, o, wd[2], k, project_first != 0);
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 // (attributes in name order)
@@ -483,5 +812,14 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChannelMoments, MomentsImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChannelDots, DotsImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChebBasis, ChebBasisImpl,
+                              ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChebSum, ChebSumImpl,
+                              ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChebLayer, ChebLayerImpl,
+                              ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
+                                  .Attr<int64_t>("project_first"));
 
 extern "C" int sgf_conv3d_vector_width() { return VW; }

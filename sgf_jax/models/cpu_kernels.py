@@ -4,8 +4,12 @@ XLA:CPU runs the voxel CNNs' convolutions (as stacked 2D convolutions, conv3d.py
 the rate this kind of CPU allows, their kernel gradients slower still, and BatchNorm's per-channel
 sums of fused products (x * x, g * (x - mean)) at a few GB/s. cpu_conv3d.cc holds two
 register-blocked direct kernels, the stride-1 convolution of a padded channel-last input and its
-kernel gradient, which conv3d.py's 'direct' lowering calls through the XLA FFI (jax.ffi), and two
-one-pass per-channel statistics kernels that norm.py's BatchNorm and bias use.
+kernel gradient, which conv3d.py's 'direct' lowering calls through the XLA FFI (jax.ffi), two
+one-pass per-channel statistics kernels that norm.py's BatchNorm and bias use, and the GraFormers'
+Chebyshev graph convolution (the whole layer with its projections, its basis T_k(L) X and its
+Clenshaw sum, graph_ops.py): XLA:CPU's gathers and scatters run those propagations at a fraction
+of the memory speed, and the (B, N, (K + 1) F) basis between them and the projection costs a
+write and a read of its own.
 
 `load()` compiles the source once per machine with the system C++ compiler (``$CXX``, else ``c++``
 / ``g++``) for the host CPU (-march=native), caches the library under $SGF_JAX_CACHE (default
@@ -38,6 +42,9 @@ CONV_TARGET = "sgf_conv3d"
 WGRAD_TARGET = "sgf_conv3d_wgrad"
 MOMENTS_TARGET = "sgf_channel_moments"
 DOTS_TARGET = "sgf_channel_dots"
+CHEB_BASIS_TARGET = "sgf_cheb_basis"
+CHEB_SUM_TARGET = "sgf_cheb_sum"
+CHEB_LAYER_TARGET = "sgf_cheb_layer"
 _lock = threading.Lock()
 _portable = contextvars.ContextVar("sgf_jax_cpu_kernels_portable", default=False)
 
@@ -52,6 +59,11 @@ def portable():
         yield
     finally:
         _portable.reset(token)
+
+
+def in_portable() -> bool:
+    """Whether the current trace is inside portable()."""
+    return _portable.get()
 
 
 def usable(dtype) -> bool:
@@ -152,6 +164,9 @@ def load() -> Kernels | None:
             jax.ffi.register_ffi_target(WGRAD_TARGET, jax.ffi.pycapsule(lib.SgfConv3dWgrad), platform="cpu")
             jax.ffi.register_ffi_target(MOMENTS_TARGET, jax.ffi.pycapsule(lib.SgfChannelMoments), platform="cpu")
             jax.ffi.register_ffi_target(DOTS_TARGET, jax.ffi.pycapsule(lib.SgfChannelDots), platform="cpu")
+            jax.ffi.register_ffi_target(CHEB_BASIS_TARGET, jax.ffi.pycapsule(lib.SgfChebBasis), platform="cpu")
+            jax.ffi.register_ffi_target(CHEB_SUM_TARGET, jax.ffi.pycapsule(lib.SgfChebSum), platform="cpu")
+            jax.ffi.register_ffi_target(CHEB_LAYER_TARGET, jax.ffi.pycapsule(lib.SgfChebLayer), platform="cpu")
         except (BuildError, OSError, AttributeError) as e:
             warnings.warn(f"sgf_jax: the C++ CPU kernels are unavailable, using the slower 'stacked2d' "
                           f"convolutions and XLA's BatchNorm sums instead ({ENV}=0 silences this): {e}",

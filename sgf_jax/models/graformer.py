@@ -35,7 +35,8 @@ class GraFormerConfig:
       initialised to the identity, normalised D^-1/2 |W| D^-1/2 like the official LAM_Gconv).
     use_gcn: False turns every ChebConv into a per-node Linear (the paper's "w/o GCN").
     use_transformer: False drops the GraAttention blocks (the paper's "w/o Transformer").
-    graph_impl: graph_ops form ('auto', 'gather', 'segment_sum', 'sorted_segment', 'dense').
+    graph_impl: graph_ops form ('auto', 'cpu_kernel', 'gather', 'segment_sum', 'sorted_segment',
+      'dense'); 'auto' runs ChebConv on the C++ kernel where it can (graph_ops.chebyshev_basis).
     attention_block: graphs with more nodes than this run attention in blocks of this many query
       rows, each block's scores recomputed in the backward pass (attention_core): memory
       O(B h block N) instead of O(B h N^2), for one more attention forward of compute. 0: never.
@@ -65,6 +66,9 @@ class GraFormerConfig:
                              f"num_heads={self.num_heads}")
         if self.attention_block < 0:
             raise ValueError(f"GraFormerConfig.attention_block must be >= 0, got {self.attention_block}")
+        if self.graph_impl not in ("auto",) + graph_ops.CHEB_IMPLS:
+            raise ValueError(f"GraFormerConfig.graph_impl must be one of {('auto',) + graph_ops.CHEB_IMPLS}, "
+                             f"got {self.graph_impl!r}")
         if self.cheb_k < 0:
             raise ValueError(f"GraFormerConfig.cheb_k must be >= 0, got {self.cheb_k}")
         compute_dtype(self.dtype)
@@ -145,7 +149,7 @@ def as_array(x, dtype=None):
 
 
 def _edges(graph):
-    """(senders, receivers, weights, tables) of a MeshGraph-like object, as numpy / EdgeTables."""
+    """(EdgeTables, weights (E,) float32 numpy) of a MeshGraph-like object."""
     w = np.asarray(graph.weights, np.float32)
     return graph_ops.tables_of(graph), w
 
@@ -153,10 +157,11 @@ def _edges(graph):
 class ChebConv(nn.Module):
     """out = sum_{k=0..K} T_k(L) X W_k + b with L = I - A_hat;  (B, N, Cin) -> (B, N, Cout).
 
-    T0 = I, T1 = L, T_k = 2 L T_{k-1} - T_{k-2}. When Cin > Cout the projections X W_k come first
-    and the sum is evaluated by Clenshaw's recurrence on Cout features (a NodeSum input is
-    projected factor by factor there); otherwise the basis T_k X is built on Cin features and
-    projected in one matmul. Both use K propagations.
+    T0 = I, T1 = L, T_k = 2 L T_{k-1} - T_{k-2}; graph_ops.chebyshev_layer: when Cin > Cout the
+    projections X W_k come first and the sum is evaluated by Clenshaw's recurrence on Cout features
+    (a NodeSum input is projected factor by factor, then summed by graph_ops.chebyshev_sum);
+    otherwise the basis T_k X is built on Cin features and projected in one matmul. Both use K
+    propagations; on one CPU device in float32 the layer is one C++ kernel call.
     Params: 'kernel' (K+1, Cin, Cout) (official GraFormer Xavier-normal), 'bias' (Cout,).
     """
     features: int
@@ -172,32 +177,12 @@ class ChebConv(nn.Module):
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
         tables, w = _edges(self.graph)
         kernel = kernel.astype(self.dtype)
-
-        def lap(v):  # L v = v - A_hat v, v (B, N, F)
-            return v - graph_ops.propagate(v, w, tables, self.impl)
-
-        if cin > self.features:
-            k1, f = self.k + 1, self.features
-            wcat = kernel.transpose(1, 0, 2).reshape(cin, k1 * f)
-            if isinstance(x, NodeSum):  # projected factor by factor (NodeSum)
-                y = x.project(wcat, self.dtype)  # (B, N, (K+1) Cout)
-            else:
-                y = x.astype(self.dtype) @ wcat
-            y = [y[..., i * f:(i + 1) * f] for i in range(k1)]  # y_k = X W_k, (B, N, Cout)
-            b1 = b2 = jnp.zeros_like(y[0])
-            for k in range(self.k, 0, -1):  # Clenshaw: b_k = y_k + 2 L b_{k+1} - b_{k+2}
-                b1, b2 = y[k] + 2.0 * lap(b1) - b2, b1
-            out = y[0] + lap(b1) - b2 if self.k else y[0]
-        else:
-            x = as_array(x, self.dtype)
-            terms = [x]
-            if self.k >= 1:
-                terms.append(lap(x))
-            for _ in range(2, self.k + 1):
-                terms.append(2.0 * lap(terms[-1]) - terms[-2])
-            basis = jnp.concatenate(terms, axis=-1)  # (B, N, (K+1) Cin): [T0 X, T1 X, ...]
-            out = basis @ kernel.reshape(-1, self.features)
-        return out + bias.astype(self.dtype)
+        if isinstance(x, NodeSum) and cin > self.features:  # projected factor by factor, then summed
+            wcat = kernel.transpose(1, 0, 2).reshape(cin, (self.k + 1) * self.features)
+            y = x.project(wcat, self.dtype)  # (B, N, (K+1) Cout) = [X W_0, ..., X W_K]
+            return graph_ops.chebyshev_sum(y, w, tables, self.k, self.impl) + bias.astype(self.dtype)
+        return graph_ops.chebyshev_layer(as_array(x, self.dtype), kernel, bias.astype(self.dtype), w, tables,
+                                         self.k, self.impl)
 
 
 class NodeLinear(nn.Module):

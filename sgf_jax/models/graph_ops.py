@@ -14,7 +14,16 @@ A_hat = D^-1/2 (A + I) D^-1/2. Every form computes the same y = A x; they differ
   a small scatter. The transpose (backward pass) is again a gather, through the reverse table (edges
   grouped by sender), in a custom_vjp. The edge weights may be traced (learned per-edge
   adjacency); their gradient is the per-edge dot product <g[r_e], x[s_e]>.
-'auto' picks 'gather' (fastest on CPU in benchmarks/chebconv.py).
+'auto' picks 'gather' (fastest XLA form on CPU in benchmarks/chebconv.py).
+
+The GraFormers' ChebConv needs the Chebyshev terms T_k(L) X (L = I - A) or their Clenshaw sum,
+not single propagations: `chebyshev_basis` and `chebyshev_sum` compose them from `propagate` in
+any form above, or, with impl 'cpu_kernel' ('auto' where it can: float32 on one CPU device, static
+edge weights, outside conv3d.portable()), run each as one C++ kernel (cpu_conv3d.cc, through the
+XLA FFI) over A's CSR rows: every term one pass at close to memory speed, written straight into
+the concatenated basis, no gather copies, no concatenation. The two are each other's transpose,
+so each one's gradient is the other over A^T. With traced (learned) weights they compose from
+'gather'.
 
 Feature layout: x is (B, N, F) (batch, node, feature); the node axis is axis 1.
 """
@@ -27,7 +36,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sgf_jax.models import cpu_kernels
+
 IMPLS = ("dense", "segment_sum", "sorted_segment", "gather")
+CHEB_IMPLS = IMPLS + ("cpu_kernel",)  # forms of chebyshev_basis / chebyshev_sum
 
 
 class EdgeTables(NamedTuple):
@@ -197,13 +209,15 @@ class _Static:
 
 
 def propagate(x: jax.Array, weights: jax.Array, tables: EdgeTables, impl: str = "auto") -> jax.Array:
-    """y = A x for x (B, N, F) and edge weights (E,) (numpy or traced); returns (B, N, F)."""
+    """y = A x for x (B, N, F) and edge weights (E,) (numpy or traced); returns (B, N, F).
+
+    impl: one of IMPLS or 'auto'; 'cpu_kernel' (a Chebyshev form) runs single propagations as 'gather'."""
     if x.ndim != 3 or x.shape[1] != tables.num_nodes:
         raise ValueError(f"x must be (B, N={tables.num_nodes}, F), got {x.shape}")
     weights = jnp.asarray(weights)
     if weights.shape != tables.senders.shape:
         raise ValueError(f"weights must be (E={tables.senders.size},), got {weights.shape}")
-    impl = "gather" if impl == "auto" else impl
+    impl = "gather" if impl in ("auto", "cpu_kernel") else impl
     if impl == "dense":
         return _dense(x, weights, tables)
     if impl == "segment_sum":
@@ -213,3 +227,227 @@ def propagate(x: jax.Array, weights: jax.Array, tables: EdgeTables, impl: str = 
     if impl == "gather":
         return _gather(x, weights, _Static(tables))
     raise ValueError(f"unknown graph propagation impl {impl!r}; expected one of {('auto',) + IMPLS}")
+
+
+# --- Chebyshev terms ----------------------------------------------------------------------------
+
+class Csr(NamedTuple):
+    """A in compressed rows (rows = receivers): rowptr (N + 1,), col (E,) int32, val (E,) float32."""
+    rowptr: np.ndarray
+    col: np.ndarray
+    val: np.ndarray
+
+
+class CsrPair(NamedTuple):
+    fwd: Csr  # A
+    rev: Csr  # A^T
+
+
+def _csr(rows: np.ndarray, cols: np.ndarray, w: np.ndarray, n: int) -> Csr:
+    order = np.argsort(rows, kind="stable")
+    ptr = np.zeros(n + 1, np.int32)
+    ptr[1:] = np.cumsum(np.bincount(rows, minlength=n))
+    return Csr(ptr, cols[order].astype(np.int32), w[order].astype(np.float32))
+
+
+@functools.lru_cache(maxsize=64)
+def _cached_csr(senders: bytes, receivers: bytes, weights: bytes, n: int) -> CsrPair:
+    s, r = np.frombuffer(senders, np.int32), np.frombuffer(receivers, np.int32)
+    w = np.frombuffer(weights, np.float32)
+    return CsrPair(_csr(r, s, w, n), _csr(s, r, w, n))
+
+
+def csr_pair(weights: np.ndarray, tables: EdgeTables) -> CsrPair:
+    """The CSR forms of A and A^T for static edge weights, cached by content."""
+    return _cached_csr(tables.senders.tobytes(), tables.receivers.tobytes(),
+                       np.asarray(weights, np.float32).tobytes(), tables.num_nodes)
+
+
+def _static_weights(weights):
+    """weights as numpy, or None where they are traced (learned)."""
+    try:
+        return np.asarray(weights, np.float32)
+    except jax.errors.TracerArrayConversionError:
+        return None
+
+
+def _cheb_form(impl: str, x, weights):
+    """('cpu_kernel', numpy weights) or (an XLA form, weights) for this call."""
+    if impl not in ("auto",) + CHEB_IMPLS:
+        raise ValueError(f"unknown graph propagation impl {impl!r}; expected one of {('auto',) + CHEB_IMPLS}")
+    if impl not in ("auto", "cpu_kernel"):
+        return impl, weights
+    w = _static_weights(weights)
+    if cpu_kernels.in_portable() or x.size == 0:  # exports: pure XLA, same function
+        return "gather", weights
+    if w is not None and cpu_kernels.usable(x.dtype):
+        return "cpu_kernel", w
+    if impl == "cpu_kernel":
+        raise ValueError(
+            "graph impl 'cpu_kernel' needs float32 features on a single CPU device, static (not learned) "
+            f"edge weights and the built C++ kernels (got dtype {x.dtype}, {jax.device_count()} "
+            f"{jax.default_backend()} device(s), {'static' if w is not None else 'traced'} weights, "
+            f"kernels {'built' if cpu_kernels.load() is not None else 'unavailable'}); use 'auto' or 'gather'")
+    return "gather", weights
+
+
+def _ffi_basis(x, a: Csr, k: int):
+    out = jax.ShapeDtypeStruct(x.shape[:-1] + ((k + 1) * x.shape[-1],), jnp.float32)
+    return jax.ffi.ffi_call(cpu_kernels.CHEB_BASIS_TARGET, out, vmap_method="sequential")(
+        x, a.rowptr, a.col, a.val)
+
+
+def _ffi_sum(y, a: Csr, k: int):
+    f = y.shape[-1] // (k + 1)
+    scratch = (min(max(k - 1, 0), 2),) + y.shape[:-1] + (f,) if k >= 2 else (1,)
+    out = (jax.ShapeDtypeStruct(y.shape[:-1] + (f,), jnp.float32), jax.ShapeDtypeStruct(scratch, jnp.float32))
+    return jax.ffi.ffi_call(cpu_kernels.CHEB_SUM_TARGET, out, vmap_method="sequential")(
+        y, a.rowptr, a.col, a.val)[0]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2))
+def _kernel_basis(x, ops: _Static, k: int):
+    return _ffi_basis(x, ops.fwd, k)
+
+
+def _kernel_basis_fwd(x, ops, k):
+    return _kernel_basis(x, ops, k), None
+
+
+def _kernel_basis_bwd(ops, k, _, g):  # d/dx sum_k <g_k, T_k(L) x> = sum_k T_k(L^T) g_k
+    return (_ffi_sum(g.astype(jnp.float32), ops.rev, k),)
+
+
+_kernel_basis.defvjp(_kernel_basis_fwd, _kernel_basis_bwd)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2))
+def _kernel_sum(y, ops: _Static, k: int):
+    return _ffi_sum(y, ops.fwd, k)
+
+
+def _kernel_sum_fwd(y, ops, k):
+    return _kernel_sum(y, ops, k), None
+
+
+def _kernel_sum_bwd(ops, k, _, g):  # d/dy_k <g, sum_k T_k(L) y_k> = T_k(L^T) g
+    return (_ffi_basis(g.astype(jnp.float32), ops.rev, k),)
+
+
+_kernel_sum.defvjp(_kernel_sum_fwd, _kernel_sum_bwd)
+
+
+def _check_cheb(x, tables: EdgeTables, k: int, what: str):
+    if x.ndim != 3 or x.shape[1] != tables.num_nodes:
+        raise ValueError(f"{what} must be (B, N={tables.num_nodes}, F), got {x.shape}")
+    if k < 0:
+        raise ValueError(f"Chebyshev order k must be >= 0, got {k}")
+
+
+def chebyshev_basis(x: jax.Array, weights, tables: EdgeTables, k: int, impl: str = "auto") -> jax.Array:
+    """[T_0(L) x, ..., T_k(L) x] along the last axis, L = I - A, T_k = 2 L T_{k-1} - T_{k-2};
+    x (B, N, F) -> (B, N, (k + 1) F). k propagations."""
+    _check_cheb(x, tables, k, "x")
+    form, w = _cheb_form(impl, x, weights)
+    if form == "cpu_kernel":
+        return _kernel_basis(x, _Static(csr_pair(w, tables)), k) if k else x
+    lap = lambda v: v - propagate(v, w, tables, form)
+    terms = [x]
+    if k >= 1:
+        terms.append(lap(x))
+    for _ in range(2, k + 1):
+        terms.append(2.0 * lap(terms[-1]) - terms[-2])
+    return jnp.concatenate(terms, axis=-1)
+
+
+def chebyshev_sum(y: jax.Array, weights, tables: EdgeTables, k: int, impl: str = "auto") -> jax.Array:
+    """sum_j T_j(L) y_j for y (B, N, (k + 1) F) = [y_0, ..., y_k] along the last axis -> (B, N, F),
+    by Clenshaw's recurrence (b_k = y_k, b_j = y_j + 2 L b_{j+1} - b_{j+2}, out = y_0 + L b_1 - b_2):
+    k propagations."""
+    _check_cheb(y, tables, k, "y")
+    if y.shape[-1] % (k + 1):
+        raise ValueError(f"y's last axis ({y.shape[-1]}) must be (k + 1) * F for k = {k}")
+    form, w = _cheb_form(impl, y, weights)
+    if form == "cpu_kernel":
+        return _kernel_sum(y, _Static(csr_pair(w, tables)), k) if k else y
+    f = y.shape[-1] // (k + 1)
+    ys = [y[..., j * f:(j + 1) * f] for j in range(k + 1)]
+    if k == 0:
+        return ys[0]
+    lap = lambda v: v - propagate(v, w, tables, form)
+    b1, b2 = ys[k], None
+    for j in range(k - 1, 0, -1):
+        b1, b2 = ys[j] + 2.0 * lap(b1) - (0.0 if b2 is None else b2), b1
+    return ys[0] + lap(b1) - (0.0 if b2 is None else b2)
+
+
+def _ffi_layer(x, kernel, bias, a: Csr, project_first: bool):
+    """sum_k T_k(L) x W_k + bias by the C++ kernel; x (..., N, F), kernel (K+1, F, O), bias (O,)."""
+    k1, f, o = kernel.shape
+    vw = cpu_kernels.load().vector_width
+    kp = jnp.pad(kernel, ((0, 0), (0, 0), (0, -o % vw)))
+    lead = x.shape[:-1]
+    if project_first:
+        scratch = (min(k1 - 1, 2),) + lead + (o,)
+    else:
+        scratch = lead + ((k1 - 2) * f,)
+    if np.prod(scratch) == 0:
+        scratch = (1,)
+    out = (jax.ShapeDtypeStruct(lead + (o,), jnp.float32), jax.ShapeDtypeStruct(scratch, jnp.float32))
+    return jax.ffi.ffi_call(cpu_kernels.CHEB_LAYER_TARGET, out, vmap_method="sequential")(
+        x, a.rowptr, a.col, a.val, kp, bias, project_first=np.int64(project_first))[0]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def _kernel_layer(x, kernel, bias, ops: _Static, k: int):
+    f, o = kernel.shape[1:]
+    return _ffi_layer(x, kernel, bias, ops.fwd, f > o or k == 0)
+
+
+def _kernel_layer_fwd(x, kernel, bias, ops, k):
+    return _kernel_layer(x, kernel, bias, ops, k), (x, kernel)
+
+
+def _kernel_layer_bwd(ops, k, res, g):
+    x, kernel = res
+    g = g.astype(jnp.float32)
+    f, o = kernel.shape[1:]
+    # x: the same layer over A^T with the transposed projections (propagations on min(F, O) features)
+    gx = _ffi_layer(g, kernel.transpose(0, 2, 1), jnp.zeros((f,), jnp.float32), ops.rev, o > f or k == 0)
+    # W_k: (T_k(L) x)^T g = x^T T_k(L^T) g, the basis on the smaller side (recomputed: no residual);
+    # dead code, removed by XLA, where W is not differentiated
+    # (as one (rows, .)^T (rows, .) product: XLA:CPU runs a dot contracting two axes at half the rate)
+    t = lambda a, b: jax.lax.dot_general(a.reshape(-1, a.shape[-1]), b.reshape(-1, b.shape[-1]),
+                                         (((0,), (0,)), ((), ())))
+    if f <= o:
+        gk = t(_ffi_basis(x, ops.fwd, k), g).reshape(k + 1, f, o)
+    else:
+        gk = t(x, _ffi_basis(g, ops.rev, k)).reshape(f, k + 1, o).transpose(1, 0, 2)
+    return gx, gk, jnp.sum(g, axis=(0, 1))
+
+
+_kernel_layer.defvjp(_kernel_layer_fwd, _kernel_layer_bwd)
+
+
+def chebyshev_layer(x: jax.Array, kernel: jax.Array, bias: jax.Array, weights, tables: EdgeTables, k: int,
+                    impl: str = "auto") -> jax.Array:
+    """The ChebConv layer sum_j T_j(L) x W_j + bias;  x (B, N, F), kernel (k + 1, F, O), bias (O,)
+    -> (B, N, O). The propagations run on min(F, O) features: the basis of x projected in one
+    matmul (F <= O), or the projections first and their Clenshaw sum (F > O). On 'cpu_kernel' the
+    whole layer is one C++ call and so is its input gradient (the same layer over A^T with the
+    transposed W_j); the weight gradient recomputes the basis (no (B, N, (k + 1) F) residual)."""
+    _check_cheb(x, tables, k, "x")
+    if kernel.shape[:2] != (k + 1, x.shape[-1]) or kernel.ndim != 3 or bias.shape != kernel.shape[2:]:
+        raise ValueError(f"kernel must be (k + 1 = {k + 1}, F = {x.shape[-1]}, O) and bias (O,), got "
+                         f"{kernel.shape} and {bias.shape}")
+    form, w = _cheb_form(impl, x, weights)
+    if form == "cpu_kernel" and kernel.dtype == bias.dtype == jnp.float32:
+        return _kernel_layer(x, kernel, bias, _Static(csr_pair(w, tables)), k)
+    f, o = kernel.shape[1:]
+    form = "gather" if form == "cpu_kernel" else form
+    if f > o:
+        y = x @ kernel.transpose(1, 0, 2).reshape(f, (k + 1) * o)  # [x W_0, ..., x W_k]
+        out = chebyshev_sum(y, w, tables, k, form)
+    else:
+        out = chebyshev_basis(x, w, tables, k, form) @ kernel.reshape(-1, o)
+    return out + bias
