@@ -537,31 +537,32 @@ void lap_rows(const Csr& a, const float* s, int64_t ss, const float* p, int64_t 
   }
 }
 
-// Runs step(k, m, i0, i1, whole) for k = 0 .. steps - 1 (in order: step k reads what step k - 1
-// wrote for the same item m, at any row) for every item m of M, rows [0, N). whole: this thread
-// runs all the steps of item m, one after the other (so they may share thread-local buffers).
+// Runs step(k, m, i0, i1, whole, worker) for k = 0 .. steps - 1 (in order: step k reads what step
+// k - 1 wrote for the same item m, at any row) for every item m of M, rows [0, N). whole: this
+// thread runs all the steps of item m, one after the other (so they may share thread-local
+// buffers); worker < max_workers(), used by one thread at a time.
 template <typename Step>
 void run_steps(ffi::ThreadPool* pool, int64_t M, int64_t N, int64_t steps, int64_t work_per_row, Step step) {
   const int64_t total = M * N * steps * work_per_row;
   const int workers = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(max_workers(), total / 200000)));
   if (workers == 1 || M % workers == 0 || M >= 4 * workers) {
-    parallel_for(pool, M, 1, workers, [&](int64_t m0, int64_t m1, int) {
+    parallel_for(pool, M, 1, workers, [&](int64_t m0, int64_t m1, int id) {
       for (int64_t m = m0; m < m1; ++m)
-        for (int64_t k = 0; k < steps; ++k) step(k, m, 0, N, true);
+        for (int64_t k = 0; k < steps; ++k) step(k, m, 0, N, true, id);
     });
     return;
   }
   const int64_t grain = std::max<int64_t>(16, N / (8 * workers));
   for (int64_t m = 0; m < M; ++m)
     for (int64_t k = 0; k < steps; ++k)
-      parallel_for(pool, N, grain, workers, [&](int64_t i0, int64_t i1, int) { step(k, m, i0, i1, false); });
+      parallel_for(pool, N, grain, workers, [&](int64_t i0, int64_t i1, int id) { step(k, m, i0, i1, false, id); });
 }
 
 // v (M, N, F) -> out (M, N, (K + 1) F) = [T_0(L) v, ..., T_K(L) v] along the last axis.
 void cheb_basis(ffi::ThreadPool* pool, const Csr& a, const float* v, float* out, int64_t M, int64_t F,
                 int64_t K) {
   const int64_t N = a.n, W = (K + 1) * F;
-  run_steps(pool, M, N, K + 1, F * (1 + a.ptr[N] / std::max<int64_t>(N, 1)), [&](int64_t k, int64_t m, int64_t i0, int64_t i1, bool) {
+  run_steps(pool, M, N, K + 1, F * (1 + a.ptr[N] / std::max<int64_t>(N, 1)), [&](int64_t k, int64_t m, int64_t i0, int64_t i1, bool, int) {
     const float* vm = v + m * N * F;
     float* om = out + m * N * W;
     if (k == 0) {
@@ -590,7 +591,7 @@ void cheb_sum(ffi::ThreadPool* pool, const Csr& a, const float* y, float* out, f
     if (j == K) return {const_cast<float*>(y) + m * N * W + K * F, W};
     return {scratch + ((K - 1 - j) % 2) * MNF + m * N * F, F};
   };
-  run_steps(pool, M, N, K, F * (1 + a.ptr[N] / std::max<int64_t>(N, 1)), [&](int64_t step, int64_t m, int64_t i0, int64_t i1, bool) {
+  run_steps(pool, M, N, K, F * (1 + a.ptr[N] / std::max<int64_t>(N, 1)), [&](int64_t step, int64_t m, int64_t i0, int64_t i1, bool, int) {
     const int64_t k = K - 1 - step;  // b_k from b_{k+1} (and b_{k+2}); k = 0 writes out
     const float* yk = y + m * N * W + k * F;
     auto [s, ss] = b(k + 1, m);
@@ -646,51 +647,68 @@ float* item_buffer(int64_t floats) {
   return buf.data();
 }
 
+// For every item m of v (M, N, F) and every block of at most `rows` node rows [r0, r0 + n):
+// on_block(m, r0, n, block, worker) with block the rows of the basis [v | T_1 v | .. | T_K v]
+// (n x (K + 1) F, in this thread's buffer; T_K computed there, T_1 .. T_{K-1} first, over all
+// rows, in this thread's item buffer when it runs the whole item, else in scratch (M, N, (K - 1) F)).
+template <typename OnBlock>
+void basis_blocks(ffi::ThreadPool* pool, const Csr& a, const float* v, float* scratch, int64_t M, int64_t F,
+                  int64_t K, int64_t rows, int64_t block_work_per_row, OnBlock on_block) {
+  const int64_t N = a.n, nnz = 1 + a.ptr[N] / std::max<int64_t>(N, 1);
+  const int64_t W = (K + 1) * F, SW = std::max<int64_t>(K - 1, 0) * F;  // basis row, scratch row
+  run_steps(pool, M, N, std::max<int64_t>(K, 1), F * nnz + block_work_per_row,
+            [&](int64_t step, int64_t m, int64_t i0, int64_t i1, bool whole, int worker) {
+    float* tm = whole ? item_buffer(N * SW) : scratch + m * N * SW;
+    auto t = [&](int64_t j) -> std::pair<const float*, int64_t> {  // T_j: pointer, row stride
+      if (j == 0) return {v + m * N * F, F};
+      return {tm + (j - 1) * F, SW};
+    };
+    const int64_t j = step + 1;  // T_j; j >= K: the row blocks
+    if (j < K) {
+      auto [s, ss] = t(j - 1);
+      const float* p = nullptr;
+      int64_t ps = 0;
+      if (j >= 2) std::tie(p, ps) = t(j - 2);
+      lap_rows(a, s, ss, p, ps, -1.f, nullptr, 0, j == 1 ? 1.f : 2.f, tm + i0 * SW + (j - 1) * F, SW, F, i0, i1);
+      return;
+    }
+    float* block = K ? block_buffer(rows * W) : nullptr;
+    for (int64_t r0 = i0; r0 < i1; r0 += rows) {
+      const int64_t r1 = std::min(i1, r0 + rows), n = r1 - r0;
+      if (K == 0) {  // the basis is v itself
+        on_block(m, r0, n, v + (m * N + r0) * F, worker);
+        continue;
+      }
+      for (int64_t jj = 0; jj < K; ++jj) {
+        auto [s, ss] = t(jj);
+        for (int64_t i = r0; i < r1; ++i) std::memcpy(block + (i - r0) * W + jj * F, s + i * ss, F * sizeof(float));
+      }
+      auto [s, ss] = t(K - 1);
+      const float* p = nullptr;
+      int64_t ps = 0;
+      if (K >= 2) std::tie(p, ps) = t(K - 2);
+      lap_rows(a, s, ss, p, ps, -1.f, nullptr, 0, K == 1 ? 1.f : 2.f, block + K * F, W, F, r0, r1);
+      on_block(m, r0, n, block, worker);
+    }
+  });
+}
+
 void cheb_layer(ffi::ThreadPool* pool, const Csr& a, const float* v, const float* w, const float* bias,
                 float* out, float* scratch, int64_t M, int64_t F, int64_t O, int64_t OP, int64_t K,
                 bool project_first) {
   const int64_t N = a.n, nnz = 1 + a.ptr[N] / std::max<int64_t>(N, 1);
   if (!project_first && K >= 1) {
-    const int64_t W = (K + 1) * F, SW = std::max<int64_t>(K - 1, 0) * F;  // basis row, scratch row
-    run_steps(pool, M, N, K, F * nnz + W * OP / 8, [&](int64_t step, int64_t m, int64_t i0, int64_t i1, bool whole) {
-      // T_1 .. T_{K-1} of item m: in this thread's buffer (cache-resident) when it runs the whole
-      // item, else in the shared scratch
-      float* tm = whole ? item_buffer(N * SW) : scratch + m * N * SW;
-      auto t = [&](int64_t j) -> std::pair<const float*, int64_t> {  // T_j: pointer, row stride
-        if (j == 0) return {v + m * N * F, F};
-        return {tm + (j - 1) * F, SW};
-      };
-      const int64_t j = step + 1;  // T_j; j == K: the row blocks and their projection
-      if (j < K) {
-        auto [s, ss] = t(j - 1);
-        const float* p = nullptr;
-        int64_t ps = 0;
-        if (j >= 2) std::tie(p, ps) = t(j - 2);
-        float* d = tm + i0 * SW + (j - 1) * F;
-        lap_rows(a, s, ss, p, ps, -1.f, nullptr, 0, j == 1 ? 1.f : 2.f, d, SW, F, i0, i1);
-        return;
-      }
-      float* block = block_buffer(kLayerRows * W);
-      for (int64_t r0 = i0; r0 < i1; r0 += kLayerRows) {
-        const int64_t r1 = std::min(i1, r0 + kLayerRows), n = r1 - r0;
-        for (int64_t jj = 0; jj < K; ++jj) {
-          auto [s, ss] = t(jj);
-          for (int64_t i = r0; i < r1; ++i) std::memcpy(block + (i - r0) * W + jj * F, s + i * ss, F * sizeof(float));
-        }
-        auto [s, ss] = t(K - 1);
-        const float* p = nullptr;
-        int64_t ps = 0;
-        if (K >= 2) std::tie(p, ps) = t(K - 2);
-        lap_rows(a, s, ss, p, ps, -1.f, nullptr, 0, K == 1 ? 1.f : 2.f, block + K * F, W, F, r0, r1);
-        float* o = out + (m * N + r0) * O;
-        project_rows(block, n, W, w, O, OP, o);
-        add_bias(o, n, O, bias);
-      }
+    const int64_t W = (K + 1) * F;
+    basis_blocks(pool, a, v, scratch, M, F, K, kLayerRows, W * OP / 8,
+                 [&](int64_t m, int64_t r0, int64_t n, const float* block, int) {
+      float* o = out + (m * N + r0) * O;
+      project_rows(block, n, W, w, O, OP, o);
+      add_bias(o, n, O, bias);
     });
     return;
   }
   const int64_t MNO = M * N * O;
-  run_steps(pool, M, N, K + 1, F * OP / 8 + O * nnz, [&](int64_t step, int64_t m, int64_t i0, int64_t i1, bool whole) {
+  run_steps(pool, M, N, K + 1, F * OP / 8 + O * nnz, [&](int64_t step, int64_t m, int64_t i0, int64_t i1, bool whole, int) {
     // b_j of item m (rows of O): this thread's buffers when it runs the whole item, else scratch
     float* bm = whole ? item_buffer(std::min<int64_t>(K, 2) * N * O) : nullptr;
     auto b = [&](int64_t j, int64_t m) {
@@ -712,6 +730,65 @@ void cheb_layer(ffi::ThreadPool* pool, const Csr& a, const float* v, const float
       if (k == 0) add_bias(dst, n, O, bias);
     }
   });
+}
+
+// ---- the layer's kernel gradient: dw = sum over rows of basis(u)^T g -------------------------
+//
+// u (M, N, F), g (M, N, O) -> dw ((K + 1) F, O) = sum_{m, i} basis(u)[m, i, :]^T g[m, i, :], the
+// basis built block by block in cache as in the forward (not written out). With u = the layer's
+// input and A, dw is the gradient of its kernel (K + 1, F, O); with u = the output gradient and
+// A^T (and g = the input), the transposed one. Each worker sums into its own (C, OP) accumulator
+// (RT taps x NV vectors in registers over a block's rows), added up at the end.
+constexpr int64_t kWgradBlockRows = 64;
+
+template <int RT, int NV>
+inline void tn_block(const float* u, int64_t us, const float* g, int64_t n, float* acc, int64_t OP, int64_t t0,
+                     int64_t v0) {
+  vf r[RT][NV];
+  _Pragma("GCC unroll 8") for (int t = 0; t < RT; ++t)
+    _Pragma("GCC unroll 8") for (int v = 0; v < NV; ++v) r[t][v] = vf{};
+  for (int64_t i = 0; i < n; ++i) {
+    vf gv[NV];
+    _Pragma("GCC unroll 8") for (int v = 0; v < NV; ++v) gv[v] = *reinterpret_cast<const vfu*>(g + i * OP + (v0 + v) * VW);
+    _Pragma("GCC unroll 8") for (int t = 0; t < RT; ++t) {
+      const float x = u[i * us + t0 + t];
+      _Pragma("GCC unroll 8") for (int v = 0; v < NV; ++v) r[t][v] += x * gv[v];
+    }
+  }
+  _Pragma("GCC unroll 8") for (int t = 0; t < RT; ++t)
+    _Pragma("GCC unroll 8") for (int v = 0; v < NV; ++v) {
+      vfu* d = reinterpret_cast<vfu*>(acc + (t0 + t) * OP + (v0 + v) * VW);
+      *d = *d + r[t][v];
+    }
+}
+
+// acc (C, OP) += u^T g over n rows; u rows of stride us (C used), g rows padded to OP.
+void tn_rows(const float* u, int64_t us, int64_t C, const float* g, int64_t n, float* acc, int64_t OP) {
+  constexpr int RT = 7;
+  vector_groups(OP / VW, [&](auto nv, int64_t v0) {
+    int64_t t0 = 0;
+    for (; t0 + RT <= C; t0 += RT) tn_block<RT, nv()>(u, us, g, n, acc, OP, t0, v0);
+    for (; t0 < C; ++t0) tn_block<1, nv()>(u, us, g, n, acc, OP, t0, v0);
+  });
+}
+
+void cheb_wgrad(ffi::ThreadPool* pool, const Csr& a, const float* u, const float* g, float* dw, float* scratch,
+                int64_t M, int64_t F, int64_t O, int64_t K) {
+  const int64_t C = (K + 1) * F, OP = (O + VW - 1) / VW * VW, workers = max_workers();
+  std::vector<float> acc(static_cast<size_t>(workers * C * OP), 0.f);
+  basis_blocks(pool, a, u, scratch, M, F, K, kWgradBlockRows, C * OP / 8,
+               [&](int64_t m, int64_t r0, int64_t n, const float* block, int worker) {
+    static thread_local std::vector<float> gp;  // the block's g rows, padded to OP
+    gp.assign(static_cast<size_t>(n * OP), 0.f);
+    for (int64_t i = 0; i < n; ++i) std::memcpy(gp.data() + i * OP, g + (m * a.n + r0 + i) * O, O * sizeof(float));
+    tn_rows(block, C, C, gp.data(), n, acc.data() + worker * C * OP, OP);
+  });
+  for (int64_t c = 0; c < C; ++c)
+    for (int64_t o = 0; o < O; ++o) {
+      float sum = 0.f;
+      for (int64_t w = 0; w < workers; ++w) sum += acc[(w * C + c) * OP + o];
+      dw[c * O + o] = sum;
+    }
 }
 
 // Checks a CSR operand triple against N nodes; fills `a`.
@@ -798,6 +875,25 @@ ffi::Error ChebLayerImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> v, ffi::Buf
   return ffi::Error::Success();
 }
 
+// u (..., N, F), A's CSR, g (..., N, O) -> dw (K + 1, F, O) = basis(u)^T g, scratch (..., N, (K - 1) F)
+// (at least 1 element).
+ffi::Error ChebWgradImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> u, ffi::Buffer<ffi::S32> ptr,
+                         ffi::Buffer<ffi::S32> col, ffi::Buffer<ffi::F32> val, ffi::Buffer<ffi::F32> g,
+                         ffi::ResultBuffer<ffi::F32> dw, ffi::ResultBuffer<ffi::F32> scratch) {
+  int64_t m, n, f, mg, ng, o;
+  auto wd = dw->dimensions();
+  if (!items_of(u.dimensions(), &m, &n, &f) || !items_of(g.dimensions(), &mg, &ng, &o) || mg != m || ng != n ||
+      wd.size() != 3 || wd[1] != f || wd[2] != o || wd[0] < 1)
+    return ffi::Error::InvalidArgument("sgf_cheb_wgrad: u must be (..., N, F), g (..., N, O), dw (K + 1, F, O)");
+  const int64_t k = wd[0] - 1;
+  if (static_cast<int64_t>(scratch->element_count()) < std::max<int64_t>(k - 1, 0) * m * n * f)
+    return ffi::Error::InvalidArgument("sgf_cheb_wgrad: scratch too small");
+  Csr a;
+  if (auto err = csr_of(ptr, col, val, n, &a); err.failure()) return err;
+  cheb_wgrad(&pool, a, u.typed_data(), g.typed_data(), dw->typed_data(), scratch->typed_data(), m, f, o, k);
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 // (attributes in name order)
@@ -821,5 +917,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChebSum, ChebSumImpl,
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChebLayer, ChebLayerImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
                                   .Attr<int64_t>("project_first"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChebWgrad, ChebWgradImpl,
+                              ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
 
 extern "C" int sgf_conv3d_vector_width() { return VW; }

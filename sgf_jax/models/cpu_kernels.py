@@ -45,6 +45,7 @@ DOTS_TARGET = "sgf_channel_dots"
 CHEB_BASIS_TARGET = "sgf_cheb_basis"
 CHEB_SUM_TARGET = "sgf_cheb_sum"
 CHEB_LAYER_TARGET = "sgf_cheb_layer"
+CHEB_WGRAD_TARGET = "sgf_cheb_wgrad"
 _lock = threading.Lock()
 _portable = contextvars.ContextVar("sgf_jax_cpu_kernels_portable", default=False)
 
@@ -167,6 +168,7 @@ def load() -> Kernels | None:
             jax.ffi.register_ffi_target(CHEB_BASIS_TARGET, jax.ffi.pycapsule(lib.SgfChebBasis), platform="cpu")
             jax.ffi.register_ffi_target(CHEB_SUM_TARGET, jax.ffi.pycapsule(lib.SgfChebSum), platform="cpu")
             jax.ffi.register_ffi_target(CHEB_LAYER_TARGET, jax.ffi.pycapsule(lib.SgfChebLayer), platform="cpu")
+            jax.ffi.register_ffi_target(CHEB_WGRAD_TARGET, jax.ffi.pycapsule(lib.SgfChebWgrad), platform="cpu")
         except (BuildError, OSError, AttributeError) as e:
             warnings.warn(f"sgf_jax: the C++ CPU kernels are unavailable, using the slower 'stacked2d' "
                           f"convolutions and XLA's BatchNorm sums instead ({ENV}=0 silences this): {e}",

@@ -398,6 +398,15 @@ def _ffi_layer(x, kernel, bias, a: Csr, project_first: bool):
         x, a.rowptr, a.col, a.val, kp, bias, project_first=np.int64(project_first))[0]
 
 
+def _ffi_wgrad(u, g, a: Csr, k: int):
+    """(k + 1, F, O) = basis(u)^T g summed over (batch, node) rows, by the C++ kernel."""
+    f, o = u.shape[-1], g.shape[-1]
+    scratch = u.shape[:-1] + ((k - 1) * f,) if k >= 2 else (1,)
+    out = (jax.ShapeDtypeStruct((k + 1, f, o), jnp.float32), jax.ShapeDtypeStruct(scratch, jnp.float32))
+    return jax.ffi.ffi_call(cpu_kernels.CHEB_WGRAD_TARGET, out, vmap_method="sequential")(
+        u, a.rowptr, a.col, a.val, g)[0]
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
 def _kernel_layer(x, kernel, bias, ops: _Static, k: int):
     f, o = kernel.shape[1:]
@@ -414,15 +423,13 @@ def _kernel_layer_bwd(ops, k, res, g):
     f, o = kernel.shape[1:]
     # x: the same layer over A^T with the transposed projections (propagations on min(F, O) features)
     gx = _ffi_layer(g, kernel.transpose(0, 2, 1), jnp.zeros((f,), jnp.float32), ops.rev, o > f or k == 0)
-    # W_k: (T_k(L) x)^T g = x^T T_k(L^T) g, the basis on the smaller side (recomputed: no residual);
-    # dead code, removed by XLA, where W is not differentiated
-    # (as one (rows, .)^T (rows, .) product: XLA:CPU runs a dot contracting two axes at half the rate)
-    t = lambda a, b: jax.lax.dot_general(a.reshape(-1, a.shape[-1]), b.reshape(-1, b.shape[-1]),
-                                         (((0,), (0,)), ((), ())))
+    # W_k: (T_k(L) x)^T g = x^T T_k(L^T) g, by the kernel that builds the basis of the side with
+    # fewer features block by block in cache (no residual, nothing written out); dead code, removed
+    # by XLA, where W is not differentiated
     if f <= o:
-        gk = t(_ffi_basis(x, ops.fwd, k), g).reshape(k + 1, f, o)
+        gk = _ffi_wgrad(x, g, ops.fwd, k)
     else:
-        gk = t(x, _ffi_basis(g, ops.rev, k)).reshape(f, k + 1, o).transpose(1, 0, 2)
+        gk = _ffi_wgrad(g, x, ops.rev, k).transpose(0, 2, 1)
     return gx, gk, jnp.sum(g, axis=(0, 1))
 
 
@@ -435,7 +442,8 @@ def chebyshev_layer(x: jax.Array, kernel: jax.Array, bias: jax.Array, weights, t
     -> (B, N, O). The propagations run on min(F, O) features: the basis of x projected in one
     matmul (F <= O), or the projections first and their Clenshaw sum (F > O). On 'cpu_kernel' the
     whole layer is one C++ call and so is its input gradient (the same layer over A^T with the
-    transposed W_j); the weight gradient recomputes the basis (no (B, N, (k + 1) F) residual)."""
+    transposed W_j), and so is the weight gradient (the basis rebuilt block by block in cache: no
+    (B, N, (k + 1) F) residual)."""
     _check_cheb(x, tables, k, "x")
     if kernel.shape[:2] != (k + 1, x.shape[-1]) or kernel.ndim != 3 or bias.shape != kernel.shape[2:]:
         raise ValueError(f"kernel must be (k + 1 = {k + 1}, F = {x.shape[-1]}, O) and bias (O,), got "

@@ -215,7 +215,7 @@ def test_auto_runs_the_kernel_only_where_it_may():
     grad = jax.grad(lambda x, kern, bias: jnp.sum(layer(x, kern, bias)), argnums=(0, 1))
     assert cpu_kernels.CHEB_LAYER_TARGET in hlo(layer, x, kern, bias)
     text = hlo(grad, x, kern, bias)
-    assert cpu_kernels.CHEB_LAYER_TARGET in text and cpu_kernels.CHEB_BASIS_TARGET in text
+    assert cpu_kernels.CHEB_LAYER_TARGET in text and cpu_kernels.CHEB_WGRAD_TARGET in text
     with cpu_kernels.portable():  # (new functions: jit's trace cache does not know the context)
         layer2 = lambda x, kern, bias: graph_ops.chebyshev_layer(x, kern, bias, w, tables, 2)
         grad2 = jax.grad(lambda x, kern, bias: jnp.sum(layer2(x, kern, bias)), argnums=(0, 1))
