@@ -1,11 +1,16 @@
-"""glibc malloc settings (sgf_jax.runtime.configure_malloc, opt-in) on vs off, in alternating processes.
+"""glibc malloc settings on vs off, in alternating processes: sgf_jax.runtime.configure_malloc
+(opt-in, --setting malloc) or glibc's transparent-huge-page tunable (--setting thp; what
+`python -m sgf_jax.train` runs with, sgf_jax.runtime.thp_environment).
 
     python benchmarks/malloc.py                                  # PoseNet 88^3 b1, 'direct' and PyTorch
+    python benchmarks/malloc.py --setting thp --pairs 4
     python benchmarks/malloc.py --net voxelnet --grid 44 --pairs 4 --impls direct
     python benchmarks/malloc.py --script "benchmarks/chebconv.py --reps 10" --grep "layer|basis" --pairs 2
 
-The setting is process-wide and made when sgf_jax is imported, so each measurement is a fresh
-process: SGF_JAX_MALLOC unset ('off', glibc's defaults, sgf_jax's default) or =1 ('on'). Processes run in
+The settings are process-wide and made at the start, so each measurement is a fresh process:
+'malloc': SGF_JAX_MALLOC unset ('off', glibc's defaults) or =1 ('on', mallopt when sgf_jax is
+imported); 'thp': GLIBC_TUNABLES without or with glibc.malloc.hugetlb=1 (glibc >= 2.35 then asks
+the kernel for transparent huge pages, madvise(MADV_HUGEPAGE), on the memory it maps). Processes run in
 pairs, the order alternating (off/on, on/off, ...) so the machine's drifts in speed hit both alike.
 Each process times --reps training-mode fwd+bwd steps of benchmarks/networks.py (after one warm-up
 step) and reports its setup (compile) seconds, its median seconds per step, the minor page faults per step (getrusage; the
@@ -38,7 +43,8 @@ def child(args) -> None:
     sys.path.insert(0, HERE)
     import networks
 
-    out = {"settings": runtime.configure_malloc()}
+    out = {"settings": runtime.configure_malloc() + [t for t in os.environ.get("GLIBC_TUNABLES", "").split(":")
+                                                     if t]}
     for impl in args.impls.split(","):
         if impl == "torch":
             import torch
@@ -59,11 +65,20 @@ def child(args) -> None:
     print("RESULT " + json.dumps(out), flush=True)
 
 
+SETTING = "malloc"  # or "thp" (--setting)
+
+
 def _env(mode: str) -> dict:
+    from sgf_jax import runtime
+
     env = dict(os.environ)
     env.pop("SGF_JAX_MALLOC", None)
-    if mode == "on":
+    env.pop(runtime.THP_ENV, None)
+    env["GLIBC_TUNABLES"] = runtime.without_thp_tunable(env.get("GLIBC_TUNABLES", ""))
+    if mode == "on" and SETTING == "malloc":
         env["SGF_JAX_MALLOC"] = "1"
+    if mode == "on" and SETTING == "thp":
+        env.update(runtime.thp_environment(env))
     return env
 
 
@@ -75,7 +90,7 @@ def scripts(args) -> None:
             r = subprocess.run(cmd, env=_env(mode), capture_output=True, text=True)
             if r.returncode != 0:
                 sys.exit(f"{args.script} ({mode}) failed, rc {r.returncode}:\n{r.stdout}\n{r.stderr}")
-            print(f"  pair {i + 1} malloc {mode}:")
+            print(f"  pair {i + 1} {SETTING} {mode}:")
             for line in r.stdout.splitlines():
                 if re.search(args.grep, line):
                     print(f"    {line.strip()}")
@@ -92,8 +107,11 @@ def main(argv=None) -> None:
     p.add_argument("--pairs", type=int, default=4, help="off/on process pairs")
     p.add_argument("--script", help="run this benchmark command line (script and its arguments) instead")
     p.add_argument("--grep", default=".", help="with --script: print the output lines matching this regex")
+    p.add_argument("--setting", default="malloc", choices=("malloc", "thp"))
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    global SETTING
+    SETTING = args.setting
     if args.child:
         return child(args)
     if args.script:
@@ -105,7 +123,7 @@ def main(argv=None) -> None:
         except ImportError:
             print("torch not importable: skipping the PyTorch entry (pip install -e '.[bench]')")
             impls.remove("torch")
-    print(f"{args.net} grid {args.grid} batch {args.batch}, impls {','.join(impls)}; "
+    print(f"setting {SETTING}; {args.net} grid {args.grid} batch {args.batch}, impls {','.join(impls)}; "
           f"{args.pairs} pairs of processes x {args.reps} steps; load {os.getloadavg()[0]:.2f}", flush=True)
     results = {"off": [], "on": []}
     for i in range(args.pairs):
@@ -123,7 +141,7 @@ def main(argv=None) -> None:
             cells = "  ".join(f"{impl} {res[impl]['s']:.3f} s ({res[impl]['faults']:.0f} faults/step, "
                               f"setup {res[impl]['setup']:.1f} s)"
                               for impl in impls)
-            print(f"  pair {i + 1} malloc {mode:3s}: {cells}  peak RSS {res['maxrss_gib']:.2f} GiB"
+            print(f"  pair {i + 1} {SETTING} {mode:3s}: {cells}  peak RSS {res['maxrss_gib']:.2f} GiB"
                   f"  settings {res['settings'] or '-'}", flush=True)
     print("medians over processes (seconds per step; minor faults per step; peak RSS):")
     for impl in impls:

@@ -103,7 +103,13 @@ def main(argv=None) -> None:
                    help="Conv3D impls (xla = native baseline) and/or 'torch'")
     p.add_argument("--reps", type=int, default=3, help="timed steps per fast entry")
     p.add_argument("--xla-reps", type=int, default=1, help="timed steps of the native-XLA baseline")
+    p.add_argument("--thp", action="store_true",
+                   help="restart with glibc's transparent-huge-page tunable first (every entry, PyTorch's "
+                        "included, runs under it), as python -m sgf_jax.train does (sgf_jax/runtime.py)")
     args = p.parse_args(argv)
+    if args.thp:
+        from sgf_jax import runtime
+        runtime.reexec_with_thp()
     impls = args.impls.split(",")
     if "torch" in impls:
         try:
@@ -111,7 +117,7 @@ def main(argv=None) -> None:
         except ImportError:
             print("torch not importable: skipping the PyTorch peer (pip install -e '.[bench]')")
             impls.remove("torch")
-    print(f"jax {jax.__version__} backend {jax.default_backend()}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, {os.cpu_count()} CPUs, "
+    print(f"jax {jax.__version__} backend {jax.default_backend()}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}, {os.cpu_count()} CPUs, "
           f"load average {os.getloadavg()[0]:.2f} at start")
     rows = []
     for cfg in args.configs.split(","):

@@ -36,6 +36,16 @@ It is glibc-only (elsewhere it does nothing), must run before the first computat
 pool's arenas are created at its threads' first malloc; sgf_jax does it at import when
 SGF_JAX_MALLOC=1), and leaves alone any `MALLOC_*` variable the user set (glibc read those at
 start).
+
+**Transparent huge pages (the train entry point; SGF_JAX_THP=0 turns it off).** The other way to
+cut those page faults: glibc >= 2.35 asks the kernel for 2 MiB pages on the memory it maps when
+started with GLIBC_TUNABLES=glibc.malloc.hugetlb=1 (madvise(MADV_HUGEPAGE); Linux's
+transparent_hugepage mode 'madvise' or 'always'), so each fault maps 512 times more memory; the
+arenas stay as they are, so compiles do not slow down. A tunable is read only when a process
+starts, so `python -m sgf_jax.train` restarts itself with it at once (`reexec_with_thp()`:
+os.execve, same pid and arguments; not when the variable names the tunable already, not when
+JAX's backends run). PoseNet 88^3 step ~5% faster, faults per step ~7x fewer
+(benchmarks/malloc.py --setting thp; figures in benchmarks/README.md).
 """
 from __future__ import annotations
 
@@ -157,6 +167,58 @@ def _libc():
     except (OSError, AttributeError):
         return None
     return libc
+
+
+THP_ENV = "SGF_JAX_THP"
+THP_TUNABLE = "glibc.malloc.hugetlb"
+_OFF = ("0", "false", "off", "no")
+
+
+def without_thp_tunable(tunables: str) -> str:
+    """GLIBC_TUNABLES without its glibc.malloc.hugetlb entry."""
+    return ":".join(t for t in tunables.split(":") if t and not t.startswith(THP_TUNABLE + "="))
+
+
+def _thp_supported() -> bool:
+    """Linux with glibc >= 2.35 (the hugetlb tunable) and transparent huge pages not 'never'."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import platform
+    name, version = platform.libc_ver()
+    try:
+        if name != "glibc" or tuple(int(v) for v in version.split(".")[:2]) < (2, 35):
+            return False
+        mode = pathlib.Path("/sys/kernel/mm/transparent_hugepage/enabled").read_text()
+    except (OSError, ValueError):
+        return False
+    return "[always]" in mode or "[madvise]" in mode
+
+
+def thp_environment(env=None) -> dict:
+    """The environment entries that start a process with glibc's transparent-huge-page tunable
+    ({} where unsupported, or SGF_JAX_THP=0)."""
+    env = os.environ if env is None else env
+    if env.get(THP_ENV, "1").strip().lower() in _OFF or not _thp_supported():
+        return {}
+    rest = without_thp_tunable(env.get("GLIBC_TUNABLES", ""))
+    return {"GLIBC_TUNABLES": ":".join(t for t in (rest, THP_TUNABLE + "=1") if t)}
+
+
+def reexec_with_thp() -> None:
+    """Restart this process (same pid, interpreter and arguments) with glibc's transparent-huge-page
+    tunable, where it is supported and not named in GLIBC_TUNABLES yet (module docstring). Call it
+    first thing in an entry point; returns where it does nothing."""
+    if THP_TUNABLE in os.environ.get("GLIBC_TUNABLES", "") or _backends_started():
+        return
+    extra = thp_environment()
+    if not extra:
+        return
+    sys.stdout.flush()
+    sys.stderr.flush()
+    try:
+        os.execve(sys.executable, [sys.executable] + sys.orig_argv[1:], {**os.environ, **extra})
+    except OSError:  # no exec here (sandbox): carry on without
+        return
 
 
 def configure_malloc() -> list[str]:

@@ -51,4 +51,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from sgf_jax import runtime
+
+    runtime.reexec_with_thp()  # glibc's transparent huge pages: fewer page faults (runtime.py)
     sys.exit(main())

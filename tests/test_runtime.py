@@ -75,3 +75,48 @@ def test_malloc_keeps_large_buffers_mapped():
     # a variable the user set is left to glibc (read at start), the others still made
     mine, _ = _faults_per_call(MALLOC_ARENA_MAX="4", **{runtime.MALLOC_ENV: "1"})
     assert "MALLOC_ARENA_MAX" not in mine and "MALLOC_MMAP_MAX_=0" in mine
+
+
+THP = """
+import os, resource, sys
+print("start", os.getpid(), flush=True)
+from sgf_jax import runtime
+runtime.reexec_with_thp()
+import jax, jax.numpy as jnp
+f = jax.jit(lambda x: x * 2.0 + 1.0)
+x = jnp.ones((64, 2**18), jnp.float32)  # 64 MiB out: a fresh mmap per call with glibc's defaults
+f(x).block_until_ready()
+faults = []
+for _ in range(6):
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    f(x).block_until_ready()
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
+print("result", os.environ.get("GLIBC_TUNABLES", ""), min(faults), sys.argv[1:], sep="|")
+"""
+
+
+def test_entry_point_restarts_itself_with_transparent_huge_pages(tmp_path):
+    """reexec_with_thp (python -m sgf_jax.train calls it): the same process (pid) restarts with
+    glibc's hugetlb tunable and its arguments, once; the 64 MiB output then faults in 2 MiB pages
+    (a machine without free huge pages would fall back to 4 KiB ones); SGF_JAX_THP=0 keeps glibc's
+    defaults."""
+    if not runtime._thp_supported():
+        pytest.skip("needs Linux transparent huge pages and glibc >= 2.35")
+    script = tmp_path / "entry.py"
+    script.write_text(THP)
+
+    def run(**env):
+        e = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", runtime.THP_ENV)}
+        e.update(env)
+        out = subprocess.run([sys.executable, str(script), "--flag", "x"], env=e, capture_output=True, text=True,
+                             check=True).stdout.split("\n")
+        starts = [ln for ln in out if ln.startswith("start")]
+        _, tunables, faults, args = [ln for ln in out if ln.startswith("result|")][0].split("|")
+        return starts, tunables, int(faults), args
+
+    starts, tunables, faults_on, args = run()
+    assert len(starts) == 2 and starts[0] == starts[1]  # exec'd once, same pid
+    assert tunables == "glibc.malloc.hugetlb=1" and args == "['--flag', 'x']"
+    starts, tunables, faults_off, _ = run(**{runtime.THP_ENV: "0"})
+    assert len(starts) == 1 and tunables == ""
+    assert faults_off > 10_000 > 4_000 > faults_on  # 16,384 pages of 4 KiB; 32 of 2 MiB
