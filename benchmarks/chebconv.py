@@ -17,6 +17,7 @@ Ratios are against segment_sum and dense measured in the same run; the forms are
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -60,7 +61,12 @@ def main():
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--features", type=int, default=128)
     ap.add_argument("--forms", default="dense,segment_sum,sorted_segment,gather,cpu_kernel")
+    ap.add_argument("--thp", action="store_true",
+                    help="restart with glibc's transparent-huge-page tunable first, as python -m sgf_jax.train does")
     args = ap.parse_args()
+    if args.thp:
+        from sgf_jax import runtime
+        runtime.reexec_with_thp()
 
     from sgf_jax.models import graph_ops
     from sgf_jax.models.graformer import ChebConv
@@ -68,7 +74,8 @@ def main():
     graph, what = _graph()
     tables = graph_ops.tables_of(graph)
     n, f, b = graph.num_nodes, args.features, args.batch
-    print(f"jax {jax.__version__} backend {jax.default_backend()} ({jax.devices()[0].device_kind}); "
+    print(f"jax {jax.__version__} backend {jax.default_backend()} ({jax.devices()[0].device_kind}), "
+          f"GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}; "
           f"graph: {what} + icosphere 4 -> N={n}, E={len(graph.senders)}, max in-degree "
           f"{tables.fwd_src.shape[1]}; F={f}, batch {b}, K=2; median of {args.reps}")
     x = jax.random.normal(jax.random.PRNGKey(0), (b, n, f), jnp.float32)

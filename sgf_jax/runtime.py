@@ -1,6 +1,8 @@
-"""Process settings for XLA:CPU, applied when sgf_jax is imported (before JAX starts its backends).
+"""Process settings for XLA:CPU, applied when sgf_jax is imported (before JAX starts its backends),
+and one an entry point makes by restarting itself.
 
-Two of them: the CPU library flags and glibc's malloc settings.
+Three of them: the CPU library flags, glibc's malloc settings (opt-in), and glibc's transparent
+huge pages (the train entry point).
 
 **XLA flags.**
 
@@ -44,8 +46,9 @@ transparent_hugepage mode 'madvise' or 'always'), so each fault maps 512 times m
 arenas stay as they are, so compiles do not slow down. A tunable is read only when a process
 starts, so `python -m sgf_jax.train` restarts itself with it at once (`reexec_with_thp()`:
 os.execve, same pid and arguments; not when the variable names the tunable already, not when
-JAX's backends run). PoseNet 88^3 step ~5% faster, faults per step ~7x fewer
-(benchmarks/malloc.py --setting thp; figures in benchmarks/README.md).
+JAX's backends run). The PoseNet 88^3 train step: 1.10x faster, 115,600 -> ~570 page faults per
+step, compile time unchanged (benchmarks/malloc.py --setting thp: alternating processes; figures
+in benchmarks/README.md). PyTorch in the same processes did not gain (0.91x there).
 """
 from __future__ import annotations
 
