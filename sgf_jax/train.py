@@ -4,7 +4,9 @@
 Parses flags and calls ``sgf_jax.training.loop.train_and_evaluate(config, workdir)``. Without
 arguments: the synthetic tiny config (configs/synth.py:tiny) in ./workdir/synth_tiny. A workdir
 holding checkpoints resumes by itself. Several hosts: jax.distributed starts from the explicit
-flags, or by itself under SLURM (see launch/).
+flags, or by itself under SLURM (see launch/). On Linux with glibc >= 2.35 the process first
+restarts itself (same pid and arguments) with glibc's transparent-huge-page tunable, which spares
+XLA:CPU's per-step buffers most of their page faults (sgf_jax/runtime.py; SGF_JAX_THP=0: not).
 """
 
 from __future__ import annotations
