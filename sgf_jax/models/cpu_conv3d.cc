@@ -1,20 +1,24 @@
 // The project's C++ kernels for XLA:CPU, called through the XLA FFI (sgf_jax/models/cpu_kernels.py):
-// a direct 3D convolution and its kernel gradient, and BatchNorm's per-channel statistics (at the
-// end of this file).
+// a direct 3D convolution and its kernel gradient, BatchNorm's per-channel statistics, and the
+// GraFormers' Chebyshev graph convolution (its basis, its Clenshaw sum, the whole layer with its
+// projections, and the layer's kernel gradient; the last sections of this file, which reuse the
+// convolution's micro-kernel for the projections; tests: tests/models/test_graph_ops.py, timings:
+// benchmarks/chebconv.py).
 //
 // XLA's CPU backend has no fast 3D convolution (issue 8) and its 2D convolution and GEMM kernels
 // run the voxel CNNs' layers at about half of what this CPU can do. The two convolution kernels
 // compute the stride-1 "VALID" cross-correlation of a pre-padded channel-last input and its kernel
-// gradient (skipping the taps of the rows the caller says are padding); the input gradient is the forward kernel applied to the padded output gradient with
-// the flipped, transposed kernel (done in JAX). float32 only.
+// gradient (skipping the taps of the rows the caller says are padding); the input gradient is the
+// forward kernel applied to the padded output gradient with the flipped, transposed kernel (done in
+// JAX). float32 only.
 //
 //   conv  : y[b, x, y, z, o] = sum_{i,j,k,c} xp[b, x+i, y+j, z+k, c] * w[i, j, k, c, o]
 //   wgrad : dw[i, j, k, c, o] = sum_{b,x,y,z} xp[b, x+i, y+j, z+k, c] * g[b, x, y, z, o]
 //
 // Both loop over output rows (b, x, y), in chunks shared out over XLA's intra-op thread pool.
 // For one row and one (i, j), the taps (k, c) form one contiguous index t = k * C + c in both the
-// input row (offset z * C) and the kernel (row t), so the inner loops are a register-blocked GEMM micro-kernel: RZ output
-// positions x NV vectors of output channels held in registers (conv), or RT taps x NV vectors
+// input row (offset z * C) and the kernel (row t), so the inner loops are a register-blocked GEMM
+// micro-kernel: RZ output positions x NV vectors of output channels held in registers (conv), or RT taps x NV vectors
 // (wgrad). The vector width follows the target (-march=native): 16 floats with AVX-512, 8 with AVX.
 // The output-channel axis of w is padded to a multiple of the vector width by the caller (the
 // kernel gradient pads its own). Tests: tests/models/test_conv3d.py; timings: benchmarks/conv3d.py.
@@ -481,7 +485,8 @@ ffi::Error WgradImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Buffer
 // each the other's transpose: the gradient of `basis` over A is `sum` over A^T, and vice versa
 // (the caller passes A^T's CSR). K propagations either way, each one pass over the rows:
 //   dst[i] = alpha * (s[i] - sum_e val[e] * s[col[e]]) + beta * p[i] + q[i]
-// whose neighbour rows s[col[e]] are F contiguous floats (mesh neighbours are close in memory).
+// whose neighbour rows s[col[e]] are F contiguous floats each (read from cache: one item's features
+// at F = 128 and N = 3342 are 1.7 MB).
 // Work is shared out by batch item (each runs its K steps alone: no synchronisation) when the
 // items divide evenly among the workers, else step by step over node rows.
 
@@ -562,7 +567,8 @@ void run_steps(ffi::ThreadPool* pool, int64_t M, int64_t N, int64_t steps, int64
 void cheb_basis(ffi::ThreadPool* pool, const Csr& a, const float* v, float* out, int64_t M, int64_t F,
                 int64_t K) {
   const int64_t N = a.n, W = (K + 1) * F;
-  run_steps(pool, M, N, K + 1, F * (1 + a.ptr[N] / std::max<int64_t>(N, 1)), [&](int64_t k, int64_t m, int64_t i0, int64_t i1, bool, int) {
+  const int64_t nnz = 1 + a.ptr[N] / std::max<int64_t>(N, 1);  // per row, for the work estimate
+  run_steps(pool, M, N, K + 1, F * nnz, [&](int64_t k, int64_t m, int64_t i0, int64_t i1, bool, int) {
     const float* vm = v + m * N * F;
     float* om = out + m * N * W;
     if (k == 0) {
@@ -591,7 +597,8 @@ void cheb_sum(ffi::ThreadPool* pool, const Csr& a, const float* y, float* out, f
     if (j == K) return {const_cast<float*>(y) + m * N * W + K * F, W};
     return {scratch + ((K - 1 - j) % 2) * MNF + m * N * F, F};
   };
-  run_steps(pool, M, N, K, F * (1 + a.ptr[N] / std::max<int64_t>(N, 1)), [&](int64_t step, int64_t m, int64_t i0, int64_t i1, bool, int) {
+  const int64_t nnz = 1 + a.ptr[N] / std::max<int64_t>(N, 1);
+  run_steps(pool, M, N, K, F * nnz, [&](int64_t step, int64_t m, int64_t i0, int64_t i1, bool, int) {
     const int64_t k = K - 1 - step;  // b_k from b_{k+1} (and b_{k+2}); k = 0 writes out
     const float* yk = y + m * N * W + k * F;
     auto [s, ss] = b(k + 1, m);
@@ -613,13 +620,15 @@ void cheb_sum(ffi::ThreadPool* pool, const Csr& a, const float* y, float* out, f
 // bias (O,) -> out (M, N, O). The projections run through the convolution's register-blocked
 // micro-kernel (a 1^3 convolution over a block of rows) on blocks of kLayerRows rows held in
 // cache, so neither the (M, N, (K + 1) F) basis nor the projected features are ever written out:
-//   basis first (F <= O):   T_1 .. T_{K-1} of v in scratch (K - 1 passes), then per row block
-//                           [v | T_1 | .. | T_K] (T_K computed there) @ [W_0; ..; W_K]
+//   basis first (F <= O):   T_1 .. T_{K-1} of v first (K - 1 passes, basis_blocks), then per row
+//                           block [v | T_1 | .. | T_K] (T_K computed there) @ [W_0; ..; W_K]
 //   project first (F > O):  Clenshaw on O features, y_k = v W_k computed per row block:
 //                           b_K = y_K, b_k = y_k + 2 L b_{k+1} - b_{k+2}, out = y_0 + L b_1 - b_2
-//                           (b_j in scratch buffer (K - j) % 2, written over b_{j+2}).
-// Both compute the same function (K = 0 always projects first); the caller picks the one whose
-// propagations run on fewer features. The input gradient is this layer again over A^T with the transposed W_k, bias 0.
+//                           (b_j in buffer (K - j) % 2, written over b_{j+2}).
+// The intermediate terms of one item live in this thread's buffer when the thread runs the whole
+// item (it stays in cache), else in the caller's scratch. Both orders compute the same function
+// (K = 0 always projects first); the caller picks the one whose propagations run on fewer
+// features. The input gradient is this layer again over A^T with the transposed W_k, bias 0.
 constexpr int64_t kLayerRows = 32;
 
 // out rows (n, O) = rows (n, C) @ w (C, OP)
