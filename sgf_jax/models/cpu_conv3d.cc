@@ -542,25 +542,48 @@ void lap_rows(const Csr& a, const float* s, int64_t ss, const float* p, int64_t 
   }
 }
 
-// Runs step(k, m, i0, i1, whole, worker) for k = 0 .. steps - 1 (in order: step k reads what step
-// k - 1 wrote for the same item m, at any row) for every item m of M, rows [0, N). whole: this
-// thread runs all the steps of item m, one after the other (so they may share thread-local
-// buffers); worker < max_workers(), used by one thread at a time.
-template <typename Step>
-void run_steps(ffi::ThreadPool* pool, int64_t M, int64_t N, int64_t steps, int64_t work_per_row, Step step) {
+// How run_steps shares out M items of N rows: by whole items (each thread runs all the steps of
+// its items: no synchronisation) when they divide evenly among the workers, else step by step in
+// chunks of `grain` node rows.
+struct StepPlan {
+  int workers;
+  bool by_item;
+  int64_t grain;
+  int64_t slots;  // the distinct `slot` values run_steps passes
+};
+
+StepPlan plan_steps(int64_t M, int64_t N, int64_t steps, int64_t work_per_row) {
   const int64_t total = M * N * steps * work_per_row;
   const int workers = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(max_workers(), total / 200000)));
-  if (workers == 1 || M % workers == 0 || M >= 4 * workers) {
-    parallel_for(pool, M, 1, workers, [&](int64_t m0, int64_t m1, int id) {
+  if (workers == 1 || M % workers == 0 || M >= 4 * workers) return {workers, true, N, std::max<int64_t>(M, 1)};
+  const int64_t grain = std::max<int64_t>(16, N / (8 * workers));
+  return {workers, false, grain, (N + grain - 1) / grain};
+}
+
+// Runs step(k, m, i0, i1, whole, slot) for k = 0 .. steps - 1 (in order: step k reads what step
+// k - 1 wrote for the same item m, at any row) for every item m of M, rows [0, N). whole: this
+// thread runs all the steps of item m, one after the other (so they may share thread-local
+// buffers). slot < plan.slots names the share of the work, the same in every run whichever
+// thread takes it (item m, or the chunk of rows): partial sums kept per slot and added up in slot
+// order are deterministic. Calls with one slot never run at the same time.
+template <typename Step>
+void run_steps(ffi::ThreadPool* pool, const StepPlan& plan, int64_t M, int64_t N, int64_t steps, Step step) {
+  if (plan.by_item) {
+    parallel_for(pool, M, 1, plan.workers, [&](int64_t m0, int64_t m1, int) {
       for (int64_t m = m0; m < m1; ++m)
-        for (int64_t k = 0; k < steps; ++k) step(k, m, 0, N, true, id);
+        for (int64_t k = 0; k < steps; ++k) step(k, m, 0, N, true, m);
     });
     return;
   }
-  const int64_t grain = std::max<int64_t>(16, N / (8 * workers));
   for (int64_t m = 0; m < M; ++m)
     for (int64_t k = 0; k < steps; ++k)
-      parallel_for(pool, N, grain, workers, [&](int64_t i0, int64_t i1, int id) { step(k, m, i0, i1, false, id); });
+      parallel_for(pool, N, plan.grain, plan.workers,
+                   [&](int64_t i0, int64_t i1, int) { step(k, m, i0, i1, false, i0 / plan.grain); });
+}
+
+template <typename Step>
+void run_steps(ffi::ThreadPool* pool, int64_t M, int64_t N, int64_t steps, int64_t work_per_row, Step step) {
+  run_steps(pool, plan_steps(M, N, steps, work_per_row), M, N, steps, step);
 }
 
 // v (M, N, F) -> out (M, N, (K + 1) F) = [T_0(L) v, ..., T_K(L) v] along the last axis.
@@ -568,7 +591,7 @@ void cheb_basis(ffi::ThreadPool* pool, const Csr& a, const float* v, float* out,
                 int64_t K) {
   const int64_t N = a.n, W = (K + 1) * F;
   const int64_t nnz = 1 + a.ptr[N] / std::max<int64_t>(N, 1);  // per row, for the work estimate
-  run_steps(pool, M, N, K + 1, F * nnz, [&](int64_t k, int64_t m, int64_t i0, int64_t i1, bool, int) {
+  run_steps(pool, M, N, K + 1, F * nnz, [&](int64_t k, int64_t m, int64_t i0, int64_t i1, bool, int64_t) {
     const float* vm = v + m * N * F;
     float* om = out + m * N * W;
     if (k == 0) {
@@ -598,7 +621,7 @@ void cheb_sum(ffi::ThreadPool* pool, const Csr& a, const float* y, float* out, f
     return {scratch + ((K - 1 - j) % 2) * MNF + m * N * F, F};
   };
   const int64_t nnz = 1 + a.ptr[N] / std::max<int64_t>(N, 1);
-  run_steps(pool, M, N, K, F * nnz, [&](int64_t step, int64_t m, int64_t i0, int64_t i1, bool, int) {
+  run_steps(pool, M, N, K, F * nnz, [&](int64_t step, int64_t m, int64_t i0, int64_t i1, bool, int64_t) {
     const int64_t k = K - 1 - step;  // b_k from b_{k+1} (and b_{k+2}); k = 0 writes out
     const float* yk = y + m * N * W + k * F;
     auto [s, ss] = b(k + 1, m);
@@ -657,16 +680,21 @@ float* item_buffer(int64_t floats) {
 }
 
 // For every item m of v (M, N, F) and every block of at most `rows` node rows [r0, r0 + n):
-// on_block(m, r0, n, block, worker) with block the rows of the basis [v | T_1 v | .. | T_K v]
+// on_block(m, r0, n, block, slot) (slot: run_steps') with block the rows of the basis [v | T_1 v | .. | T_K v]
 // (n x (K + 1) F, in this thread's buffer; T_K computed there, T_1 .. T_{K-1} first, over all
 // rows, in this thread's item buffer when it runs the whole item, else in scratch (M, N, (K - 1) F)).
-template <typename OnBlock>
-void basis_blocks(ffi::ThreadPool* pool, const Csr& a, const float* v, float* scratch, int64_t M, int64_t F,
-                  int64_t K, int64_t rows, int64_t block_work_per_row, OnBlock on_block) {
+StepPlan plan_basis_blocks(const Csr& a, int64_t M, int64_t F, int64_t K, int64_t block_work_per_row) {
   const int64_t N = a.n, nnz = 1 + a.ptr[N] / std::max<int64_t>(N, 1);
+  return plan_steps(M, N, std::max<int64_t>(K, 1), F * nnz + block_work_per_row);
+}
+
+template <typename OnBlock>
+void basis_blocks(ffi::ThreadPool* pool, const StepPlan& plan, const Csr& a, const float* v, float* scratch,
+                  int64_t M, int64_t F, int64_t K, int64_t rows, OnBlock on_block) {
+  const int64_t N = a.n;
   const int64_t W = (K + 1) * F, SW = std::max<int64_t>(K - 1, 0) * F;  // basis row, scratch row
-  run_steps(pool, M, N, std::max<int64_t>(K, 1), F * nnz + block_work_per_row,
-            [&](int64_t step, int64_t m, int64_t i0, int64_t i1, bool whole, int worker) {
+  run_steps(pool, plan, M, N, std::max<int64_t>(K, 1),
+            [&](int64_t step, int64_t m, int64_t i0, int64_t i1, bool whole, int64_t slot) {
     float* tm = whole ? item_buffer(N * SW) : scratch + m * N * SW;
     auto t = [&](int64_t j) -> std::pair<const float*, int64_t> {  // T_j: pointer, row stride
       if (j == 0) return {v + m * N * F, F};
@@ -685,7 +713,7 @@ void basis_blocks(ffi::ThreadPool* pool, const Csr& a, const float* v, float* sc
     for (int64_t r0 = i0; r0 < i1; r0 += rows) {
       const int64_t r1 = std::min(i1, r0 + rows), n = r1 - r0;
       if (K == 0) {  // the basis is v itself
-        on_block(m, r0, n, v + (m * N + r0) * F, worker);
+        on_block(m, r0, n, v + (m * N + r0) * F, slot);
         continue;
       }
       for (int64_t jj = 0; jj < K; ++jj) {
@@ -697,7 +725,7 @@ void basis_blocks(ffi::ThreadPool* pool, const Csr& a, const float* v, float* sc
       int64_t ps = 0;
       if (K >= 2) std::tie(p, ps) = t(K - 2);
       lap_rows(a, s, ss, p, ps, -1.f, nullptr, 0, K == 1 ? 1.f : 2.f, block + K * F, W, F, r0, r1);
-      on_block(m, r0, n, block, worker);
+      on_block(m, r0, n, block, slot);
     }
   });
 }
@@ -708,8 +736,8 @@ void cheb_layer(ffi::ThreadPool* pool, const Csr& a, const float* v, const float
   const int64_t N = a.n, nnz = 1 + a.ptr[N] / std::max<int64_t>(N, 1);
   if (!project_first && K >= 1) {
     const int64_t W = (K + 1) * F;
-    basis_blocks(pool, a, v, scratch, M, F, K, kLayerRows, W * OP / 8,
-                 [&](int64_t m, int64_t r0, int64_t n, const float* block, int) {
+    basis_blocks(pool, plan_basis_blocks(a, M, F, K, W * OP / 8), a, v, scratch, M, F, K, kLayerRows,
+                 [&](int64_t m, int64_t r0, int64_t n, const float* block, int64_t) {
       float* o = out + (m * N + r0) * O;
       project_rows(block, n, W, w, O, OP, o);
       add_bias(o, n, O, bias);
@@ -717,7 +745,7 @@ void cheb_layer(ffi::ThreadPool* pool, const Csr& a, const float* v, const float
     return;
   }
   const int64_t MNO = M * N * O;
-  run_steps(pool, M, N, K + 1, F * OP / 8 + O * nnz, [&](int64_t step, int64_t m, int64_t i0, int64_t i1, bool whole, int) {
+  run_steps(pool, M, N, K + 1, F * OP / 8 + O * nnz, [&](int64_t step, int64_t m, int64_t i0, int64_t i1, bool whole, int64_t) {
     // b_j of item m (rows of O): this thread's buffers when it runs the whole item, else scratch
     float* bm = whole ? item_buffer(std::min<int64_t>(K, 2) * N * O) : nullptr;
     auto b = [&](int64_t j, int64_t m) {
@@ -746,8 +774,9 @@ void cheb_layer(ffi::ThreadPool* pool, const Csr& a, const float* v, const float
 // u (M, N, F), g (M, N, O) -> dw ((K + 1) F, O) = sum_{m, i} basis(u)[m, i, :]^T g[m, i, :], the
 // basis built block by block in cache as in the forward (not written out). With u = the layer's
 // input and A, dw is the gradient of its kernel (K + 1, F, O); with u = the output gradient and
-// A^T (and g = the input), the transposed one. Each worker sums into its own (C, OP) accumulator
-// (RT taps x NV vectors in registers over a block's rows), added up at the end.
+// A^T (and g = the input), the transposed one. Each share of the work (an item, or a chunk of
+// rows: run_steps' slots) sums into its own (C, OP) accumulator (RT taps x NV vectors in
+// registers over a block's rows); they are added up in a fixed order at the end (deterministic).
 constexpr int64_t kWgradBlockRows = 64;
 
 template <int RT, int NV>
@@ -783,20 +812,21 @@ void tn_rows(const float* u, int64_t us, int64_t C, const float* g, int64_t n, f
 
 void cheb_wgrad(ffi::ThreadPool* pool, const Csr& a, const float* u, const float* g, float* dw, float* scratch,
                 int64_t M, int64_t F, int64_t O, int64_t K) {
-  const int64_t C = (K + 1) * F, OP = (O + VW - 1) / VW * VW, workers = max_workers();
-  std::vector<float> acc(static_cast<size_t>(workers * C * OP), 0.f);
-  basis_blocks(pool, a, u, scratch, M, F, K, kWgradBlockRows, C * OP / 8,
-               [&](int64_t m, int64_t r0, int64_t n, const float* block, int worker) {
+  const int64_t C = (K + 1) * F, OP = (O + VW - 1) / VW * VW;
+  const StepPlan plan = plan_basis_blocks(a, M, F, K, C * OP / 8);
+  std::vector<float> acc(static_cast<size_t>(plan.slots * C * OP), 0.f);  // one partial sum per slot
+  basis_blocks(pool, plan, a, u, scratch, M, F, K, kWgradBlockRows,
+               [&](int64_t m, int64_t r0, int64_t n, const float* block, int64_t slot) {
     static thread_local std::vector<float> gp;  // the block's g rows, padded to OP
     gp.assign(static_cast<size_t>(n * OP), 0.f);
     for (int64_t i = 0; i < n; ++i) std::memcpy(gp.data() + i * OP, g + (m * a.n + r0 + i) * O, O * sizeof(float));
-    tn_rows(block, C, C, gp.data(), n, acc.data() + worker * C * OP, OP);
+    tn_rows(block, C, C, gp.data(), n, acc.data() + slot * C * OP, OP);
   });
-  for (int64_t c = 0; c < C; ++c)
-    for (int64_t o = 0; o < O; ++o) {
-      float sum = 0.f;
-      for (int64_t w = 0; w < workers; ++w) sum += acc[(w * C + c) * OP + o];
-      dw[c * O + o] = sum;
+  for (int64_t c = 0; c < C; ++c) std::memcpy(dw + c * O, acc.data() + c * OP, O * sizeof(float));
+  for (int64_t w = 1; w < plan.slots; ++w)  // in slot order: the same sum in every run
+    for (int64_t c = 0; c < C; ++c) {
+      const float* part = acc.data() + (w * C + c) * OP;
+      for (int64_t o = 0; o < O; ++o) dw[c * O + o] += part[o];
     }
 }
 

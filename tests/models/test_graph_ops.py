@@ -170,6 +170,9 @@ def test_kernel_layer_equals_dense_reference_and_gather(k, batch, f, o):
 
     res = run(x, kern, bias)
     np.testing.assert_allclose(res["cpu_kernel"][0], ref, rtol=1e-4, atol=1e-4)
+    # the kernel gradient's partial sums are added in a fixed order: bitwise the same every run
+    for a, b in zip(res["cpu_kernel"][1], run(x, kern, bias)["cpu_kernel"][1]):
+        np.testing.assert_array_equal(a, b)
     for a, b in zip(res["cpu_kernel"][1], res["gather"][1]):  # input, kernel and bias gradients
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * np.abs(b).max())
     # the input gradient against the dense reference: sum_j T_j(L)^T cos(out) W_j^T
