@@ -271,47 +271,53 @@ void conv_wgrad(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, cons
   const int64_t wsize = s.kx * s.ky * T * s.OP;
   const int workers = static_cast<int>(
       std::max<int64_t>(1, std::min<int64_t>(max_workers(), (rows + kWgradRows - 1) / kWgradRows)));
-  // one partial sum (padded channels) and one padded gradient chunk per worker
+  // The rows in one fixed share per worker (a multiple of kWgradRows rows each), each share with
+  // its own partial sum (padded channels) and padded gradient chunk, the partials added in share
+  // order: the same sums in every run, whichever thread takes which share.
+  const int64_t per = ((rows + workers - 1) / workers + kWgradRows - 1) / kWgradRows * kWgradRows;
+  const int64_t shares = (rows + per - 1) / per;
   std::vector<Floats> part, gbuf;
-  for (int t = 0; t < workers; ++t) {
+  for (int64_t t = 0; t < shares; ++t) {
     part.push_back(aligned_floats(wsize));
     std::memset(part.back().get(), 0, wsize * 4);
     gbuf.push_back(aligned_floats(kWgradRows * s.Zo * s.OP));
     std::memset(gbuf.back().get(), 0, kWgradRows * s.Zo * s.OP * 4);
   }
-  parallel_for(pool, rows, kWgradRows, workers, [&](int64_t r0, int64_t r1, int id) {
-    float* acc = part[id].get();
-    float* gc = gbuf[id].get();
-    const int64_t n = r1 - r0;
-    for (int64_t k = 0; k < n; ++k)
-      for (int64_t z = 0; z < s.Zo; ++z)
-        std::memcpy(gc + (k * s.Zo + z) * s.OP, g + ((r0 + k) * s.Zo + z) * s.O, s.O * 4);
-    const float* xrows[kWgradRows];
-    const float* grows[kWgradRows];
-    for (int64_t i = 0; i < s.kx; ++i) {
-      for (int64_t j = 0; j < s.ky; ++j) {
-        int64_t m = 0;  // the chunk's rows whose input row for this (i, j) is not padding
-        for (int64_t k = 0; k < n; ++k) {
-          const int64_t row = r0 + k, yy = row % s.Yo, x = (row / s.Yo) % s.Xo, b = row / (s.Yo * s.Xo);
-          if (x + i < s.x_lo || x + i >= s.x_hi || yy + j < s.y_lo || yy + j >= s.y_hi) continue;
-          xrows[m] = xp + (((b * s.Xp + x + i) * s.Yp + yy + j) * s.Zp) * s.C;
-          grows[m++] = gc + k * s.Zo * s.OP;
-        }
-        if (m == 0) continue;
-        float* dij = acc + (i * s.ky + j) * T * s.OP;
-        vector_groups(s.OP / VW, [&](auto nv, int64_t v0) {
-          balanced_blocks(T, WgradBlocks<nv()>::kMost, [&](int64_t t0, int64_t nb) {
-            WgradBlocks<nv()>::table[nb - 1](s, xrows, grows, m, dij, t0, v0);
+  parallel_for(pool, rows, per, workers, [&](int64_t s0, int64_t s1, int) {
+    float* acc = part[s0 / per].get();
+    float* gc = gbuf[s0 / per].get();
+    for (int64_t r0 = s0; r0 < s1; r0 += kWgradRows) {
+      const int64_t r1 = std::min(s1, r0 + kWgradRows), n = r1 - r0;
+      for (int64_t k = 0; k < n; ++k)
+        for (int64_t z = 0; z < s.Zo; ++z)
+          std::memcpy(gc + (k * s.Zo + z) * s.OP, g + ((r0 + k) * s.Zo + z) * s.O, s.O * 4);
+      const float* xrows[kWgradRows];
+      const float* grows[kWgradRows];
+      for (int64_t i = 0; i < s.kx; ++i) {
+        for (int64_t j = 0; j < s.ky; ++j) {
+          int64_t m = 0;  // the chunk's rows whose input row for this (i, j) is not padding
+          for (int64_t k = 0; k < n; ++k) {
+            const int64_t row = r0 + k, yy = row % s.Yo, x = (row / s.Yo) % s.Xo, b = row / (s.Yo * s.Xo);
+            if (x + i < s.x_lo || x + i >= s.x_hi || yy + j < s.y_lo || yy + j >= s.y_hi) continue;
+            xrows[m] = xp + (((b * s.Xp + x + i) * s.Yp + yy + j) * s.Zp) * s.C;
+            grows[m++] = gc + k * s.Zo * s.OP;
+          }
+          if (m == 0) continue;
+          float* dij = acc + (i * s.ky + j) * T * s.OP;
+          vector_groups(s.OP / VW, [&](auto nv, int64_t v0) {
+            balanced_blocks(T, WgradBlocks<nv()>::kMost, [&](int64_t t0, int64_t nb) {
+              WgradBlocks<nv()>::table[nb - 1](s, xrows, grows, m, dij, t0, v0);
+            });
           });
-        });
+        }
       }
     }
   });
-  // dw (kx, ky, kz, C, O) from the padded partials (.., OP)
+  // dw (kx, ky, kz, C, O) from the padded partials (.., OP), in share order
   for (int64_t t = 0; t < s.kx * s.ky * T; ++t) {
     for (int64_t o = 0; o < s.O; ++o) {
       float sum = 0.f;
-      for (int p = 0; p < workers; ++p) sum += part[p][t * s.OP + o];
+      for (int64_t p = 0; p < shares; ++p) sum += part[p][t * s.OP + o];
       dw[t * s.O + o] = sum;
     }
   }
@@ -324,8 +330,8 @@ void conv_wgrad(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, cons
 // at 3-6 GB/s (benchmarks/batch_norm.py); these read the array once at memory speed.
 //   moments: s1[c] = sum_n v,          s2[c] = sum_n (v - s1[c] / N)^2,   v = x[n, c] + shift[c]
 //   dots:    s1[c] = sum_n g[n, c],    s2[c] = sum_n g[n, c] * v
-// Rows are summed in float over blocks of kStatRows, the block sums in double (per worker, then
-// over workers), so the result is as accurate as a pairwise sum. moments sums v - p and (v - p)^2
+// Rows are summed in float over blocks of kStatRows, the block sums in double (per chunk of rows,
+// then over the chunks in order: deterministic), so the result is as accurate as a pairwise sum. moments sums v - p and (v - p)^2
 // about a pivot p = the first row's v (near the mean for any real feature map), so the centred
 // second moment (sum (v - p)^2 - (sum (v - p))^2 / N, in double) has no E[v^2] - E[v]^2
 // cancellation when the mean is large against the spread.
@@ -341,10 +347,12 @@ void channel_stats(ffi::ThreadPool* pool, const float* x, const float* g, const 
     for (int64_t k = 0; k < c; ++k) adj[k] = shift[k] - (x[k] + shift[k]);
   const float* sh = adj.data();
   const int workers = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(max_workers(), n / 4096)));
-  std::vector<double> part(static_cast<size_t>(workers) * 2 * c, 0.0);
   const int64_t grain = std::max<int64_t>(kStatRows, (n / (8 * workers) + kStatRows - 1) / kStatRows * kStatRows);
-  parallel_for(pool, n, grain, workers, [&](int64_t r0, int64_t r1, int id) {
-    double* d1 = part.data() + static_cast<size_t>(id) * 2 * c;
+  // one partial per chunk of rows, added in chunk order: the same sums in every run
+  const int64_t chunks = std::max<int64_t>(1, (n + grain - 1) / grain);
+  std::vector<double> part(static_cast<size_t>(chunks) * 2 * c, 0.0);
+  parallel_for(pool, n, grain, workers, [&](int64_t r0, int64_t r1, int) {
+    double* d1 = part.data() + static_cast<size_t>(r0 / grain) * 2 * c;
     double* d2 = d1 + c;
     std::vector<float> buf(2 * c);
     float* a1 = buf.data();
@@ -376,7 +384,7 @@ void channel_stats(ffi::ThreadPool* pool, const float* x, const float* g, const 
   });
   for (int64_t k = 0; k < c; ++k) {
     double s1 = 0.0, s2 = 0.0;
-    for (int w = 0; w < workers; ++w) {
+    for (int64_t w = 0; w < chunks; ++w) {
       s1 += part[static_cast<size_t>(w) * 2 * c + k];
       s2 += part[static_cast<size_t>(w) * 2 * c + c + k];
     }

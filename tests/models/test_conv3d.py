@@ -223,3 +223,16 @@ def test_bad_input_is_named():
         c3.conv3d(jnp.ones((4, 4, 4, 2)), jnp.ones((3, 3, 3, 2, 1)))
     with pytest.raises(ValueError, match="kernel_size == strides"):
         c3.conv_transpose3d(jnp.ones((1, 2, 2, 2, 1)), jnp.ones((3, 3, 3, 1, 1)), 2)
+
+
+def test_direct_kernel_gradient_is_bitwise_reproducible():
+    """The C++ kernel gradient sums fixed shares of the rows (one per worker) in a fixed order:
+    the same bits in every run, whichever thread takes which share."""
+    _kernels_or_skip()
+    rng = np.random.default_rng(7)
+    x = jnp.asarray(rng.normal(size=(2, 12, 12, 12, 8)).astype(np.float32))  # 288 rows: 2 shares
+    k = jnp.asarray(rng.normal(size=(3, 3, 3, 8, 16)).astype(np.float32))
+    grad = jax.jit(jax.grad(lambda k: jnp.sum(jnp.sin(c3.conv3d(x, k, 1, "SAME", "direct")))))
+    first = np.asarray(grad(k))
+    for _ in range(3):
+        np.testing.assert_array_equal(np.asarray(grad(k)), first)

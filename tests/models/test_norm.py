@@ -223,3 +223,18 @@ def test_blocks_with_the_bias_in_the_batch_norm_equal_flax_layers(which):
         scale = max(float(jnp.max(jnp.abs(t))) for t in jax.tree.leaves(g2))  # round-off scale
         for a, b in zip(jax.tree.leaves((u1, g1)), jax.tree.leaves((u2, g2))):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=2e-5 + 1e-5 * scale)
+
+
+def test_statistics_kernels_are_bitwise_reproducible():
+    """The statistics kernels add their per-chunk partial sums in chunk order: the same bits in
+    every run, whichever thread takes which chunk."""
+    _kernels_or_skip()
+    rng = np.random.default_rng(8)
+    x = jnp.asarray(rng.normal(3.0, 2.0, size=(2, 16, 16, 16, 16)).astype(np.float32))  # 8192 rows
+    g = jnp.asarray(rng.normal(size=x.shape).astype(np.float32))
+    shift = jnp.asarray(rng.normal(size=(16,)).astype(np.float32))
+    stats = jax.jit(lambda x, g, s: (norm._moments(x, s), norm._dots(g, x, s)))
+    first = jax.tree.map(np.asarray, stats(x, g, shift))
+    for _ in range(3):
+        for a, b in zip(jax.tree.leaves(stats(x, g, shift)), jax.tree.leaves(first)):
+            np.testing.assert_array_equal(np.asarray(a), b)
