@@ -271,10 +271,12 @@ void conv_wgrad(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, cons
   const int64_t wsize = s.kx * s.ky * T * s.OP;
   const int workers = static_cast<int>(
       std::max<int64_t>(1, std::min<int64_t>(max_workers(), (rows + kWgradRows - 1) / kWgradRows)));
-  // The rows in one fixed share per worker (a multiple of kWgradRows rows each), each share with
+  // The rows in fixed shares (a multiple of kWgradRows rows each; several per worker, claimed as
+  // threads come free, for balance, as far as their partials stay within ~16 MB), each share with
   // its own partial sum (padded channels) and padded gradient chunk, the partials added in share
   // order: the same sums in every run, whichever thread takes which share.
-  const int64_t per = ((rows + workers - 1) / workers + kWgradRows - 1) / kWgradRows * kWgradRows;
+  const int64_t target = std::max<int64_t>(workers, std::min<int64_t>(4 * workers, (int64_t{4} << 20) / wsize));
+  const int64_t per = ((rows + target - 1) / target + kWgradRows - 1) / kWgradRows * kWgradRows;
   const int64_t shares = (rows + per - 1) / per;
   std::vector<Floats> part, gbuf;
   for (int64_t t = 0; t < shares; ++t) {
