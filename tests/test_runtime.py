@@ -39,9 +39,9 @@ def test_probe_rejects_an_unknown_flag():
     assert not runtime.probe(("--xla_this_flag_does_not_exist=1",), timeout=120)
 
 
-FAULTS = """
-import resource, sgf_jax, jax, jax.numpy as jnp
-from sgf_jax import runtime
+# the fewest minor page faults of one call making a 64 MiB output -> `faults`
+MEASURE = """
+import resource, jax, jax.numpy as jnp
 f = jax.jit(lambda x: x * 2.0 + 1.0)
 x = jnp.ones((64, 2**18), jnp.float32)  # 64 MiB in and out: above glibc's largest mmap threshold
 for _ in range(12):  # the heap grows to its working size over the first calls
@@ -51,7 +51,14 @@ for _ in range(6):
     f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     f(x).block_until_ready()
     faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
-print(runtime.configure_malloc(), min(faults))
+faults = min(faults)
+"""
+
+FAULTS = """
+import sgf_jax
+from sgf_jax import runtime
+""" + MEASURE + """
+print(runtime.configure_malloc(), faults)
 """
 
 
@@ -78,20 +85,12 @@ def test_malloc_keeps_large_buffers_mapped():
 
 
 THP = """
-import os, resource, sys
+import os, sys
 print("start", os.getpid(), flush=True)
 from sgf_jax import runtime
 runtime.reexec_with_thp()
-import jax, jax.numpy as jnp
-f = jax.jit(lambda x: x * 2.0 + 1.0)
-x = jnp.ones((64, 2**18), jnp.float32)  # 64 MiB out: a fresh mmap per call with glibc's defaults
-f(x).block_until_ready()
-faults = []
-for _ in range(6):
-    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    f(x).block_until_ready()
-    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
-print("result", os.environ.get("GLIBC_TUNABLES", ""), min(faults), sys.argv[1:], sep="|")
+""" + MEASURE + """
+print("result", os.environ.get("GLIBC_TUNABLES", ""), faults, sys.argv[1:], sep="|")
 """
 
 
