@@ -17,13 +17,14 @@ A_hat = D^-1/2 (A + I) D^-1/2. Every form computes the same y = A x; they differ
 'auto' picks 'gather' (fastest XLA form on CPU in benchmarks/chebconv.py).
 
 The GraFormers' ChebConv needs the Chebyshev terms T_k(L) X (L = I - A) or their Clenshaw sum,
-not single propagations: `chebyshev_basis` and `chebyshev_sum` compose them from `propagate` in
-any form above, or, with impl 'cpu_kernel' ('auto' where it can: float32 on one CPU device, static
-edge weights, outside conv3d.portable()), run each as one C++ kernel (cpu_conv3d.cc, through the
-XLA FFI) over A's CSR rows: every term one pass at close to memory speed, written straight into
-the concatenated basis, no gather copies, no concatenation. The two are each other's transpose,
-so each one's gradient is the other over A^T. With traced (learned) weights they compose from
-'gather'.
+not single propagations: `chebyshev_layer` (the whole layer, sum_k T_k(L) X W_k + b),
+`chebyshev_basis` and `chebyshev_sum` compose them from `propagate` in any form above, or, with
+impl 'cpu_kernel' ('auto' where it can: float32 on one CPU device, static edge weights, outside
+conv3d.portable()), run each as one C++ kernel (cpu_conv3d.cc, through the XLA FFI) over A's CSR
+rows: every term one pass from cache; the layer kernel also does the projections, block by block,
+so the (B, N, (K + 1) F) basis is never written. Basis and sum are each other's transpose, so each
+one's gradient is the other over A^T; the layer's input gradient is the layer over A^T. With
+traced (learned) weights they compose from 'gather'.
 
 Feature layout: x is (B, N, F) (batch, node, feature); the node axis is axis 1.
 """
