@@ -62,6 +62,7 @@ import sys
 
 CPU_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=",)
 ENV = "SGF_JAX_XLA_CPU_FLAGS"
+_OFF = ("0", "false", "off", "no")  # what an SGF_JAX_* switch takes for off
 
 
 def _flag_name(flag: str) -> str:
@@ -133,7 +134,7 @@ def _supported() -> bool:
 def configure_xla_cpu() -> list[str]:
     """Append the CPU library flags to XLA_FLAGS when that is safe; returns the flags added."""
     mode = os.environ.get(ENV, "auto").strip().lower()
-    if mode in ("0", "false", "off", "no") or _backends_started():
+    if mode in _OFF or _backends_started():
         return []
     current = os.environ.get("XLA_FLAGS", "")
     names = {_flag_name(f) for f in current.split()}
@@ -174,7 +175,6 @@ def _libc():
 
 THP_ENV = "SGF_JAX_THP"
 THP_TUNABLE = "glibc.malloc.hugetlb"
-_OFF = ("0", "false", "off", "no")
 
 
 def without_thp_tunable(tunables: str) -> str:

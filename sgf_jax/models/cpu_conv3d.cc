@@ -676,18 +676,19 @@ void add_bias(float* out, int64_t n, int64_t O, const float* bias) {
     for (int64_t o = 0; o < O; ++o) out[i * O + o] += bias[o];
 }
 
-// This thread's buffers (kept between calls): a block of rows, and one item's intermediate terms.
-float* block_buffer(int64_t floats) {
+// This thread's buffers (kept between calls), one per Which: a block of rows (kBlockBuf), and
+// one item's intermediate terms (kItemBuf).
+enum { kBlockBuf, kItemBuf };
+
+template <int Which>
+float* thread_buffer(int64_t floats) {
   static thread_local std::vector<float> buf;
   if (static_cast<int64_t>(buf.size()) < floats) buf.resize(floats);
   return buf.data();
 }
 
-float* item_buffer(int64_t floats) {
-  static thread_local std::vector<float> buf;
-  if (static_cast<int64_t>(buf.size()) < floats) buf.resize(floats);
-  return buf.data();
-}
+inline float* block_buffer(int64_t floats) { return thread_buffer<kBlockBuf>(floats); }
+inline float* item_buffer(int64_t floats) { return thread_buffer<kItemBuf>(floats); }
 
 // For every item m of v (M, N, F) and every block of at most `rows` node rows [r0, r0 + n):
 // on_block(m, r0, n, block, slot) (slot: run_steps') with block the rows of the basis [v | T_1 v | .. | T_K v]

@@ -36,7 +36,7 @@ class GraFormerConfig:
     use_gcn: False turns every ChebConv into a per-node Linear (the paper's "w/o GCN").
     use_transformer: False drops the GraAttention blocks (the paper's "w/o Transformer").
     graph_impl: graph_ops form ('auto', 'cpu_kernel', 'gather', 'segment_sum', 'sorted_segment',
-      'dense'); 'auto' runs ChebConv on the C++ kernel where it can (graph_ops.chebyshev_basis).
+      'dense'); 'auto' runs ChebConv on the C++ kernel where it can (graph_ops.chebyshev_layer).
     attention_block: graphs with more nodes than this run attention in blocks of this many query
       rows, each block's scores recomputed in the backward pass (attention_core): memory
       O(B h block N) instead of O(B h N^2), for one more attention forward of compute. 0: never.
