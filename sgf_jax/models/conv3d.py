@@ -92,6 +92,13 @@ def _pads(padding: Padding, kernel: tuple[int, int, int]) -> tuple[tuple[int, in
     return pads
 
 
+def _pad_spatial(x: Array, pads) -> Array:
+    """Zero-pad the three spatial axes of (B,X,Y,Z,C) by ((lo, hi),) * 3; negative values crop
+    (lax.pad's rule, which lax.conv's padding follows; jnp.pad rejects them since jax 0.11)."""
+    cfg = [(0, 0, 0)] + [(int(lo), int(hi), 0) for lo, hi in pads] + [(0, 0, 0)]
+    return lax.pad(x, jnp.zeros((), x.dtype), cfg)
+
+
 def _same_pads_strided(size: int, k: int, s: int) -> tuple[int, int]:
     """TF/XLA 'SAME' pads for a strided conv: output ceil(size / s)."""
     out = -(-size // s)
@@ -114,7 +121,7 @@ def conv3d_stacked2d(x: Array, kernel: Array, strides, pads) -> Array:
     if (kx, ky, kz) == (1, 1, 1) and all(p == (0, 0) for p in pads):
         # a 1^3 conv is a matmul over channels
         return jnp.dot(x[:, ::sx, ::sy, ::sz], kernel[0, 0, 0])
-    x = jnp.pad(x, ((0, 0), pads[0], (0, 0), (0, 0), (0, 0)))
+    x = _pad_spatial(x, (pads[0], (0, 0), (0, 0)))
     xo = (x.shape[1] - kx) // sx + 1
     # (B, X', Y, Z, kx*Cin): channel index dx*Cin + c
     cols = [lax.slice_in_dim(x, dx, dx + (xo - 1) * sx + 1, sx, axis=1) for dx in range(kx)]
@@ -154,7 +161,7 @@ def _ffi_conv(xp: Array, kernel: Array, pads) -> Array:
 
 
 def _direct_fwd(x, kernel, pads):
-    xp = jnp.pad(x, ((0, 0),) + pads + ((0, 0),))
+    xp = _pad_spatial(x, pads)
     return _ffi_conv(xp, kernel, pads), (xp, kernel)
 
 
@@ -178,7 +185,7 @@ def _direct_bwd(pads, res, g):
     # the input gradient: the full correlation of g with the flipped kernel, channels swapped,
     # cropped to the unpadded input (pads (k-1-lo, k-1-hi))
     gpads = tuple((k - 1 - lo, k - 1 - hi) for k, (lo, hi) in zip(ks, pads))
-    gp = jnp.pad(g, ((0, 0),) + gpads + ((0, 0),))
+    gp = _pad_spatial(g, gpads)
     dx = _ffi_conv(gp, jnp.swapaxes(kernel[::-1, ::-1, ::-1], 3, 4), gpads)
     return dx, dk
 
