@@ -170,6 +170,7 @@ def test_export_from_a_trained_workdir_needs_no_dataset(tmp_path, monkeypatch, c
     import jax.numpy as jnp
     from sgf_jax import config as config_lib, export
     from sgf_jax.data import sources
+    from sgf_jax.models import conv3d
     from sgf_jax.models.pipeline import make_infer
     from sgf_jax.training import checkpointing, loop, task as task_lib
 
@@ -206,10 +207,15 @@ def test_export_from_a_trained_workdir_needs_no_dataset(tmp_path, monkeypatch, c
     center = np.array([[10.0, -5.0, 500.0], [0.0, 0.0, 650.0]], np.float32)
     cube = np.array([200.0, 250.0], np.float32)
     got = art(vd_pose, vd_shape, center, cube)
-    want = jax.jit(exporter.camera_function(make_infer(task.model)))(
-        exporter.flatten_variables(variables),
-        {"vd_pose": jnp.asarray(vd_pose), "vd_shape": jnp.asarray(vd_shape),
-         "center": jnp.asarray(center), "cube": jnp.asarray(cube)})
+    # the artifact's program is the portable one (pure XLA: stacked convolutions, gathered graph
+    # propagation); compare with that, not with the in-process C++ kernels: after one training step
+    # the heatmaps are nearly flat and their argmax flips on round-off (kernels vs XLA agree to
+    # float precision: tests/models/test_conv3d.py, test_graph_ops.py)
+    with conv3d.portable():
+        want = jax.jit(exporter.camera_function(make_infer(task.model)))(
+            exporter.flatten_variables(variables),
+            {"vd_pose": jnp.asarray(vd_pose), "vd_shape": jnp.asarray(vd_shape),
+             "center": jnp.asarray(center), "cube": jnp.asarray(cube)})
     assert sorted(got) == sorted(want)
     for k in got:
         np.testing.assert_allclose(got[k], np.asarray(want[k]), atol=1e-3, err_msg=k)  # mm
