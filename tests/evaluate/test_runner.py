@@ -141,8 +141,14 @@ def test_ho3d_submission_predicts_every_evaluation_frame(tmp_path, monkeypatch):
     root = str(tmp_path / "HO3D_v3")
     fx.write_ho3d_tree(root, mano, version=3)
     monkeypatch.setenv("SGF_JAX_CACHE", str(tmp_path / "cache"))
-    fx.store_box_approximation(str(tmp_path / "YCB_Video_Models" / "models"),
-                               str(tmp_path / "cache" / "objects"), level=1)
+    from sgf_jax.data import ycb
+    from sgf_jax.objects import approximation
+    fx.store_box_approximation(str(tmp_path / "YCB_Video_Models" / "models"), ycb.default_cache_dir(), level=1)
+
+    def no_registration(*args, **kwargs):  # 2000 iterations: over a minute on a 2-core CPU
+        raise AssertionError("the fixture box was registered again: its cached approximation was missed")
+
+    monkeypatch.setattr(approximation, "register", no_registration)
     with open(os.path.join(root, "evaluation.txt")) as f:
         names = [line.strip() for line in f if line.strip()]
     seq, frame = names[-1].split("/")
