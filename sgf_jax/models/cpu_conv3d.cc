@@ -55,7 +55,16 @@ constexpr int VW = 4;
 typedef float vf __attribute__((vector_size(VW * 4)));
 typedef float vfu __attribute__((vector_size(VW * 4), aligned(4)));
 
-constexpr int kRegs = (VW == 16) ? 28 : 14;  // accumulators that stay in registers
+// Register blocks of the GEMM micro-kernels: R rows (output positions or taps) x NV vectors of
+// channels in accumulators, plus the NV vectors of the current tap and one broadcast scalar.
+// AVX-512 (32 registers; FMAs take a broadcast memory operand): up to 28 accumulators, groups of
+// up to 4 vectors. AVX2 and narrower (16 registers): R * NV + NV + 1 <= 16, groups of up to 2
+// vectors (the 6 x 2-vector block of AVX2 GEMM kernels; 4-vector groups spilled there).
+constexpr int kMaxGroup = (VW == 16) ? 4 : 2;
+template <int NV>
+constexpr int block_rows() {
+  return (VW == 16) ? 28 / NV : (16 - 1 - NV) / NV;
+}
 
 // At most this many workers per kernel call: SGF_JAX_CONV_THREADS, else the hardware's threads.
 int max_workers() {
@@ -188,7 +197,7 @@ void conv_block(const ConvShape& s, const float* xp, const float* w, float* y, i
 using ConvBlockFn = void (*)(const ConvShape&, const float*, const float*, float*, int64_t, int64_t, int64_t);
 template <int NV> struct ConvBlocks {
   template <int R> struct Make { static constexpr ConvBlockFn value = &conv_block<R, NV>; };
-  static constexpr int kMost = kRegs / NV;
+  static constexpr int kMost = block_rows<NV>();
   static constexpr auto table = table_of<ConvBlockFn, Make>(std::make_integer_sequence<int, kMost>{});
 };
 
@@ -201,12 +210,13 @@ void conv_rows(const ConvShape& s, const float* xp, const float* w, float* y, in
   }
 }
 
-// channel vectors in groups of 4, 2 and 1 (fewer accumulators per group, more positions)
+// channel vectors in groups of kMaxGroup (4 or 2), then 2 and 1 (fewer accumulators per group,
+// more rows)
 template <typename F>
 inline void vector_groups(int64_t nv, F fn) {
   int64_t v = 0;
-  for (; v + 4 <= nv; v += 4) fn(std::integral_constant<int, 4>{}, v);
-  if (v + 2 <= nv) { fn(std::integral_constant<int, 2>{}, v); v += 2; }
+  for (; v + kMaxGroup <= nv; v += kMaxGroup) fn(std::integral_constant<int, kMaxGroup>{}, v);
+  if (kMaxGroup > 2 && v + 2 <= nv) { fn(std::integral_constant<int, 2>{}, v); v += 2; }
   if (v < nv) fn(std::integral_constant<int, 1>{}, v);
 }
 
@@ -250,7 +260,7 @@ using WgradBlockFn = void (*)(const ConvShape&, const float* const*, const float
                               int64_t);
 template <int NV> struct WgradBlocks {
   template <int R> struct Make { static constexpr WgradBlockFn value = &wgrad_block<R, NV>; };
-  static constexpr int kMost = kRegs / NV;
+  static constexpr int kMost = block_rows<NV>();
   static constexpr auto table = table_of<WgradBlockFn, Make>(std::make_integer_sequence<int, kMost>{});
 };
 
@@ -813,8 +823,8 @@ inline void tn_block(const float* u, int64_t us, const float* g, int64_t n, floa
 
 // acc (C, OP) += u^T g over n rows; u rows of stride us (C used), g rows padded to OP.
 void tn_rows(const float* u, int64_t us, int64_t C, const float* g, int64_t n, float* acc, int64_t OP) {
-  constexpr int RT = 7;
   vector_groups(OP / VW, [&](auto nv, int64_t v0) {
+    constexpr int RT = (VW == 16) ? 7 : block_rows<nv()>();
     int64_t t0 = 0;
     for (; t0 + RT <= C; t0 += RT) tn_block<RT, nv()>(u, us, g, n, acc, OP, t0, v0);
     for (; t0 < C; ++t0) tn_block<1, nv()>(u, us, g, n, acc, OP, t0, v0);
