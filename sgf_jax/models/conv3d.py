@@ -94,7 +94,8 @@ def _pads(padding: Padding, kernel: tuple[int, int, int]) -> tuple[tuple[int, in
 
 def _pad_spatial(x: Array, pads) -> Array:
     """Zero-pad the three spatial axes of (B,X,Y,Z,C) by ((lo, hi),) * 3; negative values crop
-    (lax.pad's rule, which lax.conv's padding follows; jnp.pad rejects them since jax 0.11)."""
+    (lax.pad's rule, which lax.conv's padding follows; jnp.pad rejects them on jax 0.12.1 and
+    cropped on 0.10.2)."""
     cfg = [(0, 0, 0)] + [(int(lo), int(hi), 0) for lo, hi in pads] + [(0, 0, 0)]
     return lax.pad(x, jnp.zeros((), x.dtype), cfg)
 
