@@ -145,7 +145,7 @@ def test_ho3d_submission_predicts_every_evaluation_frame(tmp_path, monkeypatch):
     from sgf_jax.objects import approximation
     fx.store_box_approximation(str(tmp_path / "YCB_Video_Models" / "models"), ycb.default_cache_dir(), level=1)
 
-    def no_registration(*args, **kwargs):  # 2000 iterations: over a minute on a 2-core CPU
+    def no_registration(*args, **kwargs):  # 2000 iterations: the test took 89 s with it, 52 s without
         raise AssertionError("the fixture box was registered again: its cached approximation was missed")
 
     monkeypatch.setattr(approximation, "register", no_registration)
