@@ -57,9 +57,11 @@ typedef float vfu __attribute__((vector_size(VW * 4), aligned(4)));
 
 // Register blocks of the GEMM micro-kernels: R rows (output positions or taps) x NV vectors of
 // channels in accumulators, plus the NV vectors of the current tap and one broadcast scalar.
-// AVX-512 (32 registers; FMAs take a broadcast memory operand): up to 28 accumulators, groups of
-// up to 4 vectors. AVX2 and narrower (16 registers): R * NV + NV + 1 <= 16, groups of up to 2
-// vectors (the 6 x 2-vector block of AVX2 GEMM kernels; 4-vector groups spilled there).
+// AVX-512 (32 registers): up to 28 accumulators, groups of up to 4 vectors. AVX2 and narrower
+// (16 registers): R * NV + NV + 1 <= 16, groups of up to 2 vectors (the 6 x 2-vector block of AVX2
+// GEMM kernels). With 4-vector groups there GCC kept the 12 accumulators but read the tap vectors
+// from memory at every position (15 loads per 12 FMAs: load-bound), and the Chebyshev kernel
+// gradient's 7 x 4 block spilled accumulators to the stack (both seen in objdump).
 constexpr int kMaxGroup = (VW == 16) ? 4 : 2;
 template <int NV>
 constexpr int block_rows() {
