@@ -50,6 +50,9 @@ def _median_s(fn, reps: int) -> float:
 
 
 def jax_times(layer, batch: int, impl: str, reps: int) -> tuple[float, float]:
+    if impl == "direct27":  # 'direct' with every 3^3 conv in the direct form, not Winograd's
+        with c3.without_winograd():
+            return jax_times(layer, batch, "direct", reps)
     grid, cin, cout, k, transposed, grad_x = layer
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.standard_normal((batch, grid, grid, grid, cin)), jnp.float32)
@@ -93,7 +96,8 @@ def torch_times(layer, batch: int, reps: int) -> tuple[float, float]:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--layers", default=",".join(LAYERS))
-    p.add_argument("--impls", default="xla,stacked2d,direct,torch")
+    p.add_argument("--impls", default="xla,stacked2d,direct27,direct,torch",
+                   help="Conv3D impls (xla = native baseline; direct27 = direct without Winograd) and/or 'torch'")
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--xla-reps", type=int, default=1, help="repetitions of the slow native baseline")
@@ -121,7 +125,7 @@ def main(argv=None) -> None:
             tot[0] += res[impl][0]
             tot[1] += res[impl][1]
             line = f"{name:11s} {impl:14s} {res[impl][0] * 1e3:9.1f} {res[impl][1] * 1e3:11.1f}"
-            for base in ("xla", "torch"):
+            for base in ("xla", "direct27", "torch"):
                 if base in res and base != impl:
                     line += (f"   {res[base][0] / res[impl][0]:5.2f}x / {res[base][1] / res[impl][1]:5.2f}x"
                              f" vs {base}")

@@ -2,6 +2,7 @@
 
     python benchmarks/networks.py                       # paper (88^3 / 44^3, batch 1) and tiny (32 / 16, batch 8)
     python benchmarks/networks.py --configs tiny --impls stacked2d,direct,torch --reps 5
+    python benchmarks/networks.py --nets posenet --configs paper --impls direct27,direct   # Winograd's gain
 
 One training-mode step per repetition: BatchNorm on batch statistics, loss = mean of squared
 outputs, gradients of all parameters (not of the input). Compilation is done ahead of time and not
@@ -21,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sgf_jax.models import conv3d as c3
 from sgf_jax.models.posenet import PoseNet, PoseNetConfig
 from sgf_jax.models.voxelnet import VoxelNet, VoxelNetConfig
 
@@ -50,6 +52,9 @@ def _timed(fn, reps: int) -> list[float]:
 
 def jax_step(net: str, grid: int, batch: int, impl: str):
     """(compile seconds, step()) of one jitted fwd+bwd of the sgf_jax network."""
+    if impl == "direct27":  # 'direct' with every 3^3 conv in the direct form, not Winograd's
+        with c3.without_winograd():
+            return jax_step(net, grid, batch, "direct")
     if net == "posenet":
         model = PoseNet(PoseNetConfig(grid=grid, conv_impl=impl))
     else:
@@ -99,8 +104,8 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--nets", default="posenet,voxelnet")
     p.add_argument("--configs", default="paper,tiny")
-    p.add_argument("--impls", default="xla,stacked2d,direct,torch",
-                   help="Conv3D impls (xla = native baseline) and/or 'torch'")
+    p.add_argument("--impls", default="xla,stacked2d,direct27,direct,torch",
+                   help="Conv3D impls (xla = native baseline; direct27 = direct without Winograd) and/or 'torch'")
     p.add_argument("--reps", type=int, default=3, help="timed steps per fast entry")
     p.add_argument("--xla-reps", type=int, default=1, help="timed steps of the native-XLA baseline")
     p.add_argument("--thp", action="store_true",
@@ -140,7 +145,7 @@ def main(argv=None) -> None:
                 ts = times[impl]
                 line = (f"{net:8s} {cfg:5s} {grid:3d}^3 b{batch}  {impl:10s} setup {setup[impl]:6.1f} s  "
                         f"fwd+bwd median {med[impl]:7.3f} s ({len(ts)} reps)  {batch / med[impl]:6.2f} ex/s")
-                for base in ("xla", "stacked2d", "torch"):
+                for base in ("xla", "stacked2d", "direct27", "torch"):
                     if base in med and base != impl:
                         line += f"  {med[base] / med[impl]:5.2f}x vs {base}"
                 print(line, f" [load {os.getloadavg()[0]:.1f}]", flush=True)

@@ -10,7 +10,9 @@ through faster primitives. ``impl``:
   'direct'     the project's C++ kernels (cpu_conv3d.cc via the XLA FFI, built on first use by
                cpu_kernels.py): a register-blocked direct convolution and kernel gradient, the input
                gradient as the same convolution of the padded output gradient with the flipped
-               kernel; a custom VJP. Runs float32 stride-1 convolutions (1^3 included: their kernel
+               kernel; a custom VJP. The 3^3 convolutions with >= WINOGRAD_MIN_CHANNELS channels
+               run all three in Winograd's F(2x2x2, 3x3x3) form instead (8 multiply-adds per output
+               and channel pair, not 27; without_winograd() switches it off). Runs float32 stride-1 convolutions (1^3 included: their kernel
                gradient is a GEMM XLA:CPU runs slowly) on a single CPU device; everything else
                (bfloat16, strides, several devices, no compiler, inside portable()) runs 'stacked2d'.
   'auto'       'direct' on CPU, 'xla' elsewhere, chosen at lowering time by
@@ -21,6 +23,7 @@ Parameters are named like flax.linen.Conv: 'kernel' (kx, ky, kz, Cin, Cout) and 
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from typing import Any, Callable, Sequence
 
@@ -161,8 +164,75 @@ def _ffi_conv(xp: Array, kernel: Array, pads) -> Array:
     return jax.ffi.ffi_call(cpu_kernels.CONV_TARGET, out, vmap_method="sequential")(xp, kp, **_zero_rows(pads))
 
 
+# Winograd F(2x2x2, 3x3x3) (cpu_conv3d.cc): the stride-1 3^3 convolutions with at least this many
+# input and output channels run their forward pass and input gradient in Winograd's form (8
+# multiply-adds per output and channel pair instead of 27, the transforms' cost per channel);
+# below it the direct kernel is faster (benchmarks/conv3d.py). Read at trace time.
+WINOGRAD_MIN_CHANNELS = 16
+# G of F(2, 3): the kernel's transform along one axis, U = G g G^T in 3D
+_WINOGRAD_G = np.array([[1, 0, 0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0, 0, 1]], np.float32)
+
+
+@contextlib.contextmanager
+def without_winograd():
+    """Within it 'direct' runs every convolution in the direct 27-tap form: the 'direct27' baseline
+    of benchmarks/conv3d.py and networks.py, and the direct kernels' tests. Affects tracing only
+    (a function jitted and traced before keeps the form it was traced with)."""
+    global WINOGRAD_MIN_CHANNELS
+    saved, WINOGRAD_MIN_CHANNELS = WINOGRAD_MIN_CHANNELS, 1 << 62
+    try:
+        yield
+    finally:
+        WINOGRAD_MIN_CHANNELS = saved
+
+
+def winograd_applies(kernel_shape) -> bool:
+    """Whether the 'direct' lowering runs this stride-1 kernel (kx, ky, kz, Cin, Cout) as Winograd."""
+    return tuple(kernel_shape[:3]) == (3, 3, 3) and min(kernel_shape[3:]) >= WINOGRAD_MIN_CHANNELS
+
+
+def _winograd_input(xp: Array, width: int) -> Array:
+    """xp as the Winograd kernels take it: odd output extents (xp's minus 2) made even by a row of
+    zeros (whose outputs are cropped), channels zero-padded to a multiple of the vector width."""
+    extra = [(n - 2) % 2 for n in xp.shape[1:4]]
+    cpad = -xp.shape[-1] % width
+    if any(extra) or cpad:
+        xp = jnp.pad(xp, ((0, 0),) + tuple((0, e) for e in extra) + ((0, cpad),))
+    return xp
+
+
+def _ffi_winograd(xp: Array, kernel: Array) -> Array:
+    """VALID stride-1 conv of xp by the 3^3 kernel in Winograd's form (C++ kernel)."""
+    width = cpu_kernels.load().vector_width
+    *_, cin, cout = kernel.shape
+    xw = _winograd_input(xp, width)
+    g = jnp.asarray(_WINOGRAD_G)
+    u = jnp.einsum("ai,bj,ck,ijkCo->abcCo", g, g, g, kernel)
+    u = jnp.pad(u, ((0, 0),) * 3 + ((0, xw.shape[-1] - cin), (0, -cout % width))).reshape(64, xw.shape[-1], -1)
+    even = tuple(n - 2 for n in xw.shape[1:4])
+    y = jax.ffi.ffi_call(cpu_kernels.WINOGRAD_TARGET, jax.ShapeDtypeStruct((xp.shape[0], *even, cout), jnp.float32),
+                         vmap_method="sequential")(xw, u)
+    out = tuple(n - 2 for n in xp.shape[1:4])
+    return y if even == out else y[:, :out[0], :out[1], :out[2]]
+
+
+def _winograd_wgrad(xp: Array, g: Array, kernel_shape) -> Array:
+    """The 3^3 kernel's gradient from xp and the output gradient g, in Winograd's form: the 64
+    transformed positions' sums by the C++ kernel, then dw = G^T dU G."""
+    width = cpu_kernels.load().vector_width
+    *_, cin, cout = kernel_shape
+    xw = _winograd_input(xp, width)
+    cp, op = xw.shape[-1], cout + -cout % width
+    du = jax.ffi.ffi_call(cpu_kernels.WINOGRAD_WGRAD_TARGET, jax.ShapeDtypeStruct((64, cp, op), jnp.float32),
+                          vmap_method="sequential")(xw, g)
+    gm = jnp.asarray(_WINOGRAD_G)
+    return jnp.einsum("ai,bj,ck,abcCo->ijkCo", gm, gm, gm, du.reshape(4, 4, 4, cp, op)[..., :cin, :cout])
+
+
 def _direct_fwd(x, kernel, pads):
     xp = _pad_spatial(x, pads)
+    if winograd_applies(kernel.shape):
+        return _ffi_winograd(xp, kernel), (xp, kernel)
     return _ffi_conv(xp, kernel, pads), (xp, kernel)
 
 
@@ -174,8 +244,11 @@ def _direct(x: Array, kernel: Array, pads) -> Array:
 def _direct_bwd(pads, res, g):
     xp, kernel = res
     ks = kernel.shape[:3]
-    dk = jax.ffi.ffi_call(cpu_kernels.WGRAD_TARGET, jax.ShapeDtypeStruct(kernel.shape, jnp.float32),
-                          vmap_method="sequential")(xp, g, **_zero_rows(pads))
+    if winograd_applies(kernel.shape):
+        dk = _winograd_wgrad(xp, g, kernel.shape)
+    else:
+        dk = jax.ffi.ffi_call(cpu_kernels.WGRAD_TARGET, jax.ShapeDtypeStruct(kernel.shape, jnp.float32),
+                              vmap_method="sequential")(xp, g, **_zero_rows(pads))
     cin = kernel.shape[3]
     if 2 * cin <= cpu_kernels.load().vector_width:
         # few input channels (the 1-channel front conv): the kernel would compute mostly padding
@@ -187,7 +260,8 @@ def _direct_bwd(pads, res, g):
     # cropped to the unpadded input (pads (k-1-lo, k-1-hi))
     gpads = tuple((k - 1 - lo, k - 1 - hi) for k, (lo, hi) in zip(ks, pads))
     gp = _pad_spatial(g, gpads)
-    dx = _ffi_conv(gp, jnp.swapaxes(kernel[::-1, ::-1, ::-1], 3, 4), gpads)
+    flipped = jnp.swapaxes(kernel[::-1, ::-1, ::-1], 3, 4)
+    dx = _ffi_winograd(gp, flipped) if winograd_applies(kernel.shape) else _ffi_conv(gp, flipped, gpads)
     return dx, dk
 
 

@@ -1,5 +1,6 @@
 // The project's C++ kernels for XLA:CPU, called through the XLA FFI (sgf_jax/models/cpu_kernels.py):
-// a direct 3D convolution and its kernel gradient, BatchNorm's per-channel statistics, and the
+// a direct 3D convolution and its kernel gradient, the 3^3 convolution and its kernel gradient in
+// Winograd's F(2x2x2, 3x3x3) form, BatchNorm's per-channel statistics, and the
 // GraFormers' Chebyshev graph convolution (its basis, its Clenshaw sum, the whole layer with its
 // projections, and the layer's kernel gradient; the last sections of this file, which reuse the
 // convolution's micro-kernel for the projections; tests: tests/models/test_graph_ops.py, timings:
@@ -337,6 +338,309 @@ void conv_wgrad(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, cons
   }
 }
 
+// ---- Winograd F(2x2x2, 3x3x3) forward ------------------------------------------------------
+//
+// The stride-1 3^3 convolutions (most of PoseNet's and VoxelNet's FLOPs) in Winograd's minimal
+// filtering form (Lavin & Gray 2016, in 3D): each 2x2x2 block of outputs ("tile") is
+//   y_tile = A^T [ sum_c (B^T d_c B) . U_c ] A     (per axis, separably)
+// of its 4x4x4 input patch d_c per input channel c and the transformed kernel U = G w G^T
+// (64 values per (c, o); computed in JAX, conv3d.py), with
+//   B^T d = (d0 - d2, d1 + d2, d2 - d1, d1 - d3),  G g = (g0, (g0 + g1 + g2) / 2, (g0 - g1 + g2) / 2, g2),
+//   A^T m = (m0 + m1 + m2, m1 - m2 - m3).
+// The channel sums are 64 GEMMs (one per transformed position a): M_a = V_a U_a over a chunk of
+// tiles, 8 multiply-adds per output and channel pair instead of the direct form's 27. Per chunk of
+// tiles, on one thread: the input transform into V (64 x tiles x CP), the 64 GEMMs on the conv's
+// register-blocked micro-kernel into M (64 x tiles x OP), the output transform into y. V and M of
+// a chunk stay in the core's cache (about 1 MB together).
+//
+//   xp (B, 2TX + 2, 2TY + 2, 2TZ + 2, CP), u (64, CP, OP) -> y (B, 2TX, 2TY, 2TZ, O)
+// CP and OP multiples of the vector width (the caller pads channels with zeros), O <= OP.
+
+struct WinoShape {
+  int64_t B, TX, TY, TZ, CP, OP, O;
+  int64_t Xp() const { return 2 * TX + 2; }
+  int64_t Yp() const { return 2 * TY + 2; }
+  int64_t Zp() const { return 2 * TZ + 2; }
+  int64_t tiles() const { return B * TX * TY * TZ; }
+};
+
+// tile n -> the (b, x, y, z) index of its first output
+inline void tile_origin(const WinoShape& s, int64_t n, int64_t* b, int64_t* x, int64_t* y, int64_t* z) {
+  *z = 2 * (n % s.TZ);
+  n /= s.TZ;
+  *y = 2 * (n % s.TY);
+  n /= s.TY;
+  *x = 2 * (n % s.TX);
+  *b = n / s.TX;
+}
+
+// The 4x4x4 patch at (b, x, y, z) of VW input channels from cv -> V[a * vstride] for a = 64 positions.
+inline void wino_input_tile(const WinoShape& s, const float* xp, int64_t b, int64_t x, int64_t y, int64_t z,
+                            int64_t c, float* v, int64_t vstride) {
+  const int64_t sz = s.CP, sy = s.Zp() * sz, sx = s.Yp() * sy;
+  const float* p = xp + (((b * s.Xp() + x) * s.Yp() + y) * s.Zp() + z) * sz + c;
+  vf d[4][4][4];
+  _Pragma("GCC unroll 4") for (int i = 0; i < 4; ++i) {
+    _Pragma("GCC unroll 4") for (int j = 0; j < 4; ++j) {
+      const float* q = p + i * sx + j * sy;
+      const vf a0 = *reinterpret_cast<const vfu*>(q), a1 = *reinterpret_cast<const vfu*>(q + sz),
+               a2 = *reinterpret_cast<const vfu*>(q + 2 * sz), a3 = *reinterpret_cast<const vfu*>(q + 3 * sz);
+      d[i][j][0] = a0 - a2, d[i][j][1] = a1 + a2, d[i][j][2] = a2 - a1, d[i][j][3] = a1 - a3;
+    }
+    _Pragma("GCC unroll 4") for (int k = 0; k < 4; ++k) {
+      const vf a0 = d[i][0][k], a1 = d[i][1][k], a2 = d[i][2][k], a3 = d[i][3][k];
+      d[i][0][k] = a0 - a2, d[i][1][k] = a1 + a2, d[i][2][k] = a2 - a1, d[i][3][k] = a1 - a3;
+    }
+  }
+  _Pragma("GCC unroll 4") for (int j = 0; j < 4; ++j) {
+    _Pragma("GCC unroll 4") for (int k = 0; k < 4; ++k) {
+      const vf a0 = d[0][j][k], a1 = d[1][j][k], a2 = d[2][j][k], a3 = d[3][j][k];
+      const int a = j * 4 + k;
+      *reinterpret_cast<vf*>(v + a * vstride) = a0 - a2;
+      *reinterpret_cast<vf*>(v + (16 + a) * vstride) = a1 + a2;
+      *reinterpret_cast<vf*>(v + (32 + a) * vstride) = a2 - a1;
+      *reinterpret_cast<vf*>(v + (48 + a) * vstride) = a1 - a3;
+    }
+  }
+}
+
+// M[a * mstride] for the 64 positions a, VW output channels from o -> the 2x2x2 outputs at
+// (b, x, y, z), channels [o, min(o + VW, O)).
+inline void wino_output_tile(const WinoShape& s, const float* m, int64_t mstride, int64_t b, int64_t x, int64_t y,
+                             int64_t z, int64_t o, float* out) {
+  vf e[4][4][2];
+  _Pragma("GCC unroll 4") for (int i = 0; i < 4; ++i) {
+    _Pragma("GCC unroll 4") for (int j = 0; j < 4; ++j) {
+      const float* q = m + (i * 16 + j * 4) * mstride;
+      const vf a0 = *reinterpret_cast<const vf*>(q), a1 = *reinterpret_cast<const vf*>(q + mstride),
+               a2 = *reinterpret_cast<const vf*>(q + 2 * mstride), a3 = *reinterpret_cast<const vf*>(q + 3 * mstride);
+      e[i][j][0] = a0 + a1 + a2, e[i][j][1] = a1 - a2 - a3;
+    }
+  }
+  vf f[4][2][2];
+  _Pragma("GCC unroll 4") for (int i = 0; i < 4; ++i)
+    _Pragma("GCC unroll 2") for (int k = 0; k < 2; ++k) {
+      f[i][0][k] = e[i][0][k] + e[i][1][k] + e[i][2][k];
+      f[i][1][k] = e[i][1][k] - e[i][2][k] - e[i][3][k];
+    }
+  const int64_t Xo = 2 * s.TX, Yo = 2 * s.TY, Zo = 2 * s.TZ, n = std::min<int64_t>(VW, s.O - o);
+  _Pragma("GCC unroll 2") for (int j = 0; j < 2; ++j) {
+    _Pragma("GCC unroll 2") for (int k = 0; k < 2; ++k) {
+      const vf r[2] = {f[0][j][k] + f[1][j][k] + f[2][j][k], f[1][j][k] - f[2][j][k] - f[3][j][k]};
+      _Pragma("GCC unroll 2") for (int i = 0; i < 2; ++i) {
+        float* dst = out + (((b * Xo + x + i) * Yo + y + j) * Zo + z + k) * s.O + o;
+        if (n == VW) {
+          *reinterpret_cast<vfu*>(dst) = r[i];
+        } else {
+          for (int64_t l = 0; l < n; ++l) dst[l] = r[i][l];
+        }
+      }
+    }
+  }
+}
+
+// c[r * ldc + v * VW] = sum_{k < K} a[r * K + k] * b[k * ldb + v * VW] for r < R, v < NV: the
+// conv's micro-kernel with the K input channels as taps.
+template <int R, int NV>
+void gemm_block(const float* a, int64_t K, const float* b, int64_t ldb, float* c, int64_t ldc) {
+  vf acc[R][NV];
+  _Pragma("GCC unroll 32") for (int r = 0; r < R; ++r)
+    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] = vf{};
+  for (int64_t k = 0; k < K; ++k) {
+    vf bv[NV];
+    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) bv[v] = *reinterpret_cast<const vfu*>(b + k * ldb + v * VW);
+    _Pragma("GCC unroll 32") for (int r = 0; r < R; ++r) {
+      const float s = a[r * K + k];
+      _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] += s * bv[v];
+    }
+  }
+  _Pragma("GCC unroll 32") for (int r = 0; r < R; ++r)
+    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) *reinterpret_cast<vf*>(c + r * ldc + v * VW) = acc[r][v];
+}
+
+using GemmBlockFn = void (*)(const float*, int64_t, const float*, int64_t, float*, int64_t);
+template <int NV> struct GemmBlocks {
+  template <int R> struct Make { static constexpr GemmBlockFn value = &gemm_block<R, NV>; };
+  static constexpr int kMost = block_rows<NV>();
+  static constexpr auto table = table_of<GemmBlockFn, Make>(std::make_integer_sequence<int, kMost>{});
+};
+
+// Tiles per chunk: V and M of a chunk within about 1 MB, at least 8 tiles.
+int64_t wino_chunk(const WinoShape& s) {
+  return std::max<int64_t>(8, std::min<int64_t>(256, (int64_t{1} << 20) / (64 * (s.CP + s.OP) * 4)));
+}
+
+void wino_forward(ffi::ThreadPool* pool, const WinoShape& s, const float* xp, const float* u, float* y) {
+  const int64_t n = s.tiles(), nt = wino_chunk(s), chunks = (n + nt - 1) / nt;
+  // the 64 planes of V and of M one cache line more than a chunk apart: a tile's transform touches
+  // all 64, which at a multiple of 4 KB apart would all fall in one set of the L1 cache
+  const int64_t vs = nt * s.CP + 16, ms = nt * s.OP + 16;
+  const int workers = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(max_workers(), chunks)));
+  std::vector<Floats> vbuf, mbuf;
+  for (int w = 0; w < workers; ++w) {
+    vbuf.push_back(aligned_floats(64 * vs));
+    mbuf.push_back(aligned_floats(64 * ms));
+  }
+  parallel_for(pool, chunks, 1, workers, [&](int64_t c0, int64_t c1, int worker) {
+    float* V = vbuf[worker].get();
+    float* M = mbuf[worker].get();
+    for (int64_t chunk = c0; chunk < c1; ++chunk) {
+      const int64_t t0 = chunk * nt, m = std::min(nt, n - t0);
+      for (int64_t t = 0; t < m; ++t) {
+        int64_t b, x, yy, z;
+        tile_origin(s, t0 + t, &b, &x, &yy, &z);
+        for (int64_t c = 0; c < s.CP; c += VW) wino_input_tile(s, xp, b, x, yy, z, c, V + t * s.CP + c, vs);
+      }
+      for (int64_t a = 0; a < 64; ++a) {
+        const float* va = V + a * vs;
+        const float* ua = u + a * s.CP * s.OP;
+        float* ma = M + a * ms;
+        vector_groups(s.OP / VW, [&](auto nv, int64_t v0) {
+          balanced_blocks(m, GemmBlocks<nv()>::kMost, [&](int64_t r0, int64_t r) {
+            GemmBlocks<nv()>::table[r - 1](va + r0 * s.CP, s.CP, ua + v0 * VW, s.OP, ma + r0 * s.OP + v0 * VW, s.OP);
+          });
+        });
+      }
+      for (int64_t t = 0; t < m; ++t) {
+        int64_t b, x, yy, z;
+        tile_origin(s, t0 + t, &b, &x, &yy, &z);
+        for (int64_t o = 0; o < s.O; o += VW) wino_output_tile(s, M + t * s.OP + o, ms, b, x, yy, z, o, y);
+      }
+    }
+  });
+}
+
+// ---- Winograd F(2x2x2, 3x3x3) kernel gradient ----------------------------------------------
+//
+// The adjoint of the forward form: with V the transformed input tiles (as in the forward pass)
+// and D = A g A^T the output gradient's tiles taken back through the output transform,
+//   dU_a = sum_tiles V_a^T D_a   (64 GEMMs, reductions over the tiles),   dw = G^T dU G
+// (the last in JAX, conv3d.py). Per axis, A g = (g0, g0 + g1, g0 - g1, -g1). As the direct
+// kernel gradient: the tiles in fixed shares, each with its own partial sum, added in share order
+// (the same bits in every run).
+//
+//   xp (B, 2TX + 2, 2TY + 2, 2TZ + 2, CP), g (B, Xo, Yo, Zo, O) with Xo in {2TX - 1, 2TX} (and so
+//   for y, z; the missing row is zero) -> du (64, CP, OP)
+
+// D[a * dstride] for the 64 positions a: the 2x2x2 gradient block at (b, x, y, z), VW channels
+// from o (channels >= O and rows beyond the gradient's extent read as zero).
+inline void wino_grad_tile(const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Zo, const float* g, int64_t b,
+                           int64_t x, int64_t y, int64_t z, int64_t o, float* d, int64_t dstride) {
+  const int64_t n = std::min<int64_t>(VW, s.O - o);
+  vf e[2][2][2];
+  _Pragma("GCC unroll 2") for (int i = 0; i < 2; ++i) {
+    _Pragma("GCC unroll 2") for (int j = 0; j < 2; ++j) {
+      _Pragma("GCC unroll 2") for (int k = 0; k < 2; ++k) {
+        e[i][j][k] = vf{};
+        if (x + i >= Xo || y + j >= Yo || z + k >= Zo) continue;
+        const float* p = g + (((b * Xo + x + i) * Yo + y + j) * Zo + z + k) * s.O + o;
+        if (n == VW) {
+          e[i][j][k] = *reinterpret_cast<const vfu*>(p);
+        } else {
+          for (int64_t l = 0; l < n; ++l) e[i][j][k][l] = p[l];
+        }
+      }
+    }
+  }
+  vf f[4][2][2];  // along x
+  _Pragma("GCC unroll 2") for (int j = 0; j < 2; ++j)
+    _Pragma("GCC unroll 2") for (int k = 0; k < 2; ++k) {
+      const vf a0 = e[0][j][k], a1 = e[1][j][k];
+      f[0][j][k] = a0, f[1][j][k] = a0 + a1, f[2][j][k] = a0 - a1, f[3][j][k] = -a1;
+    }
+  _Pragma("GCC unroll 4") for (int i = 0; i < 4; ++i) {
+    vf h[4][2];  // along y
+    _Pragma("GCC unroll 2") for (int k = 0; k < 2; ++k) {
+      const vf a0 = f[i][0][k], a1 = f[i][1][k];
+      h[0][k] = a0, h[1][k] = a0 + a1, h[2][k] = a0 - a1, h[3][k] = -a1;
+    }
+    _Pragma("GCC unroll 4") for (int j = 0; j < 4; ++j) {  // along z, stored
+      const vf a0 = h[j][0], a1 = h[j][1];
+      float* q = d + (i * 16 + j * 4) * dstride;
+      *reinterpret_cast<vf*>(q) = a0;
+      *reinterpret_cast<vf*>(q + dstride) = a0 + a1;
+      *reinterpret_cast<vf*>(q + 2 * dstride) = a0 - a1;
+      *reinterpret_cast<vf*>(q + 3 * dstride) = -a1;
+    }
+  }
+}
+
+// du[r * ldu + v * VW] += sum_{t < nt} v[t * ldv + r] * d[t * ldd + v * VW] for r < RC input
+// channels, v < NV vectors of output channels.
+template <int RC, int NV>
+void wino_wgrad_block(const float* v, int64_t ldv, const float* d, int64_t ldd, int64_t nt, float* du, int64_t ldu) {
+  vf acc[RC][NV];
+  _Pragma("GCC unroll 32") for (int r = 0; r < RC; ++r)
+    _Pragma("GCC unroll 32") for (int w = 0; w < NV; ++w) acc[r][w] = *reinterpret_cast<const vf*>(du + r * ldu + w * VW);
+  for (int64_t t = 0; t < nt; ++t) {
+    vf dv[NV];
+    _Pragma("GCC unroll 32") for (int w = 0; w < NV; ++w) dv[w] = *reinterpret_cast<const vf*>(d + t * ldd + w * VW);
+    _Pragma("GCC unroll 32") for (int r = 0; r < RC; ++r) {
+      const float a = v[t * ldv + r];
+      _Pragma("GCC unroll 32") for (int w = 0; w < NV; ++w) acc[r][w] += a * dv[w];
+    }
+  }
+  _Pragma("GCC unroll 32") for (int r = 0; r < RC; ++r)
+    _Pragma("GCC unroll 32") for (int w = 0; w < NV; ++w) *reinterpret_cast<vf*>(du + r * ldu + w * VW) = acc[r][w];
+}
+
+using WinoWgradBlockFn = void (*)(const float*, int64_t, const float*, int64_t, int64_t, float*, int64_t);
+template <int NV> struct WinoWgradBlocks {
+  template <int R> struct Make { static constexpr WinoWgradBlockFn value = &wino_wgrad_block<R, NV>; };
+  static constexpr int kMost = block_rows<NV>();
+  static constexpr auto table = table_of<WinoWgradBlockFn, Make>(std::make_integer_sequence<int, kMost>{});
+};
+
+void wino_wgrad(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Zo, const float* xp,
+                const float* g, float* du) {
+  const int64_t n = s.tiles(), nt = wino_chunk(s), chunks = (n + nt - 1) / nt;
+  const int64_t vs = nt * s.CP + 16, ds = nt * s.OP + 16;  // planes a cache line apart (wino_forward)
+  const int64_t usize = 64 * s.CP * s.OP;
+  const int workers = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(max_workers(), chunks)));
+  // fixed shares of whole chunks (several per worker, for balance, as far as their partials stay
+  // within ~16 MB), each with its own partial dU
+  const int64_t target = std::max<int64_t>(workers, std::min<int64_t>(4 * workers, (int64_t{4} << 20) / usize));
+  const int64_t per = (chunks + target - 1) / target, shares = (chunks + per - 1) / per;
+  std::vector<Floats> part, vbuf, dbuf;
+  for (int64_t p = 0; p < shares; ++p) {
+    part.push_back(aligned_floats(usize));
+    std::memset(part.back().get(), 0, usize * 4);
+  }
+  for (int w = 0; w < workers; ++w) {
+    vbuf.push_back(aligned_floats(64 * vs));
+    dbuf.push_back(aligned_floats(64 * ds));
+  }
+  parallel_for(pool, chunks, per, workers, [&](int64_t c0, int64_t c1, int worker) {
+    float* acc = part[c0 / per].get();
+    float* V = vbuf[worker].get();
+    float* D = dbuf[worker].get();
+    for (int64_t chunk = c0; chunk < c1; ++chunk) {
+      const int64_t t0 = chunk * nt, m = std::min(nt, n - t0);
+      for (int64_t t = 0; t < m; ++t) {
+        int64_t b, x, yy, z;
+        tile_origin(s, t0 + t, &b, &x, &yy, &z);
+        for (int64_t c = 0; c < s.CP; c += VW) wino_input_tile(s, xp, b, x, yy, z, c, V + t * s.CP + c, vs);
+        for (int64_t o = 0; o < s.OP; o += VW) wino_grad_tile(s, Xo, Yo, Zo, g, b, x, yy, z, o, D + t * s.OP + o, ds);
+      }
+      for (int64_t a = 0; a < 64; ++a) {
+        const float* va = V + a * vs;
+        const float* da = D + a * ds;
+        float* ua = acc + a * s.CP * s.OP;
+        vector_groups(s.OP / VW, [&](auto nv, int64_t v0) {
+          balanced_blocks(s.CP, WinoWgradBlocks<nv()>::kMost, [&](int64_t r0, int64_t r) {
+            WinoWgradBlocks<nv()>::table[r - 1](va + r0, s.CP, da + v0 * VW, s.OP, m, ua + r0 * s.OP + v0 * VW, s.OP);
+          });
+        });
+      }
+    }
+  });
+  for (int64_t i = 0; i < usize; ++i) {
+    float sum = 0.f;
+    for (int64_t p = 0; p < shares; ++p) sum += part[p][i];
+    du[i] = sum;
+  }
+}
+
 // ---- per-channel statistics ----------------------------------------------------------------
 //
 // BatchNorm's sums over every axis but the channels of a channel-last (N, C) array (N = all other
@@ -493,6 +797,36 @@ ffi::Error WgradImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Buffer
     return err;
   if (dw->dimensions()[4] != o) return ffi::Error::InvalidArgument("sgf_conv3d_wgrad: inconsistent shapes");
   conv_wgrad(&pool, s, xp.typed_data(), g.typed_data(), dw->typed_data());
+  return ffi::Error::Success();
+}
+
+// xp (B, 2TX + 2, 2TY + 2, 2TZ + 2, CP), u (64, CP, OP) -> y (B, 2TX, 2TY, 2TZ, O): the Winograd form
+// of the stride-1 3^3 convolution; CP and OP multiples of the vector width (zero-padded channels).
+ffi::Error WinoImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Buffer<ffi::F32> u, ffi::ResultBuffer<ffi::F32> y) {
+  auto xd = xp.dimensions(), ud = u.dimensions(), yd = y->dimensions();
+  if (xd.size() != 5 || ud.size() != 3 || yd.size() != 5)
+    return ffi::Error::InvalidArgument("sgf_conv3d_winograd: input and output must be 5-D, the kernel (64, CP, OP)");
+  const WinoShape s{xd[0], yd[1] / 2, yd[2] / 2, yd[3] / 2, xd[4], ud[2], yd[4]};
+  if (ud[0] != 64 || ud[1] != s.CP || s.CP % VW || s.OP % VW || s.O > s.OP || yd[0] != s.B || yd[1] % 2 ||
+      yd[2] % 2 || yd[3] % 2 || xd[1] != s.Xp() || xd[2] != s.Yp() || xd[3] != s.Zp())
+    return ffi::Error::InvalidArgument("sgf_conv3d_winograd: inconsistent shapes");
+  wino_forward(&pool, s, xp.typed_data(), u.typed_data(), y->typed_data());
+  return ffi::Error::Success();
+}
+
+// xp (B, 2TX + 2, 2TY + 2, 2TZ + 2, CP), g (B, Xo, Yo, Zo, O), Xo in {2TX - 1, 2TX} (and so for y,
+// z) -> du (64, CP, OP): the Winograd form's kernel gradient before the G^T transform.
+ffi::Error WinoWgradImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Buffer<ffi::F32> g,
+                         ffi::ResultBuffer<ffi::F32> du) {
+  auto xd = xp.dimensions(), gd = g.dimensions(), ud = du->dimensions();
+  if (xd.size() != 5 || gd.size() != 5 || ud.size() != 3)
+    return ffi::Error::InvalidArgument("sgf_conv3d_winograd_wgrad: input and gradient must be 5-D, dU (64, CP, OP)");
+  const WinoShape s{xd[0], (xd[1] - 2) / 2, (xd[2] - 2) / 2, (xd[3] - 2) / 2, xd[4], ud[2], gd[4]};
+  bool ok = ud[0] == 64 && ud[1] == s.CP && s.CP % VW == 0 && s.OP % VW == 0 && s.O <= s.OP && gd[0] == s.B;
+  const int64_t t[3] = {s.TX, s.TY, s.TZ};
+  for (int i = 0; i < 3; ++i) ok = ok && xd[i + 1] == 2 * t[i] + 2 && (gd[i + 1] == 2 * t[i] || gd[i + 1] == 2 * t[i] - 1);
+  if (!ok) return ffi::Error::InvalidArgument("sgf_conv3d_winograd_wgrad: inconsistent shapes");
+  wino_wgrad(&pool, s, gd[1], gd[2], gd[3], xp.typed_data(), g.typed_data(), du->typed_data());
   return ffi::Error::Success();
 }
 
@@ -965,6 +1299,12 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfConv3d, ConvImpl,
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfConv3dWgrad, WgradImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
                                   .Attr<int64_t>("x_hi").Attr<int64_t>("x_lo").Attr<int64_t>("y_hi").Attr<int64_t>("y_lo"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfConv3dWinograd, WinoImpl,
+                              ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfConv3dWinogradWgrad, WinoWgradImpl,
+                              ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChannelMoments, MomentsImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());

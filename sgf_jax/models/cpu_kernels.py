@@ -40,6 +40,8 @@ SOURCE = pathlib.Path(__file__).with_name("cpu_conv3d.cc")
 ENV = "SGF_JAX_CPU_KERNELS"
 CONV_TARGET = "sgf_conv3d"
 WGRAD_TARGET = "sgf_conv3d_wgrad"
+WINOGRAD_TARGET = "sgf_conv3d_winograd"
+WINOGRAD_WGRAD_TARGET = "sgf_conv3d_winograd_wgrad"
 MOMENTS_TARGET = "sgf_channel_moments"
 DOTS_TARGET = "sgf_channel_dots"
 CHEB_BASIS_TARGET = "sgf_cheb_basis"
@@ -163,6 +165,9 @@ def load() -> Kernels | None:
             width = int(lib.sgf_conv3d_vector_width())
             jax.ffi.register_ffi_target(CONV_TARGET, jax.ffi.pycapsule(lib.SgfConv3d), platform="cpu")
             jax.ffi.register_ffi_target(WGRAD_TARGET, jax.ffi.pycapsule(lib.SgfConv3dWgrad), platform="cpu")
+            jax.ffi.register_ffi_target(WINOGRAD_TARGET, jax.ffi.pycapsule(lib.SgfConv3dWinograd), platform="cpu")
+            jax.ffi.register_ffi_target(WINOGRAD_WGRAD_TARGET, jax.ffi.pycapsule(lib.SgfConv3dWinogradWgrad),
+                                        platform="cpu")
             jax.ffi.register_ffi_target(MOMENTS_TARGET, jax.ffi.pycapsule(lib.SgfChannelMoments), platform="cpu")
             jax.ffi.register_ffi_target(DOTS_TARGET, jax.ffi.pycapsule(lib.SgfChannelDots), platform="cpu")
             jax.ffi.register_ffi_target(CHEB_BASIS_TARGET, jax.ffi.pycapsule(lib.SgfChebBasis), platform="cpu")

@@ -154,14 +154,71 @@ DIRECT_CASES = [
 
 @pytest.mark.parametrize("b,shape,cin,cout,k", DIRECT_CASES)
 def test_direct_kernels_match_xla(b, shape, cin, cout, k):
-    """The C++ kernels themselves (not a fallback): values and both gradients, SAME padding."""
+    """The C++ kernels themselves (not a fallback, not Winograd's form): values and both gradients,
+    SAME padding."""
     _kernels_or_skip()
     x, w = _randn(cin, (b,) + shape + (cin,)), _randn(cout, (k, k, k, cin, cout))
     fn = lambda i: jax.jit(lambda x, w: _grads(lambda a, b: c3.conv3d(a, b, 1, "SAME", i), x, w))
-    text = fn("direct").lower(x, w).compile().as_text()
+    with c3.without_winograd():
+        text = fn("direct").lower(x, w).compile().as_text()
+        got = fn("direct")(x, w)
     assert cpu_kernels.CONV_TARGET in text and cpu_kernels.WGRAD_TARGET in text
+    assert cpu_kernels.WINOGRAD_TARGET not in text
+    for g, r in zip(got, fn("xla")(x, w)):
+        _close(g, r)
+
+
+# (batch, spatial, Cin, Cout, padding): even and odd extents (a row of zeros added and cropped),
+# channel counts with vector tails, several tile chunks, padding wider than 1 and negative (the
+# input gradient's crop), a 1-wide axis
+WINOGRAD_CASES = [
+    (2, (6, 8, 10), 16, 16, "SAME"),
+    (1, (5, 7, 9), 20, 37, "SAME"),
+    (3, (4, 3, 6), 33, 17, ((0, 2), (1, 1), (2, 0))),
+    (1, (9, 1, 8), 16, 24, ((1, 1), (2, 2), (0, 0))),
+    (2, (12, 12, 12), 16, 16, "VALID"),
+]
+
+
+@pytest.mark.parametrize("b,shape,cin,cout,pads", WINOGRAD_CASES)
+def test_winograd_kernels_match_xla(b, shape, cin, cout, pads):
+    """The 3^3 convolutions with >= WINOGRAD_MIN_CHANNELS channels run forward, input gradient
+    and kernel gradient in Winograd's F(2x2x2, 3x3x3) form: the same values (to round-off, ~1e-6
+    of the largest here)."""
+    _kernels_or_skip()
+    assert c3.winograd_applies((3, 3, 3, cin, cout)) and not c3.winograd_applies((5, 5, 5, cin, cout))
+    x, w = _randn(cin, (b,) + shape + (cin,)), _randn(cout, (3, 3, 3, cin, cout))
+    fn = lambda i: jax.jit(lambda x, w: _grads(lambda a, b: c3.conv3d(a, b, 1, pads, i), x, w))
+    text = fn("direct").lower(x, w).compile().as_text()
+    assert cpu_kernels.WINOGRAD_TARGET in text and cpu_kernels.WINOGRAD_WGRAD_TARGET in text
+    assert cpu_kernels.CONV_TARGET + "\"" not in text and cpu_kernels.WGRAD_TARGET not in text
     for g, r in zip(fn("direct")(x, w), fn("xla")(x, w)):
         _close(g, r)
+
+
+def test_winograd_under_vmap_and_switched_off():
+    _kernels_or_skip()
+    x, w = _randn(0, (2, 1, 6, 5, 4, 16)), _randn(1, (3, 3, 3, 16, 16))
+    f = jax.jit(jax.vmap(lambda x: c3.conv3d(x, w, 1, "SAME", "direct")))
+    assert cpu_kernels.WINOGRAD_TARGET in f.lower(x).compile().as_text()
+    _close(f(x), jax.vmap(lambda x: c3.conv3d(x, w, 1, "SAME", "xla"))(x))
+    with c3.without_winograd():
+        g = jax.jit(jax.vmap(lambda x: c3.conv3d(x, w, 1, "SAME", "direct")))  # a new trace
+        assert cpu_kernels.WINOGRAD_TARGET not in g.lower(x).compile().as_text()
+    assert c3.WINOGRAD_MIN_CHANNELS == 16  # restored on leaving
+
+
+def test_winograd_kernel_gradient_is_bitwise_reproducible():
+    """Like the direct kernel gradient: fixed shares of the tile chunks, added in share order."""
+    _kernels_or_skip()
+    rng = np.random.default_rng(7)
+    x = jnp.asarray(rng.normal(size=(2, 12, 12, 12, 16)).astype(np.float32))  # 432 tiles: 4 chunks
+    k = jnp.asarray(rng.normal(size=(3, 3, 3, 16, 16)).astype(np.float32))
+    grad = jax.jit(jax.grad(lambda k: jnp.sum(jnp.sin(c3.conv3d(x, k, 1, "SAME", "direct")))))
+    assert cpu_kernels.WINOGRAD_WGRAD_TARGET in grad.lower(k).compile().as_text()
+    first = np.asarray(grad(k))
+    for _ in range(3):
+        np.testing.assert_array_equal(np.asarray(grad(k)), first)
 
 
 def test_direct_under_vmap_and_explicit_padding():
