@@ -165,12 +165,16 @@ def _ffi_conv(xp: Array, kernel: Array, pads) -> Array:
 
 
 # Winograd F(2x2x2, 3x3x3) (cpu_conv3d.cc): the stride-1 3^3 convolutions with at least this many
-# input and output channels run their forward pass and input gradient in Winograd's form (8
-# multiply-adds per output and channel pair instead of 27, the transforms' cost per channel);
-# below it the direct kernel is faster (benchmarks/conv3d.py). Read at trace time.
-WINOGRAD_MIN_CHANNELS = 16
-# G of F(2, 3): the kernel's transform along one axis, U = G g G^T in 3D
+# input and output channels, and twice as many on one side, run forward pass and both gradients in
+# Winograd's form (8 multiply-adds per output and channel pair instead of 27, plus the transforms'
+# cost per channel). On the Zen 2 box, fwd+bwd: 8 -> 8 channels 3.1 ms vs 2.9 direct, 8 -> 16
+# 4.2 vs 5.5, 16 -> 16 6.2 vs 8.5 (batch 8, 16^3), 32 -> 32 at 44^3 48 vs 83 (benchmarks/README.md).
+# Read at trace time.
+WINOGRAD_MIN_CHANNELS = 8
+# G of F(2, 3), the kernel's transform along one axis, in 3D: U = G g G^T per axis is one matrix
+# (64, 27) = G (x) G (x) G on the flattened taps, so the transform is one GEMM (no transposes)
 _WINOGRAD_G = np.array([[1, 0, 0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0, 0, 1]], np.float32)
+_WINOGRAD_G3 = np.kron(np.kron(_WINOGRAD_G, _WINOGRAD_G), _WINOGRAD_G)
 
 
 @contextlib.contextmanager
@@ -188,7 +192,8 @@ def without_winograd():
 
 def winograd_applies(kernel_shape) -> bool:
     """Whether the 'direct' lowering runs this stride-1 kernel (kx, ky, kz, Cin, Cout) as Winograd."""
-    return tuple(kernel_shape[:3]) == (3, 3, 3) and min(kernel_shape[3:]) >= WINOGRAD_MIN_CHANNELS
+    lo, hi = sorted(kernel_shape[3:])
+    return tuple(kernel_shape[:3]) == (3, 3, 3) and lo >= WINOGRAD_MIN_CHANNELS and hi >= 2 * WINOGRAD_MIN_CHANNELS
 
 
 def _winograd_input(xp: Array, width: int) -> Array:
@@ -206,9 +211,8 @@ def _ffi_winograd(xp: Array, kernel: Array) -> Array:
     width = cpu_kernels.load().vector_width
     *_, cin, cout = kernel.shape
     xw = _winograd_input(xp, width)
-    g = jnp.asarray(_WINOGRAD_G)
-    u = jnp.einsum("ai,bj,ck,ijkCo->abcCo", g, g, g, kernel)
-    u = jnp.pad(u, ((0, 0),) * 3 + ((0, xw.shape[-1] - cin), (0, -cout % width))).reshape(64, xw.shape[-1], -1)
+    kp = jnp.pad(kernel.reshape(27, cin, cout), ((0, 0), (0, xw.shape[-1] - cin), (0, -cout % width)))
+    u = (jnp.asarray(_WINOGRAD_G3) @ kp.reshape(27, -1)).reshape(64, xw.shape[-1], -1)
     even = tuple(n - 2 for n in xw.shape[1:4])
     y = jax.ffi.ffi_call(cpu_kernels.WINOGRAD_TARGET, jax.ShapeDtypeStruct((xp.shape[0], *even, cout), jnp.float32),
                          vmap_method="sequential")(xw, u)
@@ -225,8 +229,8 @@ def _winograd_wgrad(xp: Array, g: Array, kernel_shape) -> Array:
     cp, op = xw.shape[-1], cout + -cout % width
     du = jax.ffi.ffi_call(cpu_kernels.WINOGRAD_WGRAD_TARGET, jax.ShapeDtypeStruct((64, cp, op), jnp.float32),
                           vmap_method="sequential")(xw, g)
-    gm = jnp.asarray(_WINOGRAD_G)
-    return jnp.einsum("ai,bj,ck,abcCo->ijkCo", gm, gm, gm, du.reshape(4, 4, 4, cp, op)[..., :cin, :cout])
+    dw = (jnp.asarray(_WINOGRAD_G3.T) @ du.reshape(64, -1)).reshape(27, cp, op)
+    return dw[:, :cin, :cout].reshape(3, 3, 3, cin, cout)
 
 
 def _direct_fwd(x, kernel, pads):

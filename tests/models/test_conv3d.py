@@ -205,7 +205,7 @@ def test_winograd_under_vmap_and_switched_off():
     with c3.without_winograd():
         g = jax.jit(jax.vmap(lambda x: c3.conv3d(x, w, 1, "SAME", "direct")))  # a new trace
         assert cpu_kernels.WINOGRAD_TARGET not in g.lower(x).compile().as_text()
-    assert c3.WINOGRAD_MIN_CHANNELS == 16  # restored on leaving
+    assert c3.winograd_applies(w.shape)  # restored on leaving
 
 
 def test_winograd_kernel_gradient_is_bitwise_reproducible():
@@ -226,7 +226,9 @@ def test_direct_under_vmap_and_explicit_padding():
     x, w = _randn(0, (3, 1, 5, 6, 4, 8)), _randn(1, (3, 3, 3, 8, 17))
     pads = ((0, 2), (1, 1), (2, 0))
     f = lambda i: jax.vmap(lambda x: c3.conv3d(x, w, 1, pads, i))
-    _close(jax.jit(f("direct"))(x), f("xla")(x))
+    with c3.without_winograd():
+        got = jax.jit(f("direct"))(x)
+    _close(got, f("xla")(x))
 
 
 @pytest.mark.parametrize("pads", [3, ((3, 0), (0, 4), (1, 1))])
@@ -236,8 +238,10 @@ def test_direct_with_padding_wider_than_the_kernel(pads):
     _kernels_or_skip()
     x, w = _randn(0, (2, 5, 6, 7, 8)), _randn(1, (3, 3, 3, 8, 16))
     fn = lambda i: jax.jit(lambda x, w: _grads(lambda a, b: c3.conv3d(a, b, 1, pads, i), x, w))
-    assert cpu_kernels.CONV_TARGET in fn("direct").lower(x, w).compile().as_text()
-    for g, r in zip(fn("direct")(x, w), fn("xla")(x, w)):
+    with c3.without_winograd():
+        assert cpu_kernels.CONV_TARGET + '"' in fn("direct").lower(x, w).compile().as_text()
+        got = fn("direct")(x, w)
+    for g, r in zip(got, fn("xla")(x, w)):
         _close(g, r)
 
 
@@ -290,6 +294,8 @@ def test_direct_kernel_gradient_is_bitwise_reproducible():
     x = jnp.asarray(rng.normal(size=(2, 12, 12, 12, 8)).astype(np.float32))  # 288 rows: 2 shares
     k = jnp.asarray(rng.normal(size=(3, 3, 3, 8, 16)).astype(np.float32))
     grad = jax.jit(jax.grad(lambda k: jnp.sum(jnp.sin(c3.conv3d(x, k, 1, "SAME", "direct")))))
-    first = np.asarray(grad(k))
-    for _ in range(3):
-        np.testing.assert_array_equal(np.asarray(grad(k)), first)
+    with c3.without_winograd():
+        assert cpu_kernels.WGRAD_TARGET in grad.lower(k).compile().as_text()
+        first = np.asarray(grad(k))
+        for _ in range(3):
+            np.testing.assert_array_equal(np.asarray(grad(k)), first)
