@@ -73,6 +73,7 @@ def measure(config, stage: str, batch: int, steps: int, compile_only: bool = Fal
 
     compile_only: stop after compiling (memory analysis and FLOPs, no step is run: for a batch
     whose step would not fit this machine)."""
+    jax.config.update("jax_default_prng_impl", config.prng_impl)  # as the training loop does
     task = build_task(config)
     sharding = sharding_lib.Sharding.create()
     example = sharding.global_batch(task.example_batch(batch))

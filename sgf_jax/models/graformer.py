@@ -210,16 +210,43 @@ class LayerNorm(nn.Module):
         return (gamma * (x32 - mean) / (std + self.eps) + beta).astype(x.dtype)
 
 
-DROPOUT_BITS = 16  # attention-dropout masks come from 16-bit random integers (rate exact to 2^-16)
+DROPOUT_BITS = 16  # attention-dropout masks compare 16-bit random integers (rate exact to 2^-16)
+
+
+def _fmix32(x):
+    """MurmurHash3's 32-bit finaliser: a bijection of uint32 whose every output bit depends on
+    every input bit (avalanche)."""
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x85EBCA6B)
+    x = x ^ (x >> 13)
+    x = x * jnp.uint32(0xC2B2AE35)
+    return x ^ (x >> 16)
+
+
+def mask_bits(key, shape) -> jax.Array:
+    """uint16 random bits of `shape` for dropout masks: a counter-based hash of the element's index
+    under two 32-bit words drawn from `key` (two rounds of _fmix32, keyed before each). Elementwise
+    integer arithmetic that XLA fuses into the consumer: on XLA:CPU jax.random.bits ran the
+    (4, 4, 942, 942) mask of the tiny config's refinement GraFormer in 240 ms (threefry, rbg and
+    unsafe_rbg alike: ~17 ns per element), this in 30-40 ms with the dropout itself
+    (benchmarks/README.md, "attention-dropout masks"). A statistical generator, not a
+    cryptographic one: the same bits for the same key and shape, wherever they are drawn."""
+    n = int(np.prod(shape))
+    if n >= 1 << 32:
+        raise ValueError(f"mask_bits: {n} elements, the counter is 32-bit (split the mask into blocks)")
+    words = jax.random.bits(key, (2,), jnp.uint32)
+    x = jax.lax.iota(jnp.uint32, n).reshape(shape)
+    x = _fmix32(x * jnp.uint32(0x9E3779B9) + words[0])
+    return (_fmix32(x ^ words[1]) >> 16).astype(jnp.uint16)
 
 
 def _dropout_rows(probs, rate: float, key):
-    """Inverted dropout of attention probabilities from uint16 random bits (half the memory of the
-    uint32 bits behind flax's Dropout; the mask is the same function of `key` wherever it is redrawn)."""
+    """Inverted dropout of attention probabilities from 16-bit random integers (mask_bits: the same
+    mask for the same key wherever it is redrawn, e.g. in a blocked attention's backward)."""
     threshold = int(round(rate * (1 << DROPOUT_BITS)))
     if threshold == 0:
         return probs
-    keep = jax.random.bits(key, probs.shape, jnp.uint16) >= threshold
+    keep = mask_bits(key, probs.shape) >= threshold
     scale = (1 << DROPOUT_BITS) / ((1 << DROPOUT_BITS) - threshold)
     return jnp.where(keep, probs * jnp.asarray(scale, probs.dtype), jnp.zeros((), probs.dtype))
 

@@ -8,7 +8,7 @@ import pytest
 
 from sgf_jax.geometry.graph import MeshGraph, mesh_graph
 from sgf_jax.geometry.icosphere import icosphere
-from sgf_jax.models.graformer import GraFormer, GraFormerConfig, LayerNorm, attention_core
+from sgf_jax.models.graformer import GraFormer, GraFormerConfig, LayerNorm, attention_core, mask_bits
 
 TINY = GraFormerConfig(in_features=6, hidden=16, num_layers=1, num_heads=2)
 
@@ -105,6 +105,27 @@ def test_blocked_attention_equals_unblocked_values_and_gradients():
     g1 = jax.jit(jax.grad(loss(8), argnums=(0, 1, 2)))(q, k, v)
     for a, b in zip(g0, g1):
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
+
+
+def test_mask_bits_are_uniform_independent_and_a_function_of_the_key():
+    """The counter-based dropout bits: uniform 16-bit values (the rate exact in expectation), no
+    correlation between neighbouring elements, bits or keys; the same bits for the same key."""
+    key = jax.random.PRNGKey(3)
+    bits = np.asarray(mask_bits(key, (4, 512, 512)), np.int64).ravel()  # 2^20 values
+    assert mask_bits(key, (4, 512, 512)).dtype == jnp.uint16
+    np.testing.assert_array_equal(np.asarray(mask_bits(key, (4, 512, 512)), np.int64).ravel(), bits)
+    u = (bits + 0.5) / 65536
+    assert abs(u.mean() - 0.5) < 2e-3 and abs(u.var() - 1 / 12) < 1e-3
+    for rate in (0.1, 0.25):  # the fraction dropped: binomial sd ~4e-4 at 2^20
+        assert abs(np.mean(bits < round(rate * 65536)) - rate) < 2e-3
+    for b in range(16):  # every bit balanced
+        assert abs(np.mean((bits >> b) & 1) - 0.5) < 3e-3
+    assert abs(np.corrcoef(u[:-1], u[1:])[0, 1]) < 5e-3  # neighbours (the counter's step)
+    assert abs(np.corrcoef(u[:-512], u[512:])[0, 1]) < 5e-3  # rows apart
+    other = (np.asarray(mask_bits(jax.random.fold_in(key, 1), (4, 512, 512)), np.int64).ravel() + 0.5) / 65536
+    assert abs(np.corrcoef(u, other)[0, 1]) < 5e-3 and np.mean(bits == (other * 65536 - 0.5)) < 1e-3
+    with pytest.raises(ValueError, match="32-bit"):
+        jax.eval_shape(lambda k: mask_bits(k, (1 << 16, 1 << 16)), key)
 
 
 def test_blocked_attention_dropout_is_per_block_redrawable_and_unbiased():
