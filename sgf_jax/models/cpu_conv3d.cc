@@ -231,6 +231,12 @@ void conv_forward(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, co
   });
 }
 
+// out rows (n, O) = rows (n, C) @ w (C, OP)
+void project_rows(const float* rows, int64_t n, int64_t C, const float* w, int64_t O, int64_t OP, float* out) {
+  const ConvShape s{1, 1, 1, n, C, 1, 1, 1, O, OP, 1, 1, n, 0, 1, 0, 1};
+  vector_groups(OP / VW, [&](auto nv, int64_t v0) { conv_rows<nv()>(s, rows, w, out, v0, 0, 1); });
+}
+
 // ---- kernel gradient -----------------------------------------------------------------------
 
 // dw_ij[(t0 + r) * OP + v * VW] += sum_{rows, z} xrow_ij[z * C + t0 + r] * g[z * OP + v * VW] for
@@ -338,6 +344,46 @@ void conv_wgrad(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, cons
   }
 }
 
+// acc (C, OP) += u^T g over n rows (the Chebyshev and Winograd kernel gradients): RT taps x NV
+// vectors in registers over the rows, added into acc.
+template <int RT, int NV>
+inline void tn_block(const float* u, int64_t us, const float* g, int64_t n, float* acc, int64_t OP, int64_t t0,
+                     int64_t v0) {
+  vf r[RT][NV];
+  _Pragma("GCC unroll 8") for (int t = 0; t < RT; ++t)
+    _Pragma("GCC unroll 8") for (int v = 0; v < NV; ++v) r[t][v] = vf{};
+  for (int64_t i = 0; i < n; ++i) {
+    vf gv[NV];
+    _Pragma("GCC unroll 8") for (int v = 0; v < NV; ++v) gv[v] = *reinterpret_cast<const vfu*>(g + i * OP + (v0 + v) * VW);
+    _Pragma("GCC unroll 8") for (int t = 0; t < RT; ++t) {
+      const float x = u[i * us + t0 + t];
+      _Pragma("GCC unroll 8") for (int v = 0; v < NV; ++v) r[t][v] += x * gv[v];
+    }
+  }
+  _Pragma("GCC unroll 8") for (int t = 0; t < RT; ++t)
+    _Pragma("GCC unroll 8") for (int v = 0; v < NV; ++v) {
+      vfu* d = reinterpret_cast<vfu*>(acc + (t0 + t) * OP + (v0 + v) * VW);
+      *d = *d + r[t][v];
+    }
+}
+
+using TnBlockFn = void (*)(const float*, int64_t, const float*, int64_t, float*, int64_t, int64_t, int64_t);
+template <int NV> struct TnBlocks {
+  template <int R> struct Make { static constexpr TnBlockFn value = &tn_block<R, NV>; };
+  static constexpr int kMost = (VW == 16) ? 7 : block_rows<NV>();  // AVX-512: 7 x 4 = 28 accumulators
+  static constexpr auto table = table_of<TnBlockFn, Make>(std::make_integer_sequence<int, kMost>{});
+};
+
+// acc (C, OP) += u^T g over n rows; u rows of stride us (C used), g rows padded to OP. The taps in
+// the fewest blocks of at most kMost, of even sizes.
+void tn_rows(const float* u, int64_t us, int64_t C, const float* g, int64_t n, float* acc, int64_t OP) {
+  vector_groups(OP / VW, [&](auto nv, int64_t v0) {
+    balanced_blocks(C, TnBlocks<nv()>::kMost, [&](int64_t t0, int64_t r) {
+      TnBlocks<nv()>::table[r - 1](u, us, g, n, acc, OP, t0, v0);
+    });
+  });
+}
+
 // ---- Winograd F(2x2x2, 3x3x3) forward ------------------------------------------------------
 //
 // The stride-1 3^3 convolutions (most of PoseNet's and VoxelNet's FLOPs) in Winograd's minimal
@@ -439,32 +485,6 @@ inline void wino_output_tile(const WinoShape& s, const float* m, int64_t mstride
   }
 }
 
-// c[r * ldc + v * VW] = sum_{k < K} a[r * K + k] * b[k * ldb + v * VW] for r < R, v < NV: the
-// conv's micro-kernel with the K input channels as taps.
-template <int R, int NV>
-void gemm_block(const float* a, int64_t K, const float* b, int64_t ldb, float* c, int64_t ldc) {
-  vf acc[R][NV];
-  _Pragma("GCC unroll 32") for (int r = 0; r < R; ++r)
-    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] = vf{};
-  for (int64_t k = 0; k < K; ++k) {
-    vf bv[NV];
-    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) bv[v] = *reinterpret_cast<const vfu*>(b + k * ldb + v * VW);
-    _Pragma("GCC unroll 32") for (int r = 0; r < R; ++r) {
-      const float s = a[r * K + k];
-      _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] += s * bv[v];
-    }
-  }
-  _Pragma("GCC unroll 32") for (int r = 0; r < R; ++r)
-    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) *reinterpret_cast<vf*>(c + r * ldc + v * VW) = acc[r][v];
-}
-
-using GemmBlockFn = void (*)(const float*, int64_t, const float*, int64_t, float*, int64_t);
-template <int NV> struct GemmBlocks {
-  template <int R> struct Make { static constexpr GemmBlockFn value = &gemm_block<R, NV>; };
-  static constexpr int kMost = block_rows<NV>();
-  static constexpr auto table = table_of<GemmBlockFn, Make>(std::make_integer_sequence<int, kMost>{});
-};
-
 // Tiles per chunk: V and M of a chunk within about 1 MB, at least 8 tiles.
 int64_t wino_chunk(const WinoShape& s) {
   return std::max<int64_t>(8, std::min<int64_t>(256, (int64_t{1} << 20) / (64 * (s.CP + s.OP) * 4)));
@@ -495,11 +515,7 @@ void wino_forward(ffi::ThreadPool* pool, const WinoShape& s, const float* xp, co
         const float* va = V + a * vs;
         const float* ua = u + a * s.CP * s.OP;
         float* ma = M + a * ms;
-        vector_groups(s.OP / VW, [&](auto nv, int64_t v0) {
-          balanced_blocks(m, GemmBlocks<nv()>::kMost, [&](int64_t r0, int64_t r) {
-            GemmBlocks<nv()>::table[r - 1](va + r0 * s.CP, s.CP, ua + v0 * VW, s.OP, ma + r0 * s.OP + v0 * VW, s.OP);
-          });
-        });
+        project_rows(va, m, s.CP, ua, s.OP, s.OP, ma);
       }
       for (int64_t t = 0; t < m; ++t) {
         int64_t b, x, yy, z;
@@ -565,32 +581,6 @@ inline void wino_grad_tile(const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Z
   }
 }
 
-// du[r * ldu + v * VW] += sum_{t < nt} v[t * ldv + r] * d[t * ldd + v * VW] for r < RC input
-// channels, v < NV vectors of output channels.
-template <int RC, int NV>
-void wino_wgrad_block(const float* v, int64_t ldv, const float* d, int64_t ldd, int64_t nt, float* du, int64_t ldu) {
-  vf acc[RC][NV];
-  _Pragma("GCC unroll 32") for (int r = 0; r < RC; ++r)
-    _Pragma("GCC unroll 32") for (int w = 0; w < NV; ++w) acc[r][w] = *reinterpret_cast<const vf*>(du + r * ldu + w * VW);
-  for (int64_t t = 0; t < nt; ++t) {
-    vf dv[NV];
-    _Pragma("GCC unroll 32") for (int w = 0; w < NV; ++w) dv[w] = *reinterpret_cast<const vf*>(d + t * ldd + w * VW);
-    _Pragma("GCC unroll 32") for (int r = 0; r < RC; ++r) {
-      const float a = v[t * ldv + r];
-      _Pragma("GCC unroll 32") for (int w = 0; w < NV; ++w) acc[r][w] += a * dv[w];
-    }
-  }
-  _Pragma("GCC unroll 32") for (int r = 0; r < RC; ++r)
-    _Pragma("GCC unroll 32") for (int w = 0; w < NV; ++w) *reinterpret_cast<vf*>(du + r * ldu + w * VW) = acc[r][w];
-}
-
-using WinoWgradBlockFn = void (*)(const float*, int64_t, const float*, int64_t, int64_t, float*, int64_t);
-template <int NV> struct WinoWgradBlocks {
-  template <int R> struct Make { static constexpr WinoWgradBlockFn value = &wino_wgrad_block<R, NV>; };
-  static constexpr int kMost = block_rows<NV>();
-  static constexpr auto table = table_of<WinoWgradBlockFn, Make>(std::make_integer_sequence<int, kMost>{});
-};
-
 void wino_wgrad(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Zo, const float* xp,
                 const float* g, float* du) {
   const int64_t n = s.tiles(), nt = wino_chunk(s), chunks = (n + nt - 1) / nt;
@@ -626,11 +616,7 @@ void wino_wgrad(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, int64_t Y
         const float* va = V + a * vs;
         const float* da = D + a * ds;
         float* ua = acc + a * s.CP * s.OP;
-        vector_groups(s.OP / VW, [&](auto nv, int64_t v0) {
-          balanced_blocks(s.CP, WinoWgradBlocks<nv()>::kMost, [&](int64_t r0, int64_t r) {
-            WinoWgradBlocks<nv()>::table[r - 1](va + r0, s.CP, da + v0 * VW, s.OP, m, ua + r0 * s.OP + v0 * VW, s.OP);
-          });
-        });
+        tn_rows(va, s.CP, s.CP, da, m, ua, s.OP);
       }
     }
   });
@@ -1010,12 +996,6 @@ void cheb_sum(ffi::ThreadPool* pool, const Csr& a, const float* y, float* out, f
 // features. The input gradient is this layer again over A^T with the transposed W_k, bias 0.
 constexpr int64_t kLayerRows = 32;
 
-// out rows (n, O) = rows (n, C) @ w (C, OP)
-void project_rows(const float* rows, int64_t n, int64_t C, const float* w, int64_t O, int64_t OP, float* out) {
-  const ConvShape s{1, 1, 1, n, C, 1, 1, 1, O, OP, 1, 1, n, 0, 1, 0, 1};
-  vector_groups(OP / VW, [&](auto nv, int64_t v0) { conv_rows<nv()>(s, rows, w, out, v0, 0, 1); });
-}
-
 void add_bias(float* out, int64_t n, int64_t O, const float* bias) {
   if (!bias) return;
   for (int64_t i = 0; i < n; ++i)
@@ -1135,37 +1115,6 @@ void cheb_layer(ffi::ThreadPool* pool, const Csr& a, const float* v, const float
 // rows: run_steps' slots) sums into its own (C, OP) accumulator (RT taps x NV vectors in
 // registers over a block's rows); they are added up in a fixed order at the end (deterministic).
 constexpr int64_t kWgradBlockRows = 64;
-
-template <int RT, int NV>
-inline void tn_block(const float* u, int64_t us, const float* g, int64_t n, float* acc, int64_t OP, int64_t t0,
-                     int64_t v0) {
-  vf r[RT][NV];
-  _Pragma("GCC unroll 8") for (int t = 0; t < RT; ++t)
-    _Pragma("GCC unroll 8") for (int v = 0; v < NV; ++v) r[t][v] = vf{};
-  for (int64_t i = 0; i < n; ++i) {
-    vf gv[NV];
-    _Pragma("GCC unroll 8") for (int v = 0; v < NV; ++v) gv[v] = *reinterpret_cast<const vfu*>(g + i * OP + (v0 + v) * VW);
-    _Pragma("GCC unroll 8") for (int t = 0; t < RT; ++t) {
-      const float x = u[i * us + t0 + t];
-      _Pragma("GCC unroll 8") for (int v = 0; v < NV; ++v) r[t][v] += x * gv[v];
-    }
-  }
-  _Pragma("GCC unroll 8") for (int t = 0; t < RT; ++t)
-    _Pragma("GCC unroll 8") for (int v = 0; v < NV; ++v) {
-      vfu* d = reinterpret_cast<vfu*>(acc + (t0 + t) * OP + (v0 + v) * VW);
-      *d = *d + r[t][v];
-    }
-}
-
-// acc (C, OP) += u^T g over n rows; u rows of stride us (C used), g rows padded to OP.
-void tn_rows(const float* u, int64_t us, int64_t C, const float* g, int64_t n, float* acc, int64_t OP) {
-  vector_groups(OP / VW, [&](auto nv, int64_t v0) {
-    constexpr int RT = (VW == 16) ? 7 : block_rows<nv()>();
-    int64_t t0 = 0;
-    for (; t0 + RT <= C; t0 += RT) tn_block<RT, nv()>(u, us, g, n, acc, OP, t0, v0);
-    for (; t0 < C; ++t0) tn_block<1, nv()>(u, us, g, n, acc, OP, t0, v0);
-  });
-}
 
 void cheb_wgrad(ffi::ThreadPool* pool, const Csr& a, const float* u, const float* g, float* dw, float* scratch,
                 int64_t M, int64_t F, int64_t O, int64_t K) {
