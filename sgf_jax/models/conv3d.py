@@ -10,9 +10,10 @@ through faster primitives. ``impl``:
   'direct'     the project's C++ kernels (cpu_conv3d.cc via the XLA FFI, built on first use by
                cpu_kernels.py): a register-blocked direct convolution and kernel gradient, the input
                gradient as the same convolution of the padded output gradient with the flipped
-               kernel; a custom VJP. The 3^3 convolutions with >= WINOGRAD_MIN_CHANNELS channels
+               kernel; a custom VJP. The 3^3 convolutions with enough channels (winograd_applies)
                run all three in Winograd's F(2x2x2, 3x3x3) form instead (8 multiply-adds per output
-               and channel pair, not 27; without_winograd() switches it off). Runs float32 stride-1 convolutions (1^3 included: their kernel
+               and channel pair, not 27; without_winograd() switches it off). Runs float32
+               stride-1 convolutions (1^3 included: their kernel
                gradient is a GEMM XLA:CPU runs slowly) on a single CPU device; everything else
                (bfloat16, strides, several devices, no compiler, inside portable()) runs 'stacked2d'.
   'auto'       'direct' on CPU, 'xla' elsewhere, chosen at lowering time by
@@ -193,7 +194,8 @@ def without_winograd():
 def winograd_applies(kernel_shape) -> bool:
     """Whether the 'direct' lowering runs this stride-1 kernel (kx, ky, kz, Cin, Cout) as Winograd."""
     lo, hi = sorted(kernel_shape[3:])
-    return tuple(kernel_shape[:3]) == (3, 3, 3) and lo >= WINOGRAD_MIN_CHANNELS and hi >= 2 * WINOGRAD_MIN_CHANNELS
+    return (tuple(kernel_shape[:3]) == (3, 3, 3) and lo >= WINOGRAD_MIN_CHANNELS
+            and hi >= 2 * WINOGRAD_MIN_CHANNELS)
 
 
 def _winograd_input(xp: Array, width: int) -> Array:

@@ -386,7 +386,7 @@ void tn_rows(const float* u, int64_t us, int64_t C, const float* g, int64_t n, f
 
 // ---- Winograd F(2x2x2, 3x3x3) forward ------------------------------------------------------
 //
-// The stride-1 3^3 convolutions (most of PoseNet's and VoxelNet's FLOPs) in Winograd's minimal
+// The stride-1 3^3 convolutions (most of PoseNet's FLOPs) in Winograd's minimal
 // filtering form (Lavin & Gray 2016, in 3D): each 2x2x2 block of outputs ("tile") is
 //   y_tile = A^T [ sum_c (B^T d_c B) . U_c ] A     (per axis, separably)
 // of its 4x4x4 input patch d_c per input channel c and the transformed kernel U = G w G^T
