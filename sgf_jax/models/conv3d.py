@@ -169,7 +169,8 @@ def _ffi_conv(xp: Array, kernel: Array, pads) -> Array:
 # input and output channels, and twice as many on one side, run forward pass and both gradients in
 # Winograd's form (8 multiply-adds per output and channel pair instead of 27, plus the transforms'
 # cost per channel). On the Zen 2 box, fwd+bwd: 8 -> 8 channels 3.1 ms vs 2.9 direct, 8 -> 16
-# 4.2 vs 5.5, 16 -> 16 6.2 vs 8.5 (batch 8, 16^3), 32 -> 32 at 44^3 48 vs 83 (benchmarks/README.md).
+# 4.2 vs 5.5, 16 -> 16 6.2 vs 8.5 (batch 8, 16^3), 32 -> 32 at 44^3 52 vs 96 (benchmarks/README.md,
+# "Session 10").
 # Read at trace time.
 WINOGRAD_MIN_CHANNELS = 8
 # G of F(2, 3), the kernel's transform along one axis, in 3D: U = G g G^T per axis is one matrix

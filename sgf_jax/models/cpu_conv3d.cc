@@ -490,6 +490,16 @@ int64_t wino_chunk(const WinoShape& s) {
   return std::max<int64_t>(8, std::min<int64_t>(256, (int64_t{1} << 20) / (64 * (s.CP + s.OP) * 4)));
 }
 
+// The input tiles [t0, t0 + m) of a chunk into V: tile t's 64 positions at V + t * CP, planes vs
+// apart (the forward and the kernel gradient alike).
+inline void wino_input_chunk(const WinoShape& s, const float* xp, int64_t t0, int64_t m, float* V, int64_t vs) {
+  for (int64_t t = 0; t < m; ++t) {
+    int64_t b, x, y, z;
+    tile_origin(s, t0 + t, &b, &x, &y, &z);
+    for (int64_t c = 0; c < s.CP; c += VW) wino_input_tile(s, xp, b, x, y, z, c, V + t * s.CP + c, vs);
+  }
+}
+
 void wino_forward(ffi::ThreadPool* pool, const WinoShape& s, const float* xp, const float* u, float* y) {
   const int64_t n = s.tiles(), nt = wino_chunk(s), chunks = (n + nt - 1) / nt;
   // the 64 planes of V and of M one cache line more than a chunk apart: a tile's transform touches
@@ -506,11 +516,7 @@ void wino_forward(ffi::ThreadPool* pool, const WinoShape& s, const float* xp, co
     float* M = mbuf[worker].get();
     for (int64_t chunk = c0; chunk < c1; ++chunk) {
       const int64_t t0 = chunk * nt, m = std::min(nt, n - t0);
-      for (int64_t t = 0; t < m; ++t) {
-        int64_t b, x, yy, z;
-        tile_origin(s, t0 + t, &b, &x, &yy, &z);
-        for (int64_t c = 0; c < s.CP; c += VW) wino_input_tile(s, xp, b, x, yy, z, c, V + t * s.CP + c, vs);
-      }
+      wino_input_chunk(s, xp, t0, m, V, vs);
       for (int64_t a = 0; a < 64; ++a) {
         const float* va = V + a * vs;
         const float* ua = u + a * s.CP * s.OP;
@@ -606,10 +612,10 @@ void wino_wgrad(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, int64_t Y
     float* D = dbuf[worker].get();
     for (int64_t chunk = c0; chunk < c1; ++chunk) {
       const int64_t t0 = chunk * nt, m = std::min(nt, n - t0);
+      wino_input_chunk(s, xp, t0, m, V, vs);
       for (int64_t t = 0; t < m; ++t) {
         int64_t b, x, yy, z;
         tile_origin(s, t0 + t, &b, &x, &yy, &z);
-        for (int64_t c = 0; c < s.CP; c += VW) wino_input_tile(s, xp, b, x, yy, z, c, V + t * s.CP + c, vs);
         for (int64_t o = 0; o < s.OP; o += VW) wino_grad_tile(s, Xo, Yo, Zo, g, b, x, yy, z, o, D + t * s.OP + o, ds);
       }
       for (int64_t a = 0; a < 64; ++a) {
