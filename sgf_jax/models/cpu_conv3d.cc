@@ -145,6 +145,14 @@ constexpr auto table_of(std::integer_sequence<int, R...>) {
   return std::array<Fn, sizeof...(R)>{Make<R + 1>::value...};
 }
 
+struct AlignedFree {
+  void operator()(float* p) const { std::free(p); }
+};
+using Floats = std::unique_ptr<float[], AlignedFree>;
+Floats aligned_floats(int64_t n) {
+  return Floats(static_cast<float*>(std::aligned_alloc(64, ((n * 4 + 63) / 64) * 64)));
+}
+
 struct ConvShape {
   int64_t B, Xp, Yp, Zp, C;   // padded input
   int64_t kx, ky, kz, O, OP;  // kernel; O output channels, OP padded to a multiple of VW
@@ -157,7 +165,8 @@ struct ConvShape {
 // ---- forward -------------------------------------------------------------------------------
 
 // One output row (b, x, y): output positions [z0, z0 + RZ), channel vectors [v0, v0 + NV).
-// acc[r][v] = sum_{i,j} sum_t xrow_ij[(z0 + r) * C + t] * w_ij[t * OP + v * VW], t < kz * C.
+// acc[r][v] = sum_{i,j} sum_t xrow_ij[(z0 + r) * C + t] * w_ij[t][v], t < kz * C, with w in panels
+// (pack_panels): this group's NV vectors of every tap contiguous.
 template <int RZ, int NV>
 void conv_block(const ConvShape& s, const float* xp, const float* w, float* y, int64_t row, int64_t z0,
                 int64_t v0) {
@@ -165,17 +174,19 @@ void conv_block(const ConvShape& s, const float* xp, const float* w, float* y, i
   vf acc[RZ][NV];
   _Pragma("GCC unroll 32") for (int r = 0; r < RZ; ++r)
     _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] = vf{};
-  const int64_t T = s.kz * s.C, C = s.C, OP = s.OP;
+  const int64_t T = s.kz * s.C, C = s.C;
+  constexpr int64_t PW = NV * VW;  // panel row
+  const float* panel = w + s.kx * s.ky * T * v0 * VW;
   for (int64_t i = 0; i < s.kx; ++i) {
     if (x + i < s.x_lo || x + i >= s.x_hi) continue;
     for (int64_t j = 0; j < s.ky; ++j) {
       if (yy + j < s.y_lo || yy + j >= s.y_hi) continue;
       const float* xr = xp + (((b * s.Xp + x + i) * s.Yp + yy + j) * s.Zp + z0) * C;
-      const float* wr = w + (i * s.ky + j) * T * OP + v0 * VW;
+      const float* wr = panel + (i * s.ky + j) * T * PW;
       for (int64_t t = 0; t < T; ++t) {
         vf wv[NV];
         _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v)
-          wv[v] = *reinterpret_cast<const vfu*>(wr + t * OP + v * VW);
+          wv[v] = *reinterpret_cast<const vf*>(wr + t * PW + v * VW);
         _Pragma("GCC unroll 32") for (int r = 0; r < RZ; ++r) {
           const float a = xr[r * C + t];
           _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] += a * wv[v];
@@ -223,6 +234,30 @@ inline void vector_groups(int64_t nv, F fn) {
   if (v < nv) fn(std::integral_constant<int, 1>{}, v);
 }
 
+// The GEMM kernels' right-hand matrices in panels: each of `planes` matrices (rows, OP) with, for
+// each group of channel vectors (vector_groups: v0, nv), its rows' nv vectors contiguous at
+// plane + rows * v0 * VW, row t at + t * nv * VW. A micro-kernel then reads its weights
+// sequentially; in the row-major (rows, OP) layout it read one cache line every OP floats, and for
+// OP a multiple of 128 floats all of them fell into 1/8 of the L1 cache's sets (at OP = 128 a
+// 384-row panel, 24 KB, was fetched from L2 again for every block of output rows).
+Floats pack_panels(ffi::ThreadPool* pool, const float* w, int64_t planes, int64_t rows, int64_t OP) {
+  Floats out = aligned_floats(planes * rows * OP);
+  float* dst = out.get();
+  const int64_t size = rows * OP, grain = std::max<int64_t>(1, (int64_t{1} << 16) / std::max<int64_t>(size, 1));
+  parallel_for(pool, planes, grain, size * planes >= (int64_t{1} << 18) ? max_workers() : 1,
+               [&](int64_t p0, int64_t p1, int) {
+    for (int64_t p = p0; p < p1; ++p)
+      vector_groups(OP / VW, [&](auto nv, int64_t v0) {
+        constexpr int64_t PW = nv() * VW;
+        const float* src = w + p * size + v0 * VW;
+        float* d = dst + p * size + rows * v0 * VW;
+        for (int64_t t = 0; t < rows; ++t) std::memcpy(d + t * PW, src + t * OP, PW * sizeof(float));
+      });
+  });
+  return out;
+}
+
+// w packed (pack_panels: one plane of kx * ky * kz * C rows)
 void conv_forward(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, const float* w, float* y) {
   const int64_t rows = s.B * s.Xo * s.Yo;
   parallel_for(pool, rows, std::max<int64_t>(1, rows / (16 * max_workers())), max_workers(),
@@ -231,7 +266,7 @@ void conv_forward(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, co
   });
 }
 
-// out rows (n, O) = rows (n, C) @ w (C, OP)
+// out rows (n, O) = rows (n, C) @ w (C, OP), w packed (pack_panels)
 void project_rows(const float* rows, int64_t n, int64_t C, const float* w, int64_t O, int64_t OP, float* out) {
   const ConvShape s{1, 1, 1, n, C, 1, 1, 1, O, OP, 1, 1, n, 0, 1, 0, 1};
   vector_groups(OP / VW, [&](auto nv, int64_t v0) { conv_rows<nv()>(s, rows, w, out, v0, 0, 1); });
@@ -272,14 +307,6 @@ template <int NV> struct WgradBlocks {
   static constexpr int kMost = block_rows<NV>();
   static constexpr auto table = table_of<WgradBlockFn, Make>(std::make_integer_sequence<int, kMost>{});
 };
-
-struct AlignedFree {
-  void operator()(float* p) const { std::free(p); }
-};
-using Floats = std::unique_ptr<float[], AlignedFree>;
-Floats aligned_floats(int64_t n) {
-  return Floats(static_cast<float*>(std::aligned_alloc(64, ((n * 4 + 63) / 64) * 64)));
-}
 
 // Output rows per chunk of the kernel gradient: the accumulators are loaded and stored once per
 // chunk; the chunk's input and gradient rows stay in cache while every tap is accumulated.
@@ -345,16 +372,16 @@ void conv_wgrad(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, cons
 }
 
 // acc (C, OP) += u^T g over n rows (the Chebyshev and Winograd kernel gradients): RT taps x NV
-// vectors in registers over the rows, added into acc.
+// vectors in registers over the rows, added into acc; g's NV vectors of row i at g + i * gs.
 template <int RT, int NV>
-inline void tn_block(const float* u, int64_t us, const float* g, int64_t n, float* acc, int64_t OP, int64_t t0,
-                     int64_t v0) {
+inline void tn_block(const float* u, int64_t us, const float* g, int64_t gs, int64_t n, float* acc, int64_t OP,
+                     int64_t t0, int64_t v0) {
   vf r[RT][NV];
   _Pragma("GCC unroll 8") for (int t = 0; t < RT; ++t)
     _Pragma("GCC unroll 8") for (int v = 0; v < NV; ++v) r[t][v] = vf{};
   for (int64_t i = 0; i < n; ++i) {
     vf gv[NV];
-    _Pragma("GCC unroll 8") for (int v = 0; v < NV; ++v) gv[v] = *reinterpret_cast<const vfu*>(g + i * OP + (v0 + v) * VW);
+    _Pragma("GCC unroll 8") for (int v = 0; v < NV; ++v) gv[v] = *reinterpret_cast<const vfu*>(g + i * gs + v * VW);
     _Pragma("GCC unroll 8") for (int t = 0; t < RT; ++t) {
       const float x = u[i * us + t0 + t];
       _Pragma("GCC unroll 8") for (int v = 0; v < NV; ++v) r[t][v] += x * gv[v];
@@ -367,19 +394,23 @@ inline void tn_block(const float* u, int64_t us, const float* g, int64_t n, floa
     }
 }
 
-using TnBlockFn = void (*)(const float*, int64_t, const float*, int64_t, float*, int64_t, int64_t, int64_t);
+using TnBlockFn = void (*)(const float*, int64_t, const float*, int64_t, int64_t, float*, int64_t, int64_t, int64_t);
 template <int NV> struct TnBlocks {
   template <int R> struct Make { static constexpr TnBlockFn value = &tn_block<R, NV>; };
   static constexpr int kMost = (VW == 16) ? 7 : block_rows<NV>();  // AVX-512: 7 x 4 = 28 accumulators
   static constexpr auto table = table_of<TnBlockFn, Make>(std::make_integer_sequence<int, kMost>{});
 };
 
-// acc (C, OP) += u^T g over n rows; u rows of stride us (C used), g rows padded to OP. The taps in
-// the fewest blocks of at most kMost, of even sizes.
-void tn_rows(const float* u, int64_t us, int64_t C, const float* g, int64_t n, float* acc, int64_t OP) {
+// acc (C, OP) += u^T g over n rows; u rows of stride us (C used); g (n, OP) row-major, or packed
+// in panels (g_packed: pack_panels' layout, one plane of n rows). The taps in the fewest blocks of
+// at most kMost, of even sizes.
+void tn_rows(const float* u, int64_t us, int64_t C, const float* g, int64_t n, float* acc, int64_t OP,
+             bool g_packed = false) {
   vector_groups(OP / VW, [&](auto nv, int64_t v0) {
+    const float* gp = g_packed ? g + n * v0 * VW : g + v0 * VW;
+    const int64_t gs = g_packed ? nv() * VW : OP;
     balanced_blocks(C, TnBlocks<nv()>::kMost, [&](int64_t t0, int64_t r) {
-      TnBlocks<nv()>::table[r - 1](u, us, g, n, acc, OP, t0, v0);
+      TnBlocks<nv()>::table[r - 1](u, us, gp, gs, n, acc, OP, t0, v0);
     });
   });
 }
@@ -399,7 +430,8 @@ void tn_rows(const float* u, int64_t us, int64_t C, const float* g, int64_t n, f
 // register-blocked micro-kernel into M (64 x tiles x OP), the output transform into y. V and M of
 // a chunk stay in the core's cache (about 1 MB together).
 //
-//   xp (B, 2TX + 2, 2TY + 2, 2TZ + 2, CP), u (64, CP, OP) -> y (B, 2TX, 2TY, 2TZ, O)
+//   xp (B, 2TX + 2, 2TY + 2, 2TZ + 2, CP), u (64, CP, OP) -> y (B, 2TX, 2TY, 2TZ, O), u packed
+//   (pack_panels: 64 planes of CP rows)
 // CP and OP multiples of the vector width (the caller pads channels with zeros), O <= OP.
 
 struct WinoShape {
@@ -774,7 +806,8 @@ ffi::Error ConvImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Buffer<
   if (auto err = shape_of(xp.dimensions(), wd, y->dimensions(), wd.size() == 5 ? wd[4] : 0, {x_lo, x_hi, y_lo, y_hi}, &s);
       err.failure())
     return err;
-  conv_forward(&pool, s, xp.typed_data(), w.typed_data(), y->typed_data());
+  const Floats wp = pack_panels(&pool, w.typed_data(), 1, s.kx * s.ky * s.kz * s.C, s.OP);
+  conv_forward(&pool, s, xp.typed_data(), wp.get(), y->typed_data());
   return ffi::Error::Success();
 }
 
@@ -802,7 +835,8 @@ ffi::Error WinoImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Buffer<
   if (ud[0] != 64 || ud[1] != s.CP || s.CP % VW || s.OP % VW || s.O > s.OP || yd[0] != s.B || yd[1] % 2 ||
       yd[2] % 2 || yd[3] % 2 || xd[1] != s.Xp() || xd[2] != s.Yp() || xd[3] != s.Zp())
     return ffi::Error::InvalidArgument("sgf_conv3d_winograd: inconsistent shapes");
-  wino_forward(&pool, s, xp.typed_data(), u.typed_data(), y->typed_data());
+  const Floats up = pack_panels(&pool, u.typed_data(), 64, s.CP, s.OP);
+  wino_forward(&pool, s, xp.typed_data(), up.get(), y->typed_data());
   return ffi::Error::Success();
 }
 
@@ -987,7 +1021,8 @@ void cheb_sum(ffi::ThreadPool* pool, const Csr& a, const float* y, float* out, f
 
 // ---- the whole ChebConv layer: out = sum_k T_k(L) v W_k + bias, with the projections inside ---
 //
-// v (M, N, F), w (K + 1, F, OP) (W_k with output channels padded to OP, a multiple of VW),
+// v (M, N, F), w (K + 1, F, OP) (W_k with output channels padded to OP, a multiple of VW; packed,
+// pack_panels: one plane of (K + 1) F rows when the basis comes first, else K + 1 planes of F rows),
 // bias (O,) -> out (M, N, O). The projections run through the convolution's register-blocked
 // micro-kernel (a 1^3 convolution over a block of rows) on blocks of kLayerRows rows held in
 // cache, so neither the (M, N, (K + 1) F) basis nor the projected features are ever written out:
@@ -1033,7 +1068,7 @@ StepPlan plan_basis_blocks(const Csr& a, int64_t M, int64_t F, int64_t K, int64_
 
 template <typename OnBlock>
 void basis_blocks(ffi::ThreadPool* pool, const StepPlan& plan, const Csr& a, const float* v, float* scratch,
-                  int64_t M, int64_t F, int64_t K, int64_t rows, OnBlock on_block) {
+                  int64_t M, int64_t F, int64_t K, int64_t rows, int64_t bs, OnBlock on_block) {
   const int64_t N = a.n;
   const int64_t W = (K + 1) * F, SW = std::max<int64_t>(K - 1, 0) * F;  // basis row, scratch row
   run_steps(pool, plan, M, N, std::max<int64_t>(K, 1),
@@ -1052,23 +1087,23 @@ void basis_blocks(ffi::ThreadPool* pool, const StepPlan& plan, const Csr& a, con
       lap_rows(a, s, ss, p, ps, -1.f, nullptr, 0, j == 1 ? 1.f : 2.f, tm + i0 * SW + (j - 1) * F, SW, F, i0, i1);
       return;
     }
-    float* block = K ? block_buffer(rows * W) : nullptr;
+    float* block = K ? block_buffer(rows * bs) : nullptr;
     for (int64_t r0 = i0; r0 < i1; r0 += rows) {
       const int64_t r1 = std::min(i1, r0 + rows), n = r1 - r0;
       if (K == 0) {  // the basis is v itself
-        on_block(m, r0, n, v + (m * N + r0) * F, slot);
+        on_block(m, r0, n, v + (m * N + r0) * F, F, slot);
         continue;
       }
       for (int64_t jj = 0; jj < K; ++jj) {
         auto [s, ss] = t(jj);
-        for (int64_t i = r0; i < r1; ++i) std::memcpy(block + (i - r0) * W + jj * F, s + i * ss, F * sizeof(float));
+        for (int64_t i = r0; i < r1; ++i) std::memcpy(block + (i - r0) * bs + jj * F, s + i * ss, F * sizeof(float));
       }
       auto [s, ss] = t(K - 1);
       const float* p = nullptr;
       int64_t ps = 0;
       if (K >= 2) std::tie(p, ps) = t(K - 2);
-      lap_rows(a, s, ss, p, ps, -1.f, nullptr, 0, K == 1 ? 1.f : 2.f, block + K * F, W, F, r0, r1);
-      on_block(m, r0, n, block, slot);
+      lap_rows(a, s, ss, p, ps, -1.f, nullptr, 0, K == 1 ? 1.f : 2.f, block + K * F, bs, F, r0, r1);
+      on_block(m, r0, n, block, bs, slot);
     }
   });
 }
@@ -1079,8 +1114,8 @@ void cheb_layer(ffi::ThreadPool* pool, const Csr& a, const float* v, const float
   const int64_t N = a.n, nnz = 1 + a.ptr[N] / std::max<int64_t>(N, 1);
   if (!project_first && K >= 1) {
     const int64_t W = (K + 1) * F;
-    basis_blocks(pool, plan_basis_blocks(a, M, F, K, W * OP / 8), a, v, scratch, M, F, K, kLayerRows,
-                 [&](int64_t m, int64_t r0, int64_t n, const float* block, int64_t) {
+    basis_blocks(pool, plan_basis_blocks(a, M, F, K, W * OP / 8), a, v, scratch, M, F, K, kLayerRows, W,
+                 [&](int64_t m, int64_t r0, int64_t n, const float* block, int64_t, int64_t) {
       float* o = out + (m * N + r0) * O;
       project_rows(block, n, W, w, O, OP, o);
       add_bias(o, n, O, bias);
@@ -1127,12 +1162,20 @@ void cheb_wgrad(ffi::ThreadPool* pool, const Csr& a, const float* u, const float
   const int64_t C = (K + 1) * F, OP = (O + VW - 1) / VW * VW;
   const StepPlan plan = plan_basis_blocks(a, M, F, K, C * OP / 8);
   std::vector<float> acc(static_cast<size_t>(plan.slots * C * OP), 0.f);  // one partial sum per slot
-  basis_blocks(pool, plan, a, u, scratch, M, F, K, kWgradBlockRows,
-               [&](int64_t m, int64_t r0, int64_t n, const float* block, int64_t slot) {
-    static thread_local std::vector<float> gp;  // the block's g rows, padded to OP
+  // the block's rows an odd number of cache lines apart: at a multiple of 8 lines (C = 384) the
+  // 64 rows' lines fell into 8 of the L1 cache's 64 sets, with g's
+  const int64_t bs = ((C + 15) / 16 + ((C + 15) / 16 + 1) % 2) * 16;
+  basis_blocks(pool, plan, a, u, scratch, M, F, K, kWgradBlockRows, bs,
+               [&](int64_t m, int64_t r0, int64_t n, const float* block, int64_t us, int64_t slot) {
+    static thread_local std::vector<float> gp;  // the block's g rows, padded to OP, in panels
     gp.assign(static_cast<size_t>(n * OP), 0.f);
-    for (int64_t i = 0; i < n; ++i) std::memcpy(gp.data() + i * OP, g + (m * a.n + r0 + i) * O, O * sizeof(float));
-    tn_rows(block, C, C, gp.data(), n, acc.data() + slot * C * OP, OP);
+    const float* gm = g + (m * a.n + r0) * O;
+    vector_groups(OP / VW, [&](auto nv, int64_t v0) {
+      constexpr int64_t PW = nv() * VW;
+      const int64_t o0 = v0 * VW, width = std::min<int64_t>(PW, O - o0);
+      for (int64_t i = 0; i < n; ++i) std::memcpy(gp.data() + n * o0 + i * PW, gm + i * O + o0, width * sizeof(float));
+    });
+    tn_rows(block, us, C, gp.data(), n, acc.data() + slot * C * OP, OP, true);
   });
   for (int64_t c = 0; c < C; ++c) std::memcpy(dw + c * O, acc.data() + c * OP, O * sizeof(float));
   for (int64_t w = 1; w < plan.slots; ++w)  // in slot order: the same sum in every run
@@ -1221,8 +1264,11 @@ ffi::Error ChebLayerImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> v, ffi::Buf
     return ffi::Error::InvalidArgument("sgf_cheb_layer: scratch too small");
   Csr a;
   if (auto err = csr_of(ptr, col, val, n, &a); err.failure()) return err;
-  cheb_layer(&pool, a, v.typed_data(), w.typed_data(), bias.typed_data(), out->typed_data(), scratch->typed_data(),
-             m, f, o, wd[2], k, project_first != 0);
+  const bool basis_first = !project_first && k >= 1;  // cheb_layer's order
+  const Floats wp = basis_first ? pack_panels(&pool, w.typed_data(), 1, (k + 1) * f, wd[2])
+                                : pack_panels(&pool, w.typed_data(), k + 1, f, wd[2]);
+  cheb_layer(&pool, a, v.typed_data(), wp.get(), bias.typed_data(), out->typed_data(), scratch->typed_data(),
+             m, f, o, wd[2], k, !basis_first);
   return ffi::Error::Success();
 }
 
