@@ -267,9 +267,13 @@ void conv_forward(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, co
 }
 
 // out rows (n, O) = rows (n, C) @ w (C, OP), w packed (pack_panels)
+// Block of rows outer, channel groups inner: the block's rows (at most kMost x C floats) stay in L1
+// while w's panels stream past, as the direct convolution's input rows do.
 void project_rows(const float* rows, int64_t n, int64_t C, const float* w, int64_t O, int64_t OP, float* out) {
   const ConvShape s{1, 1, 1, n, C, 1, 1, 1, O, OP, 1, 1, n, 0, 1, 0, 1};
-  vector_groups(OP / VW, [&](auto nv, int64_t v0) { conv_rows<nv()>(s, rows, w, out, v0, 0, 1); });
+  balanced_blocks(n, ConvBlocks<kMaxGroup>::kMost, [&](int64_t z0, int64_t m) {
+    vector_groups(OP / VW, [&](auto nv, int64_t v0) { ConvBlocks<nv()>::table[m - 1](s, rows, w, out, 0, z0, v0); });
+  });
 }
 
 // ---- kernel gradient -----------------------------------------------------------------------
@@ -1035,7 +1039,7 @@ void cheb_sum(ffi::ThreadPool* pool, const Csr& a, const float* y, float* out, f
 // item (it stays in cache), else in the caller's scratch. Both orders compute the same function
 // (K = 0 always projects first); the caller picks the one whose propagations run on fewer
 // features. The input gradient is this layer again over A^T with the transposed W_k, bias 0.
-constexpr int64_t kLayerRows = 32;
+constexpr int64_t kLayerRows = 6 * block_rows<kMaxGroup>();
 
 void add_bias(float* out, int64_t n, int64_t O, const float* bias) {
   if (!bias) return;
