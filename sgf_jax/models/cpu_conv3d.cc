@@ -45,7 +45,13 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-#if defined(__AVX512F__)
+// Floats per vector: the CPU's widest, unless the build asks for another (an exported artifact's
+// kernel calls pad channels to the width of the machine that exported it; GCC's vector extensions
+// lower a width the CPU lacks to narrower instructions)
+#if defined(SGF_JAX_VECTOR_WIDTH)
+constexpr int VW = SGF_JAX_VECTOR_WIDTH;
+static_assert(VW == 4 || VW == 8 || VW == 16, "SGF_JAX_VECTOR_WIDTH must be 4, 8 or 16");
+#elif defined(__AVX512F__)
 constexpr int VW = 16;
 #elif defined(__AVX__)
 constexpr int VW = 8;

@@ -17,24 +17,21 @@ write and a read of its own.
 written to a temporary name and renamed, so concurrent first uses are safe) and registers the FFI
 targets. Without a compiler, or if the build fails, it warns once, naming the reason, and returns
 None: conv3d.py then runs 'stacked2d', which computes the same function. SGF_JAX_CPU_KERNELS=0
-turns the kernels off. The library is never part of an exported artifact (exporter.py lowers the
-portable forms).
+turns the kernels off. The build itself is ffi_build.py's, which an exported artifact carries with
+this source so its loader can build the kernels too (exporter.py, artifact.py).
 """
 from __future__ import annotations
 
 import contextlib
 import contextvars
-import ctypes
 import dataclasses
 import functools
-import hashlib
 import os
 import pathlib
-import shutil
-import subprocess
-import tempfile
 import threading
 import warnings
+
+from sgf_jax.models import ffi_build
 
 SOURCE = pathlib.Path(__file__).with_name("cpu_conv3d.cc")
 ENV = "SGF_JAX_CPU_KERNELS"
@@ -80,32 +77,20 @@ def usable(dtype) -> bool:
             and jax.default_backend() == "cpu" and jax.device_count() == 1 and load() is not None)
 
 
+# FFI target name -> the library's exported handler symbol
+TARGETS = {CONV_TARGET: "SgfConv3d", WGRAD_TARGET: "SgfConv3dWgrad", WINOGRAD_TARGET: "SgfConv3dWinograd",
+           WINOGRAD_WGRAD_TARGET: "SgfConv3dWinogradWgrad", MOMENTS_TARGET: "SgfChannelMoments",
+           DOTS_TARGET: "SgfChannelDots", CHEB_BASIS_TARGET: "SgfChebBasis", CHEB_SUM_TARGET: "SgfChebSum",
+           CHEB_LAYER_TARGET: "SgfChebLayer", CHEB_WGRAD_TARGET: "SgfChebWgrad"}
+
+
 @dataclasses.dataclass(frozen=True)
 class Kernels:
     path: pathlib.Path
     vector_width: int  # floats per SIMD vector the library was built for (output channels pad to it)
 
 
-class BuildError(RuntimeError):
-    pass
-
-
-def _compiler() -> str | None:
-    for name in (os.environ.get("CXX"), "c++", "g++", "clang++"):
-        if name and shutil.which(name):
-            return shutil.which(name)
-    return None
-
-
-def _cpu_flags() -> str:
-    try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("flags", "Features")):
-                return line
-    except OSError:
-        pass
-    import platform
-    return platform.processor() or platform.machine()
+BuildError = ffi_build.BuildError
 
 
 def _cache_dir() -> pathlib.Path:
@@ -115,40 +100,7 @@ def _cache_dir() -> pathlib.Path:
 
 def build(cache_dir: pathlib.Path | None = None) -> pathlib.Path:
     """Compile cpu_conv3d.cc for this machine (or reuse the cached build) -> the library's path."""
-    import jax
-    import jaxlib
-
-    cxx = _compiler()
-    if cxx is None:
-        raise BuildError("no C++ compiler found (set $CXX, or install g++)")
-    include = jax.ffi.include_dir()
-    flags = ["-O3", "-march=native", "-std=c++17", "-fPIC", "-shared", "-fno-math-errno", "-pthread"]
-    try:
-        version = subprocess.run([cxx, "--version"], capture_output=True, text=True, timeout=60).stdout
-    except (OSError, subprocess.TimeoutExpired) as e:
-        raise BuildError(f"{cxx} --version failed: {e}") from e
-    key = hashlib.sha256("\n".join([SOURCE.read_text(), version, " ".join(flags), jaxlib.__version__,
-                                    str(include), _cpu_flags()]).encode()).hexdigest()[:16]
-    cache_dir = cache_dir or _cache_dir()
-    out = cache_dir / f"cpu_conv3d-{key}.so"
-    if out.exists():
-        return out
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=cache_dir)
-    os.close(fd)
-    cmd = [cxx, *flags, f"-I{include}", str(SOURCE), "-o", tmp]
-    try:
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-        if r.returncode != 0:
-            tail = "\n".join(r.stderr.strip().splitlines()[-15:])
-            raise BuildError(f"compiling {SOURCE} failed ({' '.join(cmd)}):\n{tail}")
-        os.replace(tmp, out)
-    except subprocess.TimeoutExpired as e:
-        raise BuildError(f"compiling {SOURCE} timed out") from e
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return out
+    return ffi_build.build(SOURCE, cache_dir or _cache_dir())
 
 
 @functools.cache
@@ -156,24 +108,11 @@ def load() -> Kernels | None:
     """The built and registered kernels, or None (with one warning saying why) where they can't be had."""
     if os.environ.get(ENV, "1") == "0":
         return None
-    import jax
-
     with _lock:
         try:
             path = build()
-            lib = ctypes.cdll.LoadLibrary(str(path))
+            lib = ffi_build.register(path, TARGETS)
             width = int(lib.sgf_conv3d_vector_width())
-            jax.ffi.register_ffi_target(CONV_TARGET, jax.ffi.pycapsule(lib.SgfConv3d), platform="cpu")
-            jax.ffi.register_ffi_target(WGRAD_TARGET, jax.ffi.pycapsule(lib.SgfConv3dWgrad), platform="cpu")
-            jax.ffi.register_ffi_target(WINOGRAD_TARGET, jax.ffi.pycapsule(lib.SgfConv3dWinograd), platform="cpu")
-            jax.ffi.register_ffi_target(WINOGRAD_WGRAD_TARGET, jax.ffi.pycapsule(lib.SgfConv3dWinogradWgrad),
-                                        platform="cpu")
-            jax.ffi.register_ffi_target(MOMENTS_TARGET, jax.ffi.pycapsule(lib.SgfChannelMoments), platform="cpu")
-            jax.ffi.register_ffi_target(DOTS_TARGET, jax.ffi.pycapsule(lib.SgfChannelDots), platform="cpu")
-            jax.ffi.register_ffi_target(CHEB_BASIS_TARGET, jax.ffi.pycapsule(lib.SgfChebBasis), platform="cpu")
-            jax.ffi.register_ffi_target(CHEB_SUM_TARGET, jax.ffi.pycapsule(lib.SgfChebSum), platform="cpu")
-            jax.ffi.register_ffi_target(CHEB_LAYER_TARGET, jax.ffi.pycapsule(lib.SgfChebLayer), platform="cpu")
-            jax.ffi.register_ffi_target(CHEB_WGRAD_TARGET, jax.ffi.pycapsule(lib.SgfChebWgrad), platform="cpu")
         except (BuildError, OSError, AttributeError) as e:
             warnings.warn(f"sgf_jax: the C++ CPU kernels are unavailable, using the slower 'stacked2d' "
                           f"convolutions and XLA's BatchNorm sums instead ({ENV}=0 silences this): {e}",

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from sgf_jax.models import conv3d as c3
-from sgf_jax.models import cpu_kernels
+from sgf_jax.models import cpu_kernels, ffi_build
 
 RTOL = 2e-5
 FAST = [i for i in c3.IMPLS if i not in ("auto", "xla")]
@@ -114,7 +114,7 @@ def test_module_dtype_and_no_bias():
 
 
 def _kernels_or_skip():
-    if cpu_kernels._compiler() is None:
+    if ffi_build.compiler() is None:
         pytest.skip("no C++ compiler: 'direct' runs 'stacked2d' here")
     assert cpu_kernels.load() is not None, "a compiler is there, but the kernels did not build"
 
@@ -257,13 +257,13 @@ def test_direct_falls_back_without_kernels(monkeypatch):
 
 def test_kernel_build_errors_say_why(tmp_path, monkeypatch):
     monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
-    monkeypatch.setattr(cpu_kernels.shutil, "which", lambda name: None)
+    monkeypatch.setattr(ffi_build.shutil, "which", lambda name: None)
     with pytest.raises(cpu_kernels.BuildError, match="no C.. compiler"):
         cpu_kernels.build(tmp_path)
     bad = tmp_path / "cxx"
     bad.write_text("#!/bin/sh\necho 'fake 1.0'\n[ \"$1\" = --version ] && exit 0\necho 'boom: no such header' >&2\nexit 1\n")
     bad.chmod(0o755)
-    monkeypatch.setattr(cpu_kernels.shutil, "which", lambda name: str(bad) if name == str(bad) else None)
+    monkeypatch.setattr(ffi_build.shutil, "which", lambda name: str(bad) if name == str(bad) else None)
     monkeypatch.setenv("CXX", str(bad))
     with pytest.raises(cpu_kernels.BuildError, match="(?s)cpu_conv3d.cc failed.*boom: no such header"):
         cpu_kernels.build(tmp_path)
