@@ -8,8 +8,12 @@ Without --artifact, the config's HandObjectNet is initialised (random weights: l
 depend on their values) and exported to a temporary folder with sgf_jax.inference.exporter, for
 this CPU. Then, on identical random voxel inputs, it times (median of --reps calls, after one
 warm-up call that compiles) the loaded artifact (artifact.load(DIR)(vd_pose, vd_shape, center):
-numpy in, numpy out), the in-process jitted HandObjectNet.infer with conv_impl 'auto', and, as
-the baseline, the same with XLA's native conv3d ('xla'; --no-xla to skip), all in this run.
+numpy in, numpy out; on CPU its program with the C++ kernels where it carries one and they build),
+the same artifact's portable program ('artifact portable', when the first ran the kernels), the
+in-process jitted HandObjectNet.infer with conv_impl 'auto', and, as the baseline, the same with
+XLA's native conv3d ('xla'; --no-xla to skip), all in this run. The artifact is loaded in this
+process, which has run sgf_jax: it reuses sgf_jax's kernels (the same source) instead of building
+its own; a process without sgf_jax builds them once per machine (artifact.py).
 """
 from __future__ import annotations
 
@@ -86,8 +90,12 @@ def main(argv=None) -> None:
         export_artifact(art_dir, make_infer(task.model), variables,
                         artifact_spec(config, task.hand_faces, task.obj_faces, (jax.default_backend(),)))
         print(f"exported {args.config} to {art_dir} in {time.perf_counter() - t:.1f} s")
-    art = artifact_lib.load(art_dir)
-    runs = {"artifact": None}
+    arts = {"artifact": artifact_lib.load(art_dir)}
+    print(f"artifact: CPU kernels {arts['artifact'].cpu_kernels}")
+    if arts["artifact"].cpu_kernels == "on":  # and the same artifact's portable program
+        arts["artifact portable"] = artifact_lib.load(art_dir, cpu_kernels=False)
+    art = arts["artifact"]
+    runs = dict.fromkeys(arts)
     if task is not None:
         runs["in-process auto"] = in_process(task, variables, "auto")
         if not args.no_xla:
@@ -96,18 +104,20 @@ def main(argv=None) -> None:
         inputs = _inputs(art.pose_grid, art.shape_grid, b, art.cube_mm)
         res = {}
         for name in runs:
-            if name == "artifact":
-                fn = lambda: art(inputs["vd_pose"], inputs["vd_shape"], inputs["center"], inputs["cube"])
+            if name in arts:
+                fn = lambda a=arts[name]: a(inputs["vd_pose"], inputs["vd_shape"], inputs["center"], inputs["cube"])
             else:
                 fn = lambda f=runs[name]: f({k: jnp.asarray(v) for k, v in inputs.items()})
             res[name] = _median_ms(fn, args.reps)
             base = res.get("in-process xla")
             ratio = f"  {base / res[name]:5.2f}x vs in-process xla" if base and name != "in-process xla" else ""
-            print(f"batch {b:3d}  {name:16s} latency median {res[name]:9.1f} ms  "
+            print(f"batch {b:3d}  {name:17s} latency median {res[name]:9.1f} ms  "
                   f"{1e3 * b / res[name]:7.1f} frames/s{ratio}  [load {os.getloadavg()[0]:.1f}]",
                   flush=True)
         if "in-process auto" in res:
             print(f"batch {b:3d}  artifact / in-process auto = {res['artifact'] / res['in-process auto']:.2f}")
+        if "artifact portable" in res:
+            print(f"batch {b:3d}  artifact portable / artifact = {res['artifact portable'] / res['artifact']:.2f}")
 
 
 if __name__ == "__main__":

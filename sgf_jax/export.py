@@ -1,10 +1,13 @@
 """Export a trained model as a self-contained inference artifact (python -m sgf_jax.export).
 
     python -m sgf_jax.export --workdir W --out DIR [--config FILE[:variant]] [--config.KEY=V ...]
-        [--step N] [--platforms cpu,cuda] [--verify-batch N]
+        [--step N] [--platforms cpu,cuda] [--verify-batch N] [--portable-only]
 
 DIR gets manifest.json, function.jax (jax.export, symbolic batch), params.npz and sgf_artifact.py,
-a loader that needs only jax + numpy: `import sgf_artifact; m = sgf_artifact.load(DIR)`.
+a loader that needs only jax + numpy: `import sgf_artifact; m = sgf_artifact.load(DIR)`. Exported
+on a CPU where sgf_jax's C++ kernels run, it also gets the CPU program that calls them, their
+source and builder: the loader builds them with the system C++ compiler and runs that program on
+CPU (as fast as sgf_jax in-process), else the portable one (--portable-only: leave them out).
 Without --config the run's own config (saved with its checkpoints) is used.
 """
 from __future__ import annotations
@@ -22,6 +25,8 @@ def main(argv=None) -> int:
     p.add_argument("--config", help="config FILE[:variant] (default: the workdir's saved config)")
     p.add_argument("--step", type=int, help="checkpoint step (default: the latest good one)")
     p.add_argument("--platforms", default="cpu,cuda", help="lowering platforms, comma-separated")
+    p.add_argument("--portable-only", action="store_true",
+                   help="no CPU program with the C++ kernels, only the portable one")
     p.add_argument("--verify-batch", type=int, default=0,
                    help="compare the artifact with the in-process model on N validation examples")
     a, rest = p.parse_known_args(argv)
@@ -31,7 +36,8 @@ def main(argv=None) -> int:
 
     try:
         config = resolve_config(a.workdir, a.config, rest, a.step)
-        result = export_run.run(config, a.workdir, a.out, a.step, tuple(a.platforms.split(",")), a.verify_batch)
+        result = export_run.run(config, a.workdir, a.out, a.step, tuple(a.platforms.split(",")), a.verify_batch,
+                                cpu_kernels=not a.portable_only)
     except (FileNotFoundError, ValueError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -85,6 +85,74 @@ print('OK', r['hand_verts'].shape)
     assert "OK (2, 6, 3)" in res.stdout
 
 
+_LOAD_STANDALONE = """
+import sys, warnings
+class Block:
+    def find_spec(self, name, path=None, target=None):
+        if name == 'sgf_jax' or name.startswith('sgf_jax.'):
+            raise ImportError('sgf_jax blocked for this test')
+sys.meta_path.insert(0, Block())
+sys.path.insert(0, {out!r})
+import numpy as np, sgf_artifact
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter('always')
+    a = sgf_artifact.load({out!r})
+p = sgf_artifact.load({out!r}, cpu_kernels=False)
+with warnings.catch_warnings():
+    warnings.simplefilter('ignore')
+    again = sgf_artifact.load({out!r}).cpu_kernels  # loaded again: its kernels are registered once
+assert again.split(':')[0] == a.cpu_kernels.split(':')[0], again
+rng = np.random.default_rng(5)
+x = ((rng.random((3, {G}, {G}, {G})) < 0.3).astype(np.uint8), (rng.random((3, {g}, {g}, {g})) < 0.3).astype(np.uint8),
+     rng.normal(size=(3, 3)).astype(np.float32) * 50 + [0, 0, 500])
+ra, rp = a(*x), p(*x)
+assert sorted(ra) == sorted(rp)
+print('STATUS', a.cpu_kernels.replace(chr(10), ' / '), '|', p.cpu_kernels.split(' ')[0])
+print('DIFF', max(float(np.abs(ra[k] - rp[k]).max()) for k in ra), max(float(np.abs(rp[k]).max()) for k in rp))
+print('WARN', ' '.join(str(w.message) for w in caught).replace(chr(10), ' / '))
+assert not [m for m in sys.modules if m.startswith('sgf_jax')]
+"""
+
+
+def test_cpu_kernel_program_is_built_and_run_by_the_standalone_loader(tmp_path):
+    """Exported on CPU with the C++ kernels, the artifact also carries the program that calls them,
+    their source and builder: a process without sgf_jax builds them (into $SGF_ARTIFACT_CACHE) and
+    runs that program, equal to the portable one; with a compiler that fails it warns, says why,
+    and runs the portable program; SGF_ARTIFACT_CPU_KERNELS=0 asks for the portable one."""
+    from sgf_jax.models import cpu_kernels, ffi_build
+    if ffi_build.compiler() is None or cpu_kernels.load() is None:
+        pytest.skip("no C++ compiler: the artifact carries no CPU-kernel program here")
+    out = str(tmp_path / "art")
+    infer, variables, hf, of = tiny_model.make(G, sgf_conv=True)
+    m = exporter.export_artifact(out, infer, variables, exporter.ArtifactSpec(G, G // 2, 200.0, hf, of))
+    assert m["cpu_kernels"] == {"vector_width": cpu_kernels.load().vector_width,
+                                "targets": {cpu_kernels.CONV_TARGET: "SgfConv3d"}}
+    assert {"cpu_function", "cpu_kernels_source", "cpu_kernels_builder"} <= set(m["files"])
+    script = _LOAD_STANDALONE.format(out=out, G=G, g=G // 2)
+
+    def run(**env):
+        res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=str(tmp_path),
+                             env=dict(os.environ, JAX_PLATFORMS="cpu", **env))
+        assert res.returncode == 0, res.stderr
+        return dict(line.split(" ", 1) for line in res.stdout.splitlines() if line[:4] in ("STAT", "DIFF", "WARN"))
+
+    cache = tmp_path / "cache"
+    got = run(SGF_ARTIFACT_CACHE=str(cache))
+    assert got["STATUS"] == "on | off" and got["WARN"] == ""
+    diff, scale = map(float, got["DIFF"].split())
+    assert diff <= 1e-5 * max(scale, 1.0), got  # mm; the kernels and XLA differ in summation order only
+    assert len(list(cache.glob("cpu_kernels-*.so"))) == 1
+
+    bad = tmp_path / "cxx"
+    bad.write_text("#!/bin/sh\necho 'fake 1.0'\n[ \"$1\" = --version ] && exit 0\n"
+                   "echo 'boom: no such header' >&2\nexit 1\n")
+    bad.chmod(0o755)
+    got = run(SGF_ARTIFACT_CACHE=str(cache), CXX=str(bad))
+    assert got["STATUS"].startswith("unavailable: compiling") and "boom: no such header" in got["STATUS"]
+    assert "portable program" in got["WARN"] and float(got["DIFF"].split()[0]) == 0.0
+    assert run(SGF_ARTIFACT_CPU_KERNELS="0")["STATUS"].startswith("off")
+
+
 def _copy(src, dst):
     import shutil
     shutil.copytree(src, dst)
@@ -156,6 +224,9 @@ def test_hand_object_net_exports_with_a_symbolic_batch(tmp_path):
     assert m["outputs"]["hand_joints_posenet"]["shape"] == ["b", 21, 3]
     assert m["outputs"]["obj_corners"]["shape"] == ["b", 8, 3]
     assert m["platforms"] == ["cpu", "cuda"]
+    from sgf_jax.models import cpu_kernels
+    if cpu_kernels.load() is not None:  # and the CPU program with the C++ kernels, symbolic batch too
+        assert {cpu_kernels.CONV_TARGET, cpu_kernels.CHEB_LAYER_TARGET} <= set(m["cpu_kernels"]["targets"])
     art = artifact.load(str(tmp_path))  # deserialises and checks, no compile
     assert art.exported.in_avals[-2].shape[1:] == (8, 8, 8)  # inputs flatten by name: ..., vd_pose, vd_shape
 
@@ -200,7 +271,7 @@ def test_export_from_a_trained_workdir_needs_no_dataset(tmp_path, monkeypatch, c
             task_lib.build_task(config)
         assert export.main(["--workdir", str(work), "--out", str(tmp_path / "art"),
                             "--platforms", "cpu"]) == 0
-    art = artifact.load(str(tmp_path / "art"))
+    art = artifact.load(str(tmp_path / "art"), cpu_kernels=False)  # the portable program, compared below
     rng = np.random.default_rng(3)
     vd_pose = (rng.random((2, 16, 16, 16)) < 0.2).astype(np.uint8)
     vd_shape = (rng.random((2, 8, 8, 8)) < 0.2).astype(np.uint8)
@@ -225,6 +296,7 @@ def test_export_from_a_trained_workdir_needs_no_dataset(tmp_path, monkeypatch, c
     assert checkpointing.restore_model(work)[2] is None
     with caplog.at_level("WARNING", logger="sgf_jax"):
         assert export.main(["--workdir", str(work), "--out", str(tmp_path / "art_old"),
-                            "--platforms", "cpu"]) == 0
+                            "--platforms", "cpu", "--portable-only"]) == 0
     assert "has no model assets" in caplog.text
-    assert artifact.load(str(tmp_path / "art_old")).manifest["params"] == art.manifest["params"]
+    old = artifact.load(str(tmp_path / "art_old"))
+    assert old.manifest["params"] == art.manifest["params"] and old.cpu_kernels == "not in this artifact"

@@ -9,7 +9,15 @@ An artifact directory holds:
   library versions, and the sha256 of each file;
 - function.jax: `jax.export` serialisation of f(params, inputs) -> outputs, symbolic batch,
   lowered for the platforms listed in the manifest (e.g. cpu and cuda);
-- params.npz: the flattened variables ('/'-joined paths), passed to the function as a dict.
+- params.npz: the flattened variables ('/'-joined paths), passed to the function as a dict;
+- optionally (exported on CPU with sgf_jax's C++ kernels; manifest 'cpu_kernels'):
+  function_cpu_kernels.jax, the CPU program as sgf_jax runs it, calling those kernels through the
+  XLA FFI, with their source (cpu_kernels.cc) and builder (sgf_artifact_kernels.py). On CPU the
+  loader builds the kernels with the system C++ compiler (once per machine, cached under
+  $SGF_ARTIFACT_CACHE, default ~/.cache/sgf_artifact), registers them and runs that program; where
+  it can't (no compiler, a failed build) it warns, saying why, and runs function.jax, which
+  computes the same outputs. `Artifact.cpu_kernels` says which ran; SGF_ARTIFACT_CPU_KERNELS=0 or
+  load(..., cpu_kernels=False) asks for the portable program.
 
 Inputs (per manifest): vd_pose (b, G, G, G) uint8 occupancy at the PoseNet grid, vd_shape
 (b, g, g, g) uint8 at the VoxelNet grid, center (b, 3) float32 mm, cube (b,) float32 mm.
@@ -18,8 +26,11 @@ Outputs: float32 camera-frame mm (OpenCV) meshes, joints and corners; see manife
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
 import os
+import sys
+import warnings
 from typing import Any
 
 import numpy as np
@@ -31,6 +42,9 @@ REQUIRED_FIELDS = ("format", "format_version", "config", "pose_grid", "shape_gri
                    "inputs", "outputs", "platforms", "params", "hand_faces", "obj_faces",
                    "versions", "files")
 REQUIRED_FILES = ("function", "params")
+CPU_FUNCTION_FILE, CPU_KERNELS_SOURCE, CPU_KERNELS_BUILDER = (
+    "function_cpu_kernels.jax", "cpu_kernels.cc", "sgf_artifact_kernels.py")
+CPU_KERNELS_ENV, CACHE_ENV = "SGF_ARTIFACT_CPU_KERNELS", "SGF_ARTIFACT_CACHE"
 
 
 class ArtifactError(ValueError):
@@ -85,11 +99,12 @@ def _spec_of(aval) -> dict[str, Any]:
 class Artifact:
     """A loaded artifact: `artifact(vd_pose, vd_shape, center, cube) -> dict of numpy arrays`.
 
-    Attributes: manifest (dict), params (dict name -> np.ndarray), exported (jax.export.Exported),
-    hand_faces (F, 3) int32, obj_faces (F', 3) int32, pose_grid, shape_grid, cube_mm.
+    Attributes: manifest (dict), params (dict name -> np.ndarray), exported (jax.export.Exported:
+    the program that runs), cpu_kernels ('on', or why the portable program runs), hand_faces (F, 3)
+    int32, obj_faces (F', 3) int32, pose_grid, shape_grid, cube_mm.
     """
 
-    def __init__(self, directory: str, check_hashes: bool = True):
+    def __init__(self, directory: str, check_hashes: bool = True, cpu_kernels: bool | None = None):
         import jax  # imported here so reading a manifest needs numpy only
         from jax import export
 
@@ -133,6 +148,20 @@ class Artifact:
         if platform not in self.exported.platforms:
             raise ArtifactError(f"{directory}: exported for {list(self.exported.platforms)}, but jax runs on "
                                 f"{platform}; re-export with that platform")
+        self.cpu_kernels = "not on CPU" if platform != "cpu" else "not in this artifact"
+        if platform == "cpu" and "cpu_kernels" in m:
+            if cpu_kernels is None:
+                cpu_kernels = os.environ.get(CPU_KERNELS_ENV, "1") != "0"
+            if not cpu_kernels:
+                self.cpu_kernels = f"off (asked for the portable program: {CPU_KERNELS_ENV}=0 or cpu_kernels=False)"
+            else:
+                try:
+                    self.exported, self.cpu_kernels = _with_cpu_kernels(m, paths, self.exported), "on"
+                except _KernelsUnavailable as e:
+                    self.cpu_kernels = f"unavailable: {e}"
+                    warnings.warn(f"{directory}: running the portable program on CPU, slower than with "
+                                  f"sgf_jax's C++ kernels, which are unavailable ({CPU_KERNELS_ENV}=0 "
+                                  f"silences this): {e}", RuntimeWarning, stacklevel=3)
         self._jax = jax
         self._call = jax.jit(self.exported.call)  # compiled once per batch size
         self._device_params = None
@@ -158,6 +187,69 @@ class Artifact:
         return {k: np.asarray(v) for k, v in out.items()}
 
 
-def load(directory: str, check_hashes: bool = True) -> Artifact:
-    """Load and check an artifact directory (raises ArtifactError with the reason)."""
-    return Artifact(directory, check_hashes)
+class _KernelsUnavailable(RuntimeError):
+    pass
+
+
+_REGISTERED: dict[str, str] = {}  # FFI target -> the library this loader registered it from
+
+
+def cache_dir() -> str:
+    """Where the loader keeps the kernels it builds: $SGF_ARTIFACT_CACHE, else ~/.cache/sgf_artifact."""
+    return os.environ.get(CACHE_ENV) or os.path.join(os.path.expanduser("~"), ".cache", "sgf_artifact")
+
+
+def _with_cpu_kernels(m: dict, paths: dict, portable):
+    """The artifact's CPU program with its kernels built and registered (or already registered by
+    sgf_jax in this process from the same source); raises _KernelsUnavailable saying why not."""
+    from jax import export
+
+    k = m["cpu_kernels"]
+    need = ("cpu_function", "cpu_kernels_source", "cpu_kernels_builder")
+    if not all(key in paths for key in need):
+        raise ArtifactError(f"manifest 'cpu_kernels' without the files {[key for key in need if key not in paths]}")
+    width, targets = int(k["vector_width"]), dict(k["targets"])
+    # sgf_jax's own kernels, where this process has sgf_jax, register under the same target names
+    # (the first registration of a name stands): so let sgf_jax register them, and use them if
+    # they are built from the same source for a width that divides the artifact's
+    own = sys.modules.get("sgf_jax.models.cpu_kernels")
+    loaded = own.load() if own is not None else None
+    if loaded is not None:
+        if sha256(str(own.SOURCE)) != m["files"]["cpu_kernels_source"]["sha256"] or width % loaded.vector_width:
+            raise _KernelsUnavailable("this process already runs sgf_jax's kernels, built from another source "
+                                      "or vector width; load the artifact in a process of its own")
+    else:
+        spec = importlib.util.spec_from_file_location("sgf_artifact_kernels", paths["cpu_kernels_builder"])
+        builder = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(builder)
+        try:
+            lib = str(builder.build(paths["cpu_kernels_source"], cache_dir(), {"SGF_JAX_VECTOR_WIDTH": width}))
+        except (builder.BuildError, OSError) as e:
+            raise _KernelsUnavailable(str(e)) from None
+        # XLA refuses a second library's handler under a registered name (and so would fail every
+        # later compile): one set of kernels per process
+        other = sorted({p for t, p in _REGISTERED.items() if t in targets and p != lib})
+        if other:
+            raise _KernelsUnavailable(f"this process already runs other kernels under these names ({other[0]}); "
+                                      f"load the artifact in a process of its own")
+        try:
+            builder.register(lib, {t: s for t, s in targets.items() if t not in _REGISTERED})
+        except (OSError, AttributeError) as e:
+            raise _KernelsUnavailable(f"{lib}: {e}") from None
+        _REGISTERED.update(dict.fromkeys(targets, lib))
+    with open(paths["cpu_function"], "rb") as f:
+        try:
+            fast = export.deserialize(bytearray(f.read()))
+        except Exception as e:
+            raise ArtifactError(f"{paths['cpu_function']}: cannot deserialise ({type(e).__name__}: {e})") from None
+    specs = lambda e: [_spec_of(a) for a in (*e.in_avals, *e.out_avals)]  # noqa: E731 (symbolic dims by name)
+    if specs(fast) != specs(portable):
+        raise ArtifactError(f"{paths['cpu_function']}: its inputs / outputs differ from {paths['function']}'s")
+    return fast
+
+
+def load(directory: str, check_hashes: bool = True, cpu_kernels: bool | None = None) -> Artifact:
+    """Load and check an artifact directory (raises ArtifactError with the reason). cpu_kernels:
+    run the artifact's CPU-kernel program where it has one (default: unless
+    $SGF_ARTIFACT_CPU_KERNELS is 0)."""
+    return Artifact(directory, check_hashes, cpu_kernels)

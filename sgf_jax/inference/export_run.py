@@ -32,17 +32,19 @@ def artifact_spec(config, hand_faces, obj_faces, platforms=("cpu", "cuda")) -> e
 
 
 def run(config, workdir: str, out_dir: str, step: int | None = None, platforms=("cpu", "cuda"),
-        verify_batch: int = 0) -> dict[str, Any]:
-    """Restore WORKDIR's latest checkpoint (or `step`) and write the artifact to out_dir."""
+        verify_batch: int = 0, cpu_kernels: bool = True) -> dict[str, Any]:
+    """Restore WORKDIR's latest checkpoint (or `step`) and write the artifact to out_dir
+    (cpu_kernels: exporter.export_artifact's)."""
     from sgf_jax.models.pipeline import make_infer
     from sgf_jax.training import task as task_lib
 
     config, variables, assets, model = task_lib.restore_model(workdir, step, config)
     manifest = exporter.export_artifact(
         out_dir, make_infer(model), variables,
-        artifact_spec(config, assets["hand_faces"], assets["obj_faces"], platforms))
+        artifact_spec(config, assets["hand_faces"], assets["obj_faces"], platforms), cpu_kernels=cpu_kernels)
     result: dict[str, Any] = {
         "out_dir": os.path.abspath(out_dir), "platforms": manifest["platforms"],
+        "cpu_kernels": sorted(manifest.get("cpu_kernels", {}).get("targets", [])),
         "num_params": int(sum(int(np.prod(p["shape"])) for p in manifest["params"].values())),
         "outputs": {k: v["shape"] for k, v in manifest["outputs"].items()},
         "bytes": {f["path"]: os.path.getsize(os.path.join(out_dir, f["path"])) for f in manifest["files"].values()},

@@ -5,7 +5,9 @@
 `f(params_flat, {vd_pose, vd_shape, center, cube}) -> {name: array}` that takes uint8 occupancy
 grids and returns every (B, N, 3) output in camera-frame millimetres (p * cube / 2 + center),
 exports it with jax.export with a symbolic batch dimension for the requested platforms, and writes
-manifest.json, function.jax, params.npz and a copy of the loader (sgf_artifact.py).
+manifest.json, function.jax, params.npz and a copy of the loader (sgf_artifact.py); on CPU also the
+program that calls the C++ kernels, their source and builder (function_cpu_kernels.jax,
+cpu_kernels.cc, sgf_artifact_kernels.py), which the loader uses where it can build them.
 """
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ import dataclasses
 import json
 import os
 import platform
+import re
 import shutil
 from typing import Any, Callable, Mapping
 
@@ -124,19 +127,58 @@ def _jsonable(x):
     return str(x)
 
 
-def export_artifact(out_dir: str, infer_fn: Callable, variables: Mapping, spec: ArtifactSpec) -> dict:
-    """Export and write the artifact; returns the manifest (also written to out_dir/manifest.json)."""
+def _export_cpu_kernels(fn: Callable, param_specs, specs) -> tuple[export.Exported, list[str]] | None:
+    """fn exported for CPU alone as traced here, with the C++ kernels, and the FFI targets it calls;
+    None where they are unavailable (no compiler, several devices) or the function calls none."""
+    from sgf_jax.models import cpu_kernels
+    if not cpu_kernels.usable(jnp.float32):
+        return None
+    def with_kernels(params, inputs):  # a function of its own: jit's trace cache ignores portable()
+        return fn(params, inputs)
+
+    exp = export.export(jax.jit(with_kernels), platforms=("cpu",),
+                        disabled_checks=[export.DisabledSafetyCheck.custom_call(t) for t in cpu_kernels.TARGETS])(
+        param_specs, specs)
+    text = exp.mlir_module()
+    used = sorted(t for t in cpu_kernels.TARGETS if re.search(rf"custom_call @{t}\b", text))
+    return (exp, used) if used else None
+
+
+def export_artifact(out_dir: str, infer_fn: Callable, variables: Mapping, spec: ArtifactSpec,
+                    cpu_kernels: bool = True) -> dict:
+    """Export and write the artifact; returns the manifest (also written to out_dir/manifest.json).
+
+    function.jax is the portable program (pure XLA, for every platform in spec.platforms). With
+    cpu_kernels (and 'cpu' among the platforms, and the kernels built here), the artifact also
+    carries the CPU program as traced in-process, calling sgf_jax's C++ kernels, with their source
+    and its builder: the loader builds them (a C++ compiler is all it needs) and runs that program
+    on CPU, or falls back to the portable one, saying why (artifact.py)."""
+    from sgf_jax.models import cpu_kernels as kernels_lib, ffi_build
+
     flat = flatten_variables(variables)
     fn = camera_function(infer_fn)
     param_specs = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in flat.items()}
-    with conv3d.portable():  # pure XLA convolutions: the artifact can't carry the C++ CPU kernels
-        exp = export.export(jax.jit(fn), platforms=tuple(spec.platforms))(
-            param_specs, input_specs(spec.pose_grid, spec.shape_grid))
+    specs = input_specs(spec.pose_grid, spec.shape_grid)
+    with conv3d.portable():  # pure XLA convolutions: runs wherever jax does
+        exp = export.export(jax.jit(fn), platforms=tuple(spec.platforms))(param_specs, specs)
+    fast = _export_cpu_kernels(fn, param_specs, specs) if cpu_kernels and "cpu" in spec.platforms else None
     os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, FUNCTION_FILE), "wb") as f:
         f.write(exp.serialize())
     np.savez(os.path.join(out_dir, PARAMS_FILE), **flat)
     shutil.copyfile(artifact.__file__, os.path.join(out_dir, LOADER_FILE))
+    files = [("function", FUNCTION_FILE), ("params", PARAMS_FILE), ("loader", LOADER_FILE)]
+    kernels = None
+    if fast is not None:
+        fast_exp, used = fast
+        with open(os.path.join(out_dir, artifact.CPU_FUNCTION_FILE), "wb") as f:
+            f.write(fast_exp.serialize())
+        shutil.copyfile(kernels_lib.SOURCE, os.path.join(out_dir, artifact.CPU_KERNELS_SOURCE))
+        shutil.copyfile(ffi_build.__file__, os.path.join(out_dir, artifact.CPU_KERNELS_BUILDER))
+        files += [("cpu_function", artifact.CPU_FUNCTION_FILE), ("cpu_kernels_source", artifact.CPU_KERNELS_SOURCE),
+                  ("cpu_kernels_builder", artifact.CPU_KERNELS_BUILDER)]
+        kernels = {"vector_width": kernels_lib.load().vector_width,
+                   "targets": {t: kernels_lib.TARGETS[t] for t in used}}
     names_in = sorted(input_specs(spec.pose_grid, spec.shape_grid))
     n = len(flat)
     out_shapes = jax.eval_shape(fn, param_specs, input_specs(spec.pose_grid, spec.shape_grid))
@@ -156,8 +198,10 @@ def export_artifact(out_dir: str, infer_fn: Callable, variables: Mapping, spec: 
         "versions": _versions(),
         "extra": _jsonable(spec.extra),
         "files": {key: {"path": name, "sha256": artifact.sha256(os.path.join(out_dir, name))}
-                  for key, name in (("function", FUNCTION_FILE), ("params", PARAMS_FILE), ("loader", LOADER_FILE))},
+                  for key, name in files},
     }
+    if kernels is not None:
+        manifest["cpu_kernels"] = kernels
     with open(os.path.join(out_dir, artifact.MANIFEST), "w") as f:
         json.dump(manifest, f)
     return manifest

@@ -10,10 +10,15 @@ class TinyNet(nn.Module):
 
     num_hand: int = 6
     num_obj: int = 4
+    sgf_conv: bool = False  # sgf_jax's Conv3D (on CPU: its C++ kernels) instead of flax's
 
     @nn.compact
     def __call__(self, vd_pose, vd_shape):
-        x = nn.Conv(4, (3, 3, 3))(vd_pose)
+        if self.sgf_conv:
+            from sgf_jax.models.conv3d import Conv3D
+            x = Conv3D(4, 3)(vd_pose)
+        else:
+            x = nn.Conv(4, (3, 3, 3))(vd_pose)
         x = nn.BatchNorm(use_running_average=True)(x)
         x = jnp.mean(nn.relu(x), axis=(1, 2, 3))  # (B, 4)
         y = jnp.mean(vd_shape, axis=(1, 2, 3))     # (B, 1)
@@ -24,9 +29,9 @@ class TinyNet(nn.Module):
         return {"hand_verts": hand, "obj_verts": obj, "hand_joints": joints, "occupancy": jax.nn.sigmoid(h)}
 
 
-def make(grid=8, seed=0):
+def make(grid=8, seed=0, sgf_conv=False):
     """-> (infer_fn(variables, vd_pose, vd_shape), variables, hand_faces, obj_faces)."""
-    net = TinyNet()
+    net = TinyNet(sgf_conv=sgf_conv)
     g = grid // 2
     variables = net.init(jax.random.key(seed), jnp.zeros((1, grid, grid, grid, 1)), jnp.zeros((1, g, g, g, 1)))
     variables = jax.tree.map(np.asarray, variables)
