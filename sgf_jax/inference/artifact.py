@@ -209,9 +209,9 @@ def _with_cpu_kernels(m: dict, paths: dict, portable):
     if not all(key in paths for key in need):
         raise ArtifactError(f"manifest 'cpu_kernels' without the files {[key for key in need if key not in paths]}")
     width, targets = int(k["vector_width"]), dict(k["targets"])
-    # sgf_jax's own kernels, where this process has sgf_jax, register under the same target names
-    # (the first registration of a name stands): so let sgf_jax register them, and use them if
-    # they are built from the same source for a width that divides the artifact's
+    # sgf_jax's own kernels, where this process has sgf_jax, register under the same target names,
+    # and XLA refuses a second library's handler for a name: so let sgf_jax register them, and use
+    # them if they are built from the same source for a width that divides the artifact's
     own = sys.modules.get("sgf_jax.models.cpu_kernels")
     loaded = own.load() if own is not None else None
     if loaded is not None:
@@ -226,8 +226,7 @@ def _with_cpu_kernels(m: dict, paths: dict, portable):
             lib = str(builder.build(paths["cpu_kernels_source"], cache_dir(), {"SGF_JAX_VECTOR_WIDTH": width}))
         except (builder.BuildError, OSError) as e:
             raise _KernelsUnavailable(str(e)) from None
-        # XLA refuses a second library's handler under a registered name (and so would fail every
-        # later compile): one set of kernels per process
+        # the same refusal (it would fail every later compile): one set of kernels per process
         other = sorted({p for t, p in _REGISTERED.items() if t in targets and p != lib})
         if other:
             raise _KernelsUnavailable(f"this process already runs other kernels under these names ({other[0]}); "

@@ -246,19 +246,25 @@ inline void vector_groups(int64_t nv, F fn) {
 // sequentially; in the row-major (rows, OP) layout it read one cache line every OP floats, and for
 // OP a multiple of 128 floats all of them fell into 1/8 of the L1 cache's sets (at OP = 128 a
 // 384-row panel, 24 KB, was fetched from L2 again for every block of output rows).
+// One plane: rows of O floats at stride ws -> dst (rows * OP floats, panels; channels >= O zero).
+void pack_plane(const float* w, int64_t rows, int64_t ws, int64_t O, int64_t OP, float* dst) {
+  vector_groups(OP / VW, [&](auto nv, int64_t v0) {
+    constexpr int64_t PW = nv() * VW;
+    const int64_t o0 = v0 * VW, width = std::min<int64_t>(PW, O - o0);
+    float* d = dst + rows * o0;
+    for (int64_t t = 0; t < rows; ++t) {
+      std::memcpy(d + t * PW, w + t * ws + o0, width * sizeof(float));
+      std::memset(d + t * PW + width, 0, (PW - width) * sizeof(float));
+    }
+  });
+}
+
 Floats pack_panels(ffi::ThreadPool* pool, const float* w, int64_t planes, int64_t rows, int64_t OP) {
   Floats out = aligned_floats(planes * rows * OP);
-  float* dst = out.get();
   const int64_t size = rows * OP, grain = std::max<int64_t>(1, (int64_t{1} << 16) / std::max<int64_t>(size, 1));
   parallel_for(pool, planes, grain, size * planes >= (int64_t{1} << 18) ? max_workers() : 1,
                [&](int64_t p0, int64_t p1, int) {
-    for (int64_t p = p0; p < p1; ++p)
-      vector_groups(OP / VW, [&](auto nv, int64_t v0) {
-        constexpr int64_t PW = nv() * VW;
-        const float* src = w + p * size + v0 * VW;
-        float* d = dst + p * size + rows * v0 * VW;
-        for (int64_t t = 0; t < rows; ++t) std::memcpy(d + t * PW, src + t * OP, PW * sizeof(float));
-      });
+    for (int64_t p = p0; p < p1; ++p) pack_plane(w + p * size, rows, OP, OP, OP, out.get() + p * size);
   });
   return out;
 }
@@ -1172,19 +1178,14 @@ void cheb_wgrad(ffi::ThreadPool* pool, const Csr& a, const float* u, const float
   const int64_t C = (K + 1) * F, OP = (O + VW - 1) / VW * VW;
   const StepPlan plan = plan_basis_blocks(a, M, F, K, C * OP / 8);
   std::vector<float> acc(static_cast<size_t>(plan.slots * C * OP), 0.f);  // one partial sum per slot
-  // the block's rows an odd number of cache lines apart: at a multiple of 8 lines (C = 384) the
-  // 64 rows' lines fell into 8 of the L1 cache's 64 sets, with g's
+  // the basis block's rows an odd number of cache lines apart: at a multiple of 8 lines (C = 384)
+  // the 64 rows' lines all fell into 8 of the L1 cache's 64 sets
   const int64_t bs = ((C + 15) / 16 + ((C + 15) / 16 + 1) % 2) * 16;
   basis_blocks(pool, plan, a, u, scratch, M, F, K, kWgradBlockRows, bs,
                [&](int64_t m, int64_t r0, int64_t n, const float* block, int64_t us, int64_t slot) {
     static thread_local std::vector<float> gp;  // the block's g rows, padded to OP, in panels
-    gp.assign(static_cast<size_t>(n * OP), 0.f);
-    const float* gm = g + (m * a.n + r0) * O;
-    vector_groups(OP / VW, [&](auto nv, int64_t v0) {
-      constexpr int64_t PW = nv() * VW;
-      const int64_t o0 = v0 * VW, width = std::min<int64_t>(PW, O - o0);
-      for (int64_t i = 0; i < n; ++i) std::memcpy(gp.data() + n * o0 + i * PW, gm + i * O + o0, width * sizeof(float));
-    });
+    gp.resize(static_cast<size_t>(n * OP));
+    pack_plane(g + (m * a.n + r0) * O, n, O, O, OP, gp.data());
     tn_rows(block, us, C, gp.data(), n, acc.data() + slot * C * OP, OP, true);
   });
   for (int64_t c = 0; c < C; ++c) std::memcpy(dw + c * O, acc.data() + c * OP, O * sizeof(float));
