@@ -4,6 +4,8 @@ Tolerance: float32, unit-normal inputs; outputs and gradients agree to 2e-5 of t
 largest magnitude (observed ~2e-6: only summation order differs).
 """
 
+import os
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -273,6 +275,56 @@ def test_kernel_build_errors_say_why(tmp_path, monkeypatch):
         assert cpu_kernels.load.__wrapped__() is None
     monkeypatch.setenv(cpu_kernels.ENV, "0")
     assert cpu_kernels.load.__wrapped__() is None
+
+
+_OTHER_WIDTH = """
+import sys
+import jax, jax.numpy as jnp, numpy as np
+from sgf_jax.geometry.graph import mesh_graph
+from sgf_jax.geometry.icosphere import icosphere
+from sgf_jax.models import conv3d as c3, cpu_kernels, ffi_build, graph_ops
+path, width = sys.argv[1], int(sys.argv[2])
+lib = ffi_build.register(path, cpu_kernels.TARGETS)
+assert lib.sgf_conv3d_vector_width() == width
+kernels = cpu_kernels.Kernels(path, width)
+cpu_kernels.load = lambda: kernels  # sgf_jax's 'direct' and 'cpu_kernel' forms on this library
+rng = np.random.default_rng(0)
+randn = lambda *s: jnp.asarray(rng.standard_normal(s), jnp.float32)
+worst = 0.0
+for k, cin, cout in ((3, 16, 20), (5, 3, 9)):  # Winograd; direct (5^3)
+    x, w, probe = randn(2, 6, 7, 6, cin), randn(k, k, k, cin, cout), randn(2, 6, 7, 6, cout)
+    def grads(impl):
+        f = lambda x, w: jnp.sum(c3.conv3d(x, w, 1, "SAME", impl) * probe)
+        return (c3.conv3d(x, w, 1, "SAME", impl),) + jax.grad(f, argnums=(0, 1))(x, w)
+    for a, b in zip(jax.jit(lambda: grads("direct"))(), grads("xla")):
+        worst = max(worst, float(jnp.abs(a - b).max() / jnp.abs(b).max()))
+v, f = icosphere(1)
+graph = mesh_graph(f, len(v))
+tables = graph_ops.tables_of(graph)
+x, kern, bias, probe = randn(2, len(v), 12), randn(3, 12, 20), randn(20), randn(2, len(v), 20)
+def layer(impl):  # the ChebConv layer, its input and kernel gradients
+    f = lambda x, kern: graph_ops.chebyshev_layer(x, kern, bias, graph.weights, tables, 2, impl)
+    return jax.jit(lambda x, kern: (f(x, kern),) + jax.grad(lambda *a: jnp.sum(f(*a) * probe), (0, 1))(x, kern))(x, kern)
+for a, b in zip(layer("cpu_kernel"), layer("gather")):
+    worst = max(worst, float(jnp.abs(a - b).max() / jnp.abs(b).max()))
+print("WORST", worst)
+"""
+
+
+def test_kernels_built_for_another_vector_width_compute_the_same(tmp_path):
+    """-DSGF_JAX_VECTOR_WIDTH builds the kernels for a vector width the CPU lacks (16 on AVX2) or
+    a narrower one (8 on AVX-512), as an artifact exported on another machine has its loader do:
+    the Winograd and direct convolutions with their gradients, and the ChebConv layer, equal XLA."""
+    import subprocess
+    import sys
+    _kernels_or_skip()
+    width = 8 if cpu_kernels.load().vector_width == 16 else 16
+    path = ffi_build.build(cpu_kernels.SOURCE, tmp_path, {"SGF_JAX_VECTOR_WIDTH": width})
+    res = subprocess.run([sys.executable, "-c", _OTHER_WIDTH, str(path), str(width)], capture_output=True,
+                         text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert res.returncode == 0, res.stderr
+    worst = float(res.stdout.split("WORST")[1])
+    assert worst < RTOL, worst
 
 
 def test_bad_input_is_named():
