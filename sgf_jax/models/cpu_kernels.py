@@ -52,8 +52,10 @@ _portable = contextvars.ContextVar("sgf_jax_cpu_kernels_portable", default=False
 @contextlib.contextmanager
 def portable():
     """Within this context, functions traced make no call into these kernels (pure XLA), which a
-    jax.export artifact cannot carry to another process (the exporter exports inside it). Affects
-    tracing only; conv3d.portable is this context."""
+    jax.export artifact's portable program needs (the exporter exports it inside). Affects tracing
+    only, and jax.jit's trace cache does not see it: a function jitted and traced both inside and
+    outside reuses its first trace, so jit a function of its own for each (exporter.py does).
+    conv3d.portable is this context."""
     token = _portable.set(True)
     try:
         yield
