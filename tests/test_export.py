@@ -63,15 +63,20 @@ def test_exported_equals_in_process_for_unseen_batch_sizes(exported):
         art(x["vd_pose"][:, :4], x["vd_shape"], x["center"])
 
 
-def test_loader_needs_no_sgf_jax(exported, tmp_path):
-    out = exported[0]
-    script = f"""
+# the first lines of a script run where sgf_jax cannot be imported
+_WITHOUT_SGF_JAX = """
 import sys
 class Block:
     def find_spec(self, name, path=None, target=None):
         if name == 'sgf_jax' or name.startswith('sgf_jax.'):
             raise ImportError('sgf_jax blocked for this test')
 sys.meta_path.insert(0, Block())
+"""
+
+
+def test_loader_needs_no_sgf_jax(exported, tmp_path):
+    out = exported[0]
+    script = _WITHOUT_SGF_JAX + f"""
 sys.path.insert(0, {out!r})
 import numpy as np, sgf_artifact
 a = sgf_artifact.load({out!r})
@@ -86,12 +91,7 @@ print('OK', r['hand_verts'].shape)
 
 
 _LOAD_STANDALONE = """
-import sys, warnings
-class Block:
-    def find_spec(self, name, path=None, target=None):
-        if name == 'sgf_jax' or name.startswith('sgf_jax.'):
-            raise ImportError('sgf_jax blocked for this test')
-sys.meta_path.insert(0, Block())
+import warnings
 sys.path.insert(0, {out!r})
 import numpy as np, sgf_artifact
 with warnings.catch_warnings(record=True) as caught:
@@ -128,7 +128,7 @@ def test_cpu_kernel_program_is_built_and_run_by_the_standalone_loader(tmp_path):
     assert m["cpu_kernels"] == {"vector_width": cpu_kernels.load().vector_width,
                                 "targets": {cpu_kernels.CONV_TARGET: "SgfConv3d"}}
     assert {"cpu_function", "cpu_kernels_source", "cpu_kernels_builder"} <= set(m["files"])
-    script = _LOAD_STANDALONE.format(out=out, G=G, g=G // 2)
+    script = _WITHOUT_SGF_JAX + _LOAD_STANDALONE.format(out=out, G=G, g=G // 2)
 
     def run(**env):
         res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=str(tmp_path),
