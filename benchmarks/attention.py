@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from _timing import median_ms
 
 
 def token_major(q, k, v):
@@ -40,16 +40,6 @@ def blocked(q, k, v, block):
     return attention_core(q, k, v, block=block).transpose(0, 2, 1, 3)
 
 
-def _median_ms(fn, args, reps):
-    jax.block_until_ready(fn(*args))
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts) * 1e3
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--nodes", default="3340,2562,778")
@@ -69,7 +59,7 @@ def main():
         for name, f in forms:
             grad = jax.jit(jax.grad(lambda q, k, v, f=f: jnp.sum(f(q, k, v) ** 2), argnums=(0, 1, 2)))
             mem[name] = grad.lower(q, k, v).compile().memory_analysis().temp_size_in_bytes / 2**20
-            res[name] = (_median_ms(jax.jit(f), (q, k, v), args.reps), _median_ms(grad, (q, k, v), args.reps))
+            res[name] = (median_ms(jax.jit(f), (q, k, v), args.reps), median_ms(grad, (q, k, v), args.reps))
         diff = float(jnp.abs(token_major(q, k, v) - heads_major(q, k, v)).max())
         diff_b = float(jnp.abs(blocked(q, k, v, args.block) - heads_major(q, k, v)).max())
         (tf, tb), (hf, hb), (bf, bb) = res["token-major"], res["heads-major"], res["blocked"]

@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from _timing import median_ms
 from sgf_jax.models.graformer import DROPOUT_BITS, mask_bits
 
 # the tiny config's refinement and hand GraFormers (batch 4, 4 heads, unblocked) and one query
@@ -39,16 +38,6 @@ def _dropout(bits_fn, rate: float = 0.1):
     return jax.jit(f)
 
 
-def _median_ms(fn, args, reps: int) -> float:
-    jax.block_until_ready(fn(*args))
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts) * 1e3
-
-
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--shapes", default=SHAPES)
@@ -62,7 +51,7 @@ def main(argv=None) -> None:
         probs = jnp.full(shape, 1e-3, jnp.float32)
         for impl in IMPLS:
             key = jax.random.key(0, impl=impl)
-            ms = {name: _median_ms(_dropout(fn), (probs, key), args.reps) for name, fn in forms.items()}
+            ms = {name: median_ms(_dropout(fn), (probs, key), args.reps) for name, fn in forms.items()}
             print(f"{spec:16s} {impl:12s} " + "  ".join(f"{n} {v:7.1f} ms" for n, v in ms.items())
                   + f"  mask_bits {ms['jax.random.bits'] / ms['mask_bits']:5.2f}x faster"
                   + f"  [load {os.getloadavg()[0]:.1f}]", flush=True)
