@@ -2,14 +2,22 @@
 
     python benchmarks/register.py [--level 4] [--iters 2000] [--timing-iters 10] [--reps 3]
                                   [--skip-quality] [--skip-timing]
+    python benchmarks/register.py --first-use [--level 2 --iters 200]
 
 1. Timing: 20 objects (the procedural YCB-like library, topped up with trimesh primitives) at the
    given level and the reference settings (5,000 samples). Median seconds per iteration of one
    compiled program registering all 20 at once (vmap) vs one object at a time (the same program
-   at batch 1, looped over the 20 objects), after warm-up; the implied time for `--iters`.
+   at batch 1, looped over the 20 objects), after warm-up; the implied time for `--iters`. The
+   batched program also with its host-side nearest-neighbour searches on one thread
+   (`approximation.KDTREE_THREADS = 1`) against the default (every CPU), in the same run.
 2. Quality: the library objects registered in one batch for `--iters` iterations (measured wall
    time), with the fit quality (symmetric Chamfer and p95 in mm, `approximation.fit_quality`) at
    a few checkpoints along the way (3,000 samples) and at the end (10,000 samples).
+3. `--first-use`: what a first run of the synthetic source pays before its first example: the
+   objects of its train and val splits (configs/synth.py: `--level 2 --iters 200` is the tiny
+   config's setting) registered from an empty cache, split by split as SynthFrames does, wall
+   seconds including compilation and the fit-quality checks. Compare commits by running it in
+   alternating processes (one compilation per process is part of what it measures).
 """
 import argparse
 import time
@@ -77,11 +85,40 @@ def timing(meshes, s, chunk, reps):
     normed = normalised(meshes)
     padded = ap.pad_targets(normed)  # same padded sizes for both, so one compile each
     batched = seconds_per_iter(run, opt, len(tmpl.verts), normed, chunk, reps, padded)
+    threads, ap.KDTREE_THREADS = ap.KDTREE_THREADS, 1
+    try:
+        one_thread = seconds_per_iter(run, opt, len(tmpl.verts), normed, chunk, reps, padded)
+    finally:
+        ap.KDTREE_THREADS = threads
     single = 0.0
     for i in range(len(normed)):
         one = ap.Target(*[a[i:i + 1] for a in padded])
         single += seconds_per_iter(run, opt, len(tmpl.verts), normed[i:i + 1], chunk, reps, one)
-    return batched, single
+    return batched, one_thread, single
+
+
+def first_use(level: int, iters: int) -> None:
+    """The synthetic source's train and val objects registered from an empty cache (wall s)."""
+    import tempfile
+
+    from sgf_jax.data.synth.config import SynthConfig
+    from sgf_jax.data.synth.frames import split_object_ids
+    from sgf_jax.objects import library
+    cfg = SynthConfig()
+    with tempfile.TemporaryDirectory() as cache:
+        total = 0.0
+        for split in ("train", "val"):
+            ids = split_object_ids(cfg.split_objects(split)).tolist()
+            meshes = {n: (np.asarray(library.get_object(n).mesh.vertices),
+                          np.asarray(library.get_object(n).mesh.faces)) for n in ids}
+            t0 = time.perf_counter()
+            res = ap.approximate_cached_many(meshes, level=level, iters=iters, cache_dir=cache)
+            dt = time.perf_counter() - t0
+            total += dt
+            print(f"  {split:5s} {len(ids):2d} objects: {dt:6.1f} s  (mean Chamfer "
+                  f"{np.mean([r.chamfer_mm for r in res.values()]):.3f} mm)", flush=True)
+        print(f"  first use, train + val: {total:.1f} s (level {level}, {iters} iterations, "
+              f"{getattr(ap, 'KDTREE_THREADS', 1)} nearest-neighbour thread(s))")
 
 
 def quality(names, meshes, s, checkpoints, chunk=50):
@@ -126,7 +163,13 @@ def main():
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--skip-timing", action="store_true")
     p.add_argument("--skip-quality", action="store_true")
+    p.add_argument("--first-use", action="store_true",
+                   help="only the synthetic source's first-use registration (empty cache)")
     args = p.parse_args()
+    if args.first_use:
+        print(f"backend {jax.default_backend()}; first use of the synthetic source's objects:")
+        first_use(args.level, args.iters)
+        return
     s = ap.RegisterSettings(level=args.level, iters=args.iters)
     lib = library_meshes()
     prims = primitive_meshes()
@@ -138,7 +181,7 @@ def main():
           f"({len(icosphere(s.level)[0])} vertices), {s.num_samples} samples, nn {ap.resolve_nn(s.nn)}")
 
     if not args.skip_timing:
-        batched, single = timing([pool[n] for n in names], s, args.timing_iters, args.reps)
+        batched, one_thread, single = timing([pool[n] for n in names], s, args.timing_iters, args.reps)
         print(f"\n{len(names)} objects, median s/iteration (over {args.reps} x "
               f"{args.timing_iters} iterations):")
         print(f"  batched (one vmapped program): {batched:.3f} s/it "
@@ -146,6 +189,8 @@ def main():
         print(f"  one by one (batch-1 program x {len(names)}): {single:.3f} s/it "
               f"-> {single * s.iters / 60:.1f} min")
         print(f"  ratio one-by-one / batched: {single / batched:.2f}x")
+        print(f"  batched, nearest neighbours on 1 thread: {one_thread:.3f} s/it; on "
+              f"{ap.KDTREE_THREADS}: {batched:.3f} s/it -> {one_thread / batched:.2f}x")
 
     if not args.skip_quality:
         qnames = list(lib) or list(prims)

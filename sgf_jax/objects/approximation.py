@@ -19,8 +19,10 @@ Result: S ~ scale * (sphere + D) + translation, all objects in the icosphere's t
 A batch of objects registers in one jit'd program: `vmap` over objects whose target meshes are
 padded to common sizes with zero-area faces (never sampled).
 """
+import concurrent.futures
 import dataclasses
 import functools
+import os
 from typing import NamedTuple, Sequence
 
 import jax
@@ -235,18 +237,37 @@ def nearest_indices(x, y, method: str = "dense"):
     return jax.pure_callback(_kdtree_nn, shapes, x, y, vmap_method="broadcast_all")
 
 
+# Threads of the host-side nearest-neighbour searches (one tree build + query per object and
+# direction; scipy releases the GIL in both): $SGF_JAX_KDTREE_THREADS, else every CPU. While they
+# run, the registration program waits on its callback, so they have the cores to themselves.
+KDTREE_THREADS = int(os.environ.get("SGF_JAX_KDTREE_THREADS", 0)) or (os.cpu_count() or 1)
+_KDTREE_POOL: dict[int, concurrent.futures.ThreadPoolExecutor] = {}
+
+
+def _nearest(points, tree_points):
+    """Index in tree_points of each of points' nearest neighbours (exact)."""
+    fast = dict(balanced_tree=False, compact_nodes=False)  # quicker to build, same answers
+    return cKDTree(tree_points, **fast).query(points)[1]
+
+
 def _kdtree_nn(x, y):
     """Host side of `nearest_indices`; x (..., N, 3), y (..., M, 3) with equal leading dims."""
     x, y = np.asarray(x), np.asarray(y)  # never run jax ops inside a callback (deadlock)
     lead = x.shape[:-2]
     xs, ys = x.reshape(-1, *x.shape[-2:]), y.reshape(-1, *y.shape[-2:])
-    ixy, iyx = [], []
-    fast = dict(balanced_tree=False, compact_nodes=False)  # quicker to build, same answers
-    for a, b in zip(xs, ys):
-        ixy.append(cKDTree(b, **fast).query(a)[1])
-        iyx.append(cKDTree(a, **fast).query(b)[1])
-    return (np.stack(ixy).astype(np.int32).reshape(*lead, x.shape[-2]),
-            np.stack(iyx).astype(np.int32).reshape(*lead, y.shape[-2]))
+    jobs = [(a, b) for a, b in zip(xs, ys)] + [(b, a) for a, b in zip(xs, ys)]
+    workers = min(KDTREE_THREADS, len(jobs))
+    if workers > 1:
+        pool = _KDTREE_POOL.get(workers)
+        if pool is None:
+            pool = _KDTREE_POOL[workers] = concurrent.futures.ThreadPoolExecutor(
+                workers, thread_name_prefix="sgf-kdtree")
+        found = list(pool.map(lambda job: _nearest(*job), jobs))
+    else:
+        found = [_nearest(*job) for job in jobs]
+    n = len(xs)
+    return (np.stack(found[:n]).astype(np.int32).reshape(*lead, x.shape[-2]),
+            np.stack(found[n:]).astype(np.int32).reshape(*lead, y.shape[-2]))
 
 
 def chamfer_loss(x, y, method: str = "dense"):
@@ -443,13 +464,26 @@ def _candidate_distance(p, tri, cand):
     return jnp.sqrt(jnp.min(d2, axis=1))
 
 
+def _bucket(n: int, least: int = 256) -> int:
+    """n rounded up to a power of two (at least `least`): the array sizes the fit-quality programs
+    are compiled for, so that meshes of similar sizes share one compilation."""
+    return max(least, 1 << max(int(n) - 1, 0).bit_length())
+
+
+def _padded(a, n):
+    """a padded to n rows with copies of its first (harmless in a min over rows or triangles)."""
+    return np.concatenate([a, np.broadcast_to(a[:1], (n - len(a), *a.shape[1:]))]) if n > len(a) else a
+
+
 def point_mesh_distance(points, tri, k: int = 32, num_big: int = 64):
     """Exact distances (P,) from points (P, 3) to a triangle soup tri (F, 3, 3) (float32 math).
 
     Candidates per point: the `num_big` largest triangles and, of the others, the k with the
     nearest centroids (cKDTree). A point for which an unchecked triangle could still be nearer
     (k-th centroid distance - largest unchecked-triangle radius < the distance found) falls back to
-    the brute-force search over all triangles.
+    the brute-force search over all triangles (in blocks of 1024 points). The programs see k + num_big
+    candidates and triangle soups padded to power-of-two sizes with repeats, so meshes of similar
+    sizes share their compilation.
     """
     points, tri = np.asarray(points, np.float64), np.asarray(tri, np.float64)
     c = tri.reshape(-1, 3).mean(0)  # work about the mesh centre: float32 keeps mm precision
@@ -459,20 +493,21 @@ def point_mesh_distance(points, tri, k: int = 32, num_big: int = 64):
     order = np.argsort(-rad)
     nb = min(num_big, len(tri) // 4)
     big, small = order[:nb], order[nb:]
-    k = min(k, len(small))
-    dk, idx = cKDTree(cen[small]).query(points, k=k)  # (P, k)
-    dk, idx = dk.reshape(len(points), k), small[idx.reshape(len(points), k)]
-    big = np.resize(big, num_big) if nb else np.zeros(0, int)  # fixed width (repeats are harmless)
-    cand = np.concatenate([idx, np.broadcast_to(big, (len(points), len(big)))], 1)
-    tri32 = jnp.asarray(tri, jnp.float32)
-    d = np.asarray(_candidate_distance(jnp.asarray(points, jnp.float32), tri32,
+    kk = min(k, len(small))
+    dk, idx = cKDTree(cen[small]).query(points, k=kk)  # (P, kk)
+    dk, idx = dk.reshape(len(points), kk), small[idx.reshape(len(points), kk)]
+    idx = np.resize(idx.T, (k, len(points))).T  # k columns (repeats are harmless)
+    big = np.resize(big, num_big) if nb else np.resize(order, num_big)
+    cand = np.concatenate([idx, np.broadcast_to(big, (len(points), num_big))], 1)
+    soup = jnp.asarray(_padded(tri, _bucket(len(tri))), jnp.float32)
+    d = np.asarray(_candidate_distance(jnp.asarray(points, jnp.float32), soup,
                                        jnp.asarray(cand, jnp.int32)), np.float64)
-    unsure = (k < len(small)) & (dk[:, -1] - rad[small].max() < d)
+    unsure = (kk < len(small)) & (dk[:, -1] - rad[small].max() < d)
     if unsure.any():
-        nf = -(-len(tri) // 256) * 256  # bucket face counts to limit recompilation
-        soup = np.concatenate([tri, np.broadcast_to(tri[:1], (nf - len(tri), 3, 3))])
-        d[unsure] = np.asarray(_point_triangle_distance(
-            jnp.asarray(points[unsure], jnp.float32), jnp.asarray(soup, jnp.float32)))
+        q, block = points[unsure], 1024
+        d[unsure] = np.concatenate([np.asarray(_point_triangle_distance(
+            jnp.asarray(_padded(q[i:i + block], block), jnp.float32), soup))[:len(q[i:i + block])]
+            for i in range(0, len(q), block)])
     return d
 
 
@@ -540,7 +575,6 @@ def approximate_cached_many(meshes: dict, level: int = 4, iters: int = 2000, cac
                             settings: RegisterSettings | None = None,
                             progress: bool = False) -> dict:
     """{name: (verts, faces)} -> {name: Approximation}; the uncached ones register in one batch."""
-    import os
     import pathlib
     s = dataclasses.replace(settings or RegisterSettings(), level=level, iters=iters)
     root = pathlib.Path(cache_dir).expanduser() if cache_dir else cache_root() / "objects"

@@ -54,6 +54,39 @@ def test_chamfer_nn_methods_agree_and_gradient_flows():
     np.testing.assert_allclose(np.asarray(batched), ref, rtol=1e-5)
 
 
+
+def test_kdtree_search_on_several_threads_finds_the_same_neighbours(monkeypatch):
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=(3, 400, 3)).astype(np.float32)  # three objects' samples
+    y = rng.normal(size=(3, 300, 3)).astype(np.float32)
+    d = np.sum((x[:, :, None] - y[:, None]) ** 2, -1)  # (3, 400, 300)
+    for threads in (1, 2, 4):
+        monkeypatch.setattr(ap, "KDTREE_THREADS", threads)
+        ixy, iyx = ap._kdtree_nn(x, y)
+        assert ixy.shape == (3, 400) and iyx.shape == (3, 300)
+        np.testing.assert_array_equal(ixy, d.argmin(2))
+        np.testing.assert_array_equal(iyx, d.argmin(1))
+
+
+@pytest.mark.parametrize("mesh", ["box", "cylinder", "icosphere"])
+def test_point_mesh_distance_equals_brute_force(mesh):
+    """Candidates, fallback blocks and the padded (power-of-two) soups change nothing: equal to
+    numpy's exact distance to every triangle, for points on, near, inside and far from the mesh."""
+    m = {"box": trimesh.creation.box((40.0, 60.0, 20.0)),  # 12 faces: every triangle a candidate
+         "cylinder": trimesh.creation.cylinder(radius=30.0, height=90.0, sections=40),
+         "icosphere": trimesh.creation.icosphere(3, radius=50.0)}[mesh]
+    tri = np.asarray(m.vertices)[np.asarray(m.faces)]
+    rng = np.random.default_rng(3)
+    pts = np.concatenate([m.sample(300) + rng.normal(scale=2.0, size=(300, 3)),
+                          rng.uniform(-200.0, 200.0, size=(1500, 3)),  # far: many fall back
+                          rng.normal(scale=5.0, size=(200, 3))])  # inside
+    ref = np.sqrt(np.min(ap._point_triangle_d2(pts[:, None], tri[None, :, 0], tri[None, :, 1],
+                                               tri[None, :, 2], np), axis=1))
+    got = ap.point_mesh_distance(pts, tri)
+    assert got.shape == (2000,)
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-3)
+
+
 SPHERE_R = 60.0
 
 
