@@ -240,15 +240,30 @@ def mask_bits(key, shape) -> jax.Array:
     return (_fmix32(x ^ words[1]) >> 16).astype(jnp.uint16)
 
 
-def _dropout_rows(probs, rate: float, key):
-    """Inverted dropout of attention probabilities from 16-bit random integers (mask_bits: the same
-    mask for the same key wherever it is redrawn, e.g. in a blocked attention's backward)."""
+def _dropout(x, rate: float, key):
+    """Inverted dropout from 16-bit random integers (mask_bits: the same mask for the same key
+    wherever it is redrawn, e.g. in a blocked attention's backward): each element kept with
+    probability 1 - rate (exact to 2^-16) and scaled by the inverse of that probability."""
     threshold = int(round(rate * (1 << DROPOUT_BITS)))
     if threshold == 0:
-        return probs
-    keep = mask_bits(key, probs.shape) >= threshold
+        return x
+    keep = mask_bits(key, x.shape) >= threshold
     scale = (1 << DROPOUT_BITS) / ((1 << DROPOUT_BITS) - threshold)
-    return jnp.where(keep, probs * jnp.asarray(scale, probs.dtype), jnp.zeros((), probs.dtype))
+    return jnp.where(keep, x * jnp.asarray(scale, x.dtype), jnp.zeros((), x.dtype))
+
+
+class Dropout(nn.Module):
+    """nn.Dropout's inverted dropout (rng stream 'dropout', identity when deterministic) on
+    mask_bits: on XLA:CPU flax's jax.random.bernoulli spent ~12 ns per element (2.9 ms for the
+    tiny refinement GraFormer's (4, 942, 64) activations, 38 ms at the paper graph's
+    (8, 3340, 128)) where these bits cost ~1 ns (benchmarks/dropout_mask.py)."""
+    rate: float
+
+    @nn.compact
+    def __call__(self, x, deterministic: bool):
+        if deterministic or self.rate <= 0.0:
+            return x
+        return _dropout(x, self.rate, self.make_rng("dropout"))
 
 
 def attention_core(q, k, v, *, dropout: float = 0.0, key=None, block: int = 0):
@@ -270,7 +285,7 @@ def attention_core(q, k, v, *, dropout: float = 0.0, key=None, block: int = 0):
         logits = jnp.einsum("bhqc,bhkc->bhqk", qb, k).astype(jnp.float32) * scale
         probs = jax.nn.softmax(logits, axis=-1).astype(q.dtype)
         if dropout > 0:
-            probs = _dropout_rows(probs, dropout, kb)
+            probs = _dropout(probs, dropout, kb)
         return jnp.einsum("bhqk,bhkc->bhqc", probs, v)
 
     if dropout > 0 and key is None:
@@ -352,10 +367,10 @@ class GraAttention(nn.Module):
         cfg, dt = self.cfg, compute_dtype(self.cfg.dtype)
         h = MultiHeadAttention(cfg.num_heads, cfg.attn_dropout, dt, cfg.attention_block, name="attention")(
             LayerNorm(name="norm1")(x), deterministic)
-        x = x + nn.Dropout(cfg.dropout)(h, deterministic=deterministic)
+        x = x + Dropout(cfg.dropout)(h, deterministic)
         h = GraphNet(self.graph, cfg.graphnet_adjacency, cfg.graph_impl, dt, name="graphnet")(
             LayerNorm(name="norm2")(x))
-        return x + nn.Dropout(cfg.dropout)(h, deterministic=deterministic)
+        return x + Dropout(cfg.dropout)(h, deterministic)
 
 
 def graph_conv(cfg: GraFormerConfig, graph, features: int, name: str) -> nn.Module:
@@ -376,7 +391,7 @@ class ResChebGC(nn.Module):
         h = x
         for i in range(2):
             h = nn.relu(graph_conv(self.cfg, self.graph, self.cfg.hidden, f"gconv{i + 1}")(h))
-            h = nn.Dropout(self.cfg.gconv_dropout)(h, deterministic=deterministic)
+            h = Dropout(self.cfg.gconv_dropout)(h, deterministic)
         return x + h
 
 

@@ -8,7 +8,8 @@ import pytest
 
 from sgf_jax.geometry.graph import MeshGraph, mesh_graph
 from sgf_jax.geometry.icosphere import icosphere
-from sgf_jax.models.graformer import GraFormer, GraFormerConfig, LayerNorm, attention_core, mask_bits
+from sgf_jax.models.graformer import (Dropout, GraFormer, GraFormerConfig, LayerNorm, attention_core,
+                                      mask_bits)
 
 TINY = GraFormerConfig(in_features=6, hidden=16, num_layers=1, num_heads=2)
 
@@ -148,6 +149,25 @@ def test_blocked_attention_dropout_is_per_block_redrawable_and_unbiased():
     assert abs(float(rows.mean()) - 1.0) < 0.02 and float(rows.std()) > 0.05
     with pytest.raises(ValueError, match="needs a PRNG key"):
         attention_core(q, k, v, dropout=0.1)
+
+
+def test_activation_dropout_keeps_one_minus_rate_rescaled_and_is_identity_in_eval():
+    x = jax.random.normal(jax.random.PRNGKey(0), (4, 942, 64)) + 3.0  # no exact zeros
+    drop = lambda rate, key: Dropout(rate).apply({}, x, False, rngs={"dropout": key})
+    for rate in (0.1, 0.25):
+        y = np.asarray(drop(rate, jax.random.PRNGKey(1)))
+        kept = y != 0
+        assert abs(1.0 - kept.mean() - rate) < 0.005  # 241k elements: sd of the rate ~0.0009
+        exact = round(rate * 2 ** 16) / 2 ** 16  # the rate on 16-bit integers
+        np.testing.assert_allclose(y[kept], np.asarray(x)[kept] / (1.0 - exact), rtol=1e-6)
+        assert abs(float(y.mean() / x.mean()) - 1.0) < 0.01  # unbiased
+    a, b = drop(0.25, jax.random.PRNGKey(1)), drop(0.25, jax.random.PRNGKey(2))
+    np.testing.assert_array_equal(a, drop(0.25, jax.random.PRNGKey(1)))  # same key, same mask
+    assert 0.5 < float(jnp.mean((a != 0) == (b != 0))) < 0.7  # independent masks agree ~0.625
+    np.testing.assert_array_equal(Dropout(0.25).apply({}, x, True), x)  # eval: identity
+    np.testing.assert_array_equal(drop(0.0, jax.random.PRNGKey(1)), x)
+    with pytest.raises(Exception, match="dropout"):  # training needs the 'dropout' rng stream
+        Dropout(0.25).apply({}, x, False)
 
 
 def test_graformer_blocked_attention_matches_unblocked():
