@@ -16,12 +16,12 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from _timing import times_s
 from sgf_jax.models import conv3d as c3
 
 # name -> (grid, Cin, Cout, kernel, transposed, grad of input)
@@ -41,12 +41,7 @@ LAYERS = {
 
 
 def _median_s(fn, reps: int) -> float:
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+    return statistics.median(times_s(fn, reps))
 
 
 def jax_times(layer, batch: int, impl: str, reps: int) -> tuple[float, float]:

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import copy
 import os
-import statistics
 import tempfile
 import time
 
@@ -28,18 +27,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from _timing import median_ms
 from sgf_jax import config as config_lib
 from sgf_jax.inference import artifact as artifact_lib
-
-
-def _median_ms(fn, reps: int) -> float:
-    fn()  # compile / warm up
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return 1e3 * statistics.median(ts)
 
 
 def _inputs(pose_grid: int, shape_grid: int, batch: int, cube: float) -> dict[str, np.ndarray]:
@@ -108,7 +98,7 @@ def main(argv=None) -> None:
                 fn = lambda a=arts[name]: a(inputs["vd_pose"], inputs["vd_shape"], inputs["center"], inputs["cube"])
             else:
                 fn = lambda f=runs[name]: f({k: jnp.asarray(v) for k, v in inputs.items()})
-            res[name] = _median_ms(fn, args.reps)
+            res[name] = median_ms(fn, (), args.reps)
             base = res.get("in-process xla")
             ratio = f"  {base / res[name]:5.2f}x vs in-process xla" if base and name != "in-process xla" else ""
             print(f"batch {b:3d}  {name:17s} latency median {res[name]:9.1f} ms  "

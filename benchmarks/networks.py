@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from _timing import times_s
 from sgf_jax.models import conv3d as c3
 from sgf_jax.models.posenet import PoseNet, PoseNetConfig
 from sgf_jax.models.voxelnet import VoxelNet, VoxelNetConfig
@@ -39,15 +40,6 @@ def _inputs(net: str, grid: int, batch: int, seed: int = 0) -> np.ndarray:
     if net == "posenet":
         return vd
     return np.concatenate([vd, rng.random((batch, grid, grid, grid, 29), np.float32)], -1)
-
-
-def _timed(fn, reps: int) -> list[float]:
-    out = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t)
-    return out
 
 
 def jax_step(net: str, grid: int, batch: int, impl: str):
@@ -138,7 +130,7 @@ def main(argv=None) -> None:
             for r in range(args.reps):
                 for impl in impls:
                     if impl != "xla" or r < args.xla_reps:
-                        times[impl] += _timed(steps[impl], 1)
+                        times[impl] += times_s(steps[impl], 1)
             del steps
             med = {impl: statistics.median(ts) for impl, ts in times.items()}
             for impl in impls:
