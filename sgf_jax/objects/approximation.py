@@ -242,6 +242,8 @@ def nearest_indices(x, y, method: str = "dense"):
 # run, the registration program waits on its callback, so they have the cores to themselves.
 KDTREE_THREADS = int(os.environ.get("SGF_JAX_KDTREE_THREADS", 0)) or (os.cpu_count() or 1)
 _KDTREE_POOL: dict[int, concurrent.futures.ThreadPoolExecutor] = {}
+if hasattr(os, "register_at_fork"):  # a forked child has none of the parent's pool threads
+    os.register_at_fork(after_in_child=_KDTREE_POOL.clear)
 
 
 def _nearest(points, tree_points):

@@ -1,3 +1,7 @@
+import os
+import select
+import signal
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -165,3 +169,30 @@ def test_approximate_cached_writes_then_reads(tmp_path, monkeypatch):
     assert again.chamfer_mm == first.chamfer_mm
     ap.approximate_cached("tiny_box", box.vertices, box.faces, level=0, iters=4, settings=s)
     assert len(list((tmp_path / "objects").glob("tiny_box-*.npz"))) == 2  # settings are keyed
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_kdtree_search_runs_in_a_forked_child(monkeypatch):
+    """A child forked after the parent's thread pool started builds its own (the parent's pool
+    threads do not exist there: submitting to its pool would wait forever)."""
+    monkeypatch.setattr(ap, "KDTREE_THREADS", 2)
+    rng = np.random.default_rng(4)
+    x, y = rng.normal(size=(2, 50, 3)), rng.normal(size=(2, 40, 3))
+    ref = ap._kdtree_nn(x, y)  # starts the pool here
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # child: the same search, its answer through the pipe, then exit at once
+        try:
+            got = ap._kdtree_nn(x, y)
+            ok = all(np.array_equal(a, b) for a, b in zip(got, ref))
+            os.write(write, b"1" if ok else b"0")
+        finally:
+            os._exit(0)
+    os.close(write)
+    ready, _, _ = select.select([read], [], [], 30.0)
+    answer = os.read(read, 1) if ready else b""
+    os.close(read)
+    if not ready:
+        os.kill(pid, signal.SIGKILL)
+    os.waitpid(pid, 0)
+    assert answer == b"1", "the forked child's search hung or differed"
