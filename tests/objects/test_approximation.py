@@ -172,6 +172,7 @@ def test_approximate_cached_writes_then_reads(tmp_path, monkeypatch):
 
 
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+@pytest.mark.filterwarnings("ignore:os.fork():RuntimeWarning")  # JAX's warning; the child runs no JAX
 def test_kdtree_search_runs_in_a_forked_child(monkeypatch):
     """A child forked after the parent's thread pool started builds its own (the parent's pool
     threads do not exist there: submitting to its pool would wait forever)."""
