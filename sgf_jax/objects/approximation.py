@@ -506,10 +506,10 @@ def point_mesh_distance(points, tri, k: int = 32, num_big: int = 64):
                                        jnp.asarray(cand, jnp.int32)), np.float64)
     unsure = (kk < len(small)) & (dk[:, -1] - rad[small].max() < d)
     if unsure.any():
-        q, block = points[unsure], 1024
+        q = points[unsure]
+        blocks = [q[i:i + 1024] for i in range(0, len(q), 1024)]
         d[unsure] = np.concatenate([np.asarray(_point_triangle_distance(
-            jnp.asarray(_padded(q[i:i + block], block), jnp.float32), soup))[:len(q[i:i + block])]
-            for i in range(0, len(q), block)])
+            jnp.asarray(_padded(b, 1024), jnp.float32), soup))[:len(b)] for b in blocks])
     return d
 
 
