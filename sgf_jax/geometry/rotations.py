@@ -2,15 +2,20 @@
 
 The jnp paths are differentiable everywhere, the zero rotation included.
 """
+import numpy as np
+
 from sgf_jax.geometry._xp import array_namespace
+
+
+# Levi-Civita symbol, negated: _CROSS[i, j, k] v_k = (v x)_ij, the cross-product matrix of v.
+_CROSS = -np.array([[[0, 0, 0], [0, 0, 1], [0, -1, 0]],
+                    [[0, 0, -1], [0, 0, 0], [1, 0, 0]],
+                    [[0, 1, 0], [-1, 0, 0], [0, 0, 0]]], np.float64)
 
 
 def _skew(v, xp):
     """(..., 3) -> (..., 3, 3) cross-product matrices."""
-    x, y, z = v[..., 0], v[..., 1], v[..., 2]
-    o = xp.zeros_like(x)
-    return xp.stack([xp.stack([o, -z, y], -1), xp.stack([z, o, -x], -1),
-                     xp.stack([-y, x, o], -1)], -2)
+    return xp.einsum("ijk,...k->...ij", xp.asarray(_CROSS, dtype=v.dtype), v)
 
 
 def axis_angle_to_matrix(aa, xp=None):
@@ -22,8 +27,9 @@ def axis_angle_to_matrix(aa, xp=None):
     t = xp.sqrt(t2s)
     a = xp.where(small, 1.0 - t2 / 6.0, xp.sin(t) / t)  # sin(t) / t
     b = xp.where(small, 0.5 - t2 / 24.0, (1.0 - xp.cos(t)) / t2s)  # (1 - cos t) / t^2
-    k = _skew(aa, xp)
-    return xp.eye(3, dtype=aa.dtype) + a * k + b * (k @ k)
+    # Rodrigues: I + a K + b K^2, with K^2 = aa aa^T - t^2 I for the cross-product matrix K
+    outer = aa[..., :, None] * aa[..., None, :]
+    return xp.eye(3, dtype=aa.dtype) * (1.0 - b * t2) + a * _skew(aa, xp) + b * outer
 
 
 def matrix_to_axis_angle(R, xp=None):
