@@ -44,8 +44,15 @@ def unfinished(directory: Path) -> list[Path]:
 class Checkpointer:
     """Saves / restores (TrainState, grain iterator, meta) at global steps, keeping the last ``keep``."""
 
-    def __init__(self, workdir: str | Path, keep: int = 3, async_save: bool = False):
+    def __init__(self, workdir: str | Path, keep: int = 3, async_save: bool = False,
+                 host_copy: bool | None = None):
+        """``host_copy``: hand orbax numpy copies of the state's arrays instead of the
+        jax.Arrays (default: when one process holds every array). orbax's per-array work for a
+        jax.Array (replica slices, host transfer, sharding metadata) is ~1 ms of CPU, and a
+        TrainState has hundreds of arrays: `python benchmarks/checkpoint.py`. Restores are the
+        same either way (the files are)."""
         self.directory = checkpoint_dir(workdir)
+        self.host_copy = jax.process_count() == 1 if host_copy is None else host_copy
         stale = unfinished(self.directory)
         if stale and jax.process_index() == 0:
             log.warning("ignoring %d unfinished checkpoint write(s) in %s: %s", len(stale),
@@ -65,6 +72,8 @@ class Checkpointer:
 
     def save(self, step: int, state: Any, data_iter: Any, meta: dict,
              assets: dict | None = None) -> None:
+        if self.host_copy:
+            state = jax.device_get(state)
         args = {"state": ocp.args.StandardSave(state), "meta": ocp.args.JsonSave(meta)}
         if data_iter is not None:
             args["data"] = grain.checkpoint.CheckpointSave(data_iter)
