@@ -86,15 +86,16 @@ def source_kwargs(config: ml_collections.ConfigDict, split: str) -> dict:
     return kwargs
 
 
-def data_configs(config, split: str, batch: int, train: bool):
-    """(DataConfig, TransformConfig) of one split; ``batch`` is the global batch."""
+def data_configs(config, split: str, batch: int, train: bool, workers: int | None = None):
+    """(DataConfig, TransformConfig) of one split; ``batch`` is the global batch; ``workers``
+    grain worker processes (default data.workers)."""
     from sgf_jax.data.pipeline import DataConfig
     from sgf_jax.data.transforms import TransformConfig
 
     d = config.data
     dcfg = DataConfig(source=d.source, split=split, source_kwargs=source_kwargs(config, split),
-                      batch_size=batch, shuffle=train, seed=config.seed,
-                      num_epochs=None, num_workers=d.workers, drop_remainder=True)
+                      batch_size=batch, shuffle=train, seed=config.seed, num_epochs=None,
+                      num_workers=d.workers if workers is None else workers, drop_remainder=True)
     tcfg = TransformConfig(pose_grid=d.pose_grid, shape_grid=d.shape_grid, cube_mm=d.cube_mm,
                            augment=train and d.augment, on_empty=d.on_empty)
     return dcfg, tcfg
@@ -197,8 +198,8 @@ class HandObjectTask:
     def trained_modules(self, stage: str) -> tuple[str, ...]:
         return TRAINED[stage]
 
-    def _iterator(self, source, split, batch, shard, count, train):
-        dcfg, tcfg = data_configs(self.config, split, batch * count, train)
+    def _iterator(self, source, split, batch, shard, count, train, workers=None):
+        dcfg, tcfg = data_configs(self.config, split, batch * count, train, workers)
         return self._pipeline.make_iterator(dcfg, tcfg, source=source, shard=(shard, count))
 
     def train_iterator(self, batch, shard, count):
@@ -209,8 +210,8 @@ class HandObjectTask:
         return self._iterator(self.val_source, self.config.data.val_split, batch, shard, count,
                               False)
 
-    def example_batch(self, batch):
-        it = self._iterator(self.train_source, self.config.data.train_split, 1, 0, 1, False)
+    def example_batch(self, batch):  # one frame: read in-process, no worker processes to start
+        it = self._iterator(self.train_source, self.config.data.train_split, 1, 0, 1, False, 0)
         ex = next(it)
         it.close()
         return {k: np.repeat(v, batch, axis=0) for k, v in ex.items()}

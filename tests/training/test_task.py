@@ -51,3 +51,22 @@ def test_pose_stage_trains_and_validates_on_spheres(tmp_path):
     assert result["obj_corner_err_sym_mm"] <= result["obj_corner_err_mm"] + 1e-3
     assert [r["step"] for r in read_metrics(tmp_path) if r["split"] == "train"] == [1, 2]
     assert (tmp_path / "val_prediction.png").stat().st_size > 10_000
+
+
+def test_example_batch_is_read_in_process(monkeypatch):
+    """The loop's shape example (one frame) starts no grain worker processes, whatever
+    data.workers says (each would import jax and rebuild the source: seconds)."""
+    config = config_lib.load_config("configs/synth.py")
+    config_lib.apply_overrides(config, ["data.source=spheres", "data.pose_grid=16",
+                                        "data.shape_grid=8", "data.num_train=4", "data.workers=2"])
+    task = task_lib.build_task(config)
+    seen = []
+    make = task._pipeline.make_iterator
+
+    def recording(dcfg, tcfg, **kwargs):
+        seen.append(dcfg.num_workers)
+        return make(dcfg, tcfg, **kwargs)
+    monkeypatch.setattr(task._pipeline, "make_iterator", recording)
+    batch = task.example_batch(3)
+    assert seen == [0] and len(batch["joints"]) == 3
+    assert task_lib.data_configs(config, "train", 4, train=True)[0].num_workers == 2
