@@ -6,4 +6,7 @@ import numpy as np
 
 def array_namespace(*arrays):
     """`jnp` if any argument is a jax array (tracers included), else `np`."""
-    return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
+    for a in arrays:  # numpy arrays first: isinstance against jax.Array (an ABC) costs ~10 us
+        if type(a) is not np.ndarray and isinstance(a, jax.Array):
+            return jnp
+    return np

@@ -46,24 +46,29 @@ def _revolved(profile):
     prof = np.asarray(profile, np.float64)
     if prof[0, 0] != 0.0 or prof[-1, 0] != 0.0:
         raise ValueError("revolved profile must start and end on the axis (radius 0)")
-    segs = [(prof[i], prof[i + 1]) for i in range(len(prof) - 1)]  # surface segments
-    closed = segs + [(prof[-1], prof[0])]  # + the axis segment, for the inside test only
+    # surface segments a -> b of the profile as (S, 1) columns: every point against all at once,
+    # (S, N) arrays with the points along the fast axis
+    col = lambda x: x[:, None]  # noqa: E731
+    a, b = prof[:-1], prof[1:]
+    ar, az, abr, abz = col(a[:, 0]), col(a[:, 1]), col(b[:, 0] - a[:, 0]), col(b[:, 1] - a[:, 1])
+    den = abr * abr + abz * abz
+    # + the axis segment, for the inside test only; horizontal segments never cross a ray
+    ca, cb = np.concatenate([a, prof[-1:]]), np.concatenate([b, prof[:1]])
+    keep = ca[:, 1] != cb[:, 1]
+    car, caz, cbr, cbz = (col(x[keep, i]) for x, i in ((ca, 0), (ca, 1), (cb, 0), (cb, 1)))
 
     def sdf(p):
-        qr = np.sqrt(p[:, 0] ** 2 + p[:, 1] ** 2)
+        return np.concatenate([_rows(p[i:i + 8192]) for i in range(0, len(p), 8192)]
+                              or [np.zeros(0)])
+
+    def _rows(p):
+        qr = np.sqrt(p[:, 0] ** 2 + p[:, 1] ** 2)  # (N,)
         qz = p[:, 2]
-        dist2 = np.full(len(p), np.inf)
-        for a, b in segs:  # distance to each segment of the profile, (N,) at a time
-            abr, abz = b[0] - a[0], b[1] - a[1]
-            t = np.clip(((qr - a[0]) * abr + (qz - a[1]) * abz) / (abr * abr + abz * abz), 0, 1)
-            dist2 = np.minimum(dist2, (qr - a[0] - t * abr) ** 2 + (qz - a[1] - t * abz) ** 2)
-        crossings = np.zeros(len(p), np.int32)
-        for a, b in closed:  # even-odd ray crossing along +r
-            if a[1] == b[1]:
-                continue
-            straddle = (a[1] > qz) != (b[1] > qz)
-            xc = a[0] + (qz - a[1]) * (b[0] - a[0]) / (b[1] - a[1])
-            crossings += straddle & (qr < xc)
+        t = np.clip(((qr - ar) * abr + (qz - az) * abz) / den, 0, 1)  # (S, N) nearest on each
+        dist2 = ((qr - ar - t * abr) ** 2 + (qz - az - t * abz) ** 2).min(axis=0)
+        straddle = (caz > qz) != (cbz > qz)  # even-odd ray crossing along +r
+        xc = car + (qz - caz) * (cbr - car) / (cbz - caz)
+        crossings = (straddle & (qr < xc)).sum(axis=0)
         dist = np.sqrt(dist2)
         return np.where(crossings % 2 == 1, -dist, dist)
 

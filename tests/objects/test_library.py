@@ -77,3 +77,34 @@ def test_registered_sphere_shapes_are_cached_on_disk(tmp_path, monkeypatch):
     monkeypatch.setattr(approximation, "register", no_register)
     (again,) = sphere_vertices(["orange"], level=1, iters=3, method="register")
     np.testing.assert_array_equal(first, again)
+
+
+def _revolved_sdf_reference(profile, p):
+    """The revolved solid's signed distance, one profile segment at a time (the definition)."""
+    prof = np.asarray(profile, np.float64)
+    qr, qz = np.sqrt(p[:, 0] ** 2 + p[:, 1] ** 2), p[:, 2]
+    dist2 = np.full(len(p), np.inf)
+    for a, b in zip(prof[:-1], prof[1:]):
+        abr, abz = b[0] - a[0], b[1] - a[1]
+        t = np.clip(((qr - a[0]) * abr + (qz - a[1]) * abz) / (abr * abr + abz * abz), 0, 1)
+        dist2 = np.minimum(dist2, (qr - a[0] - t * abr) ** 2 + (qz - a[1] - t * abz) ** 2)
+    crossings = np.zeros(len(p), np.int32)
+    for a, b in zip(prof, np.concatenate([prof[1:], prof[:1]])):  # + the axis, closing it
+        if a[1] != b[1]:
+            xc = a[0] + (qz - a[1]) * (b[0] - a[0]) / (b[1] - a[1])
+            crossings += ((a[1] > qz) != (b[1] > qz)) & (qr < xc)
+    return np.where(crossings % 2 == 1, -np.sqrt(dist2), np.sqrt(dist2))
+
+
+def test_revolved_sdf_equals_the_segment_by_segment_definition():
+    from sgf_jax.objects.library import _revolved
+    cup = [[0, -50], [36, -50], [40, -46], [40, 50], [38.5, 50], [38.5, -44], [0, -44]]
+    rng = np.random.default_rng(0)
+    star = np.stack([np.r_[0, rng.uniform(5, 60, 9), 0],  # radii in and out, z rising
+                     np.r_[-60, np.sort(rng.uniform(-55, 55, 9)), 60]], 1)
+    for profile in (cup, star):
+        _, sdf = _revolved(profile)
+        p = rng.normal(0.0, 50.0, (20_000, 3))  # more than one block of rows
+        p[:10, :2] = 0.0  # on the axis
+        np.testing.assert_array_equal(sdf(p), _revolved_sdf_reference(profile, p))
+        assert sdf(np.zeros((0, 3))).shape == (0,)

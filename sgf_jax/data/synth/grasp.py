@@ -133,6 +133,7 @@ def _close(hand, obj, local, shape, rot, trans, cfg, links):
     hi = np.array([[JOINT_LIMITS[j, 0, 1] for j in s.joints] for s in FINGERS])
     v_shaped = hand.shaped(np.asarray(shape, np.float64))
     j_rest = np.einsum("jv,vi->ji", hand.joint_regressor.astype(np.float64), v_shaped)
+    segments = {}  # active fingers -> (their links' vertex ids, link index of each id)
     for _ in range(cfg.max_close_steps):
         active = free.any(axis=1)
         if not active.any():
@@ -144,19 +145,24 @@ def _close(hand, obj, local, shape, rot, trans, cfg, links):
         aa = np.asarray(local_to_pose(prop)).reshape(16, 3)
         aa[0] = 0.0
         verts, _ = lbs(v_shaped, j_rest, aa, hand.weights, hand.parents)
-        ids = np.concatenate([np.concatenate(links[f]) for f in np.flatnonzero(active)])
-        sd = np.full(len(verts), np.inf)
-        sd[ids] = obj.sdf(verts[ids] @ rot.T + trans)
-        for f in np.flatnonzero(active):
+        fingers = tuple(np.flatnonzero(active))
+        if fingers not in segments:
+            parts = [v for f in fingers for v in links[f]]
+            segments[fingers] = (np.concatenate(parts),
+                                 np.repeat(np.arange(len(parts)), [len(v) for v in parts]))
+        ids, link_of = segments[fingers]
+        touching = obj.sdf(verts[ids] @ rot.T + trans) < -cfg.contact_tol_mm
+        # (fingers, 3 links): does any vertex of the link touch
+        hits = np.bincount(link_of[touching], minlength=3 * len(fingers)).reshape(-1, 3) > 0
+        for f, hit in zip(fingers, hits):
             j = list(FINGERS[f].joints)
-            hit = [bool((sd[v] < -cfg.contact_tol_mm).any()) for v in links[f]]
-            if not any(hit):
+            if not hit.any():
                 local[j] = prop[j]
                 free[f] &= prop[j, 0] < hi[f] - 1e-9
             elif scale[f] > 0.3:
                 scale[f] *= 0.5
             else:
-                free[f, :hit.index(True) + 1] = False  # the touching link and proximal joints
+                free[f, :int(np.argmax(hit)) + 1] = False  # the touching link and proximal joints
                 scale[f] = 1.0
     return local
 
