@@ -31,7 +31,7 @@ def _skin(v_shaped, joints_rest, pose, weights, parents, verts, joints):
     A = np.empty((J, 3, 4), v_shaped.dtype)  # world [R | t] of each joint, rest pose removed
     T = np.empty((3, 4), v_shaped.dtype)
     for b in range(B):
-        for k in range(J):  # Rodrigues: I (1 - b t^2) + a K + b aa aa^T
+        for k in range(J):  # Rodrigues: I (1 - c t^2) + a K + c aa aa^T, c = (1 - cos t) / t^2
             x, y, z = pose[b, k, 0], pose[b, k, 1], pose[b, k, 2]
             t2 = x * x + y * y + z * z
             if t2 < 1e-12:

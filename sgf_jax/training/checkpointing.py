@@ -49,8 +49,8 @@ class Checkpointer:
         """``host_copy``: hand orbax numpy copies of the state's arrays instead of the
         jax.Arrays (default: when one process holds every array). orbax's per-array work for a
         jax.Array (replica slices, host transfer, sharding metadata) is ~1 ms of CPU, and a
-        TrainState has hundreds of arrays: `python benchmarks/checkpoint.py`. Restores are the
-        same either way (the files are)."""
+        TrainState has hundreds of arrays: `python benchmarks/checkpoint.py`. Either way the
+        checkpoint restores the same state (tests/training/test_checkpointing.py)."""
         self.directory = checkpoint_dir(workdir)
         self.host_copy = jax.process_count() == 1 if host_copy is None else host_copy
         stale = unfinished(self.directory)
