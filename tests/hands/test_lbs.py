@@ -3,10 +3,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from sgf_jax.geometry.rotations import axis_angle_to_matrix
 from sgf_jax.hands.base import _lbs_levels, lbs, tree_levels
 from sgf_jax.hands.joints import MANO_PARENTS
+from tests.hands.reference import chain_skinning
 
 # A tree whose numbering interleaves depths (joint 3 is a child of the root, 4 a grandchild...):
 # the level order differs from the joint order.
@@ -14,35 +16,9 @@ ODD_TREE = [-1, 0, 1, 0, 3, 2, 0, 4, 6, 5]
 
 
 def reference_lbs(v_shaped, joints_rest, pose, weights, parents):
-    """SMPL-style: world 4x4 = parent's world 4x4 @ [R_k | j_k - j_parent], one joint at a time;
-    a vertex moves by sum_k w_k world_k @ [I | -j_k]. One example (no batch axes)."""
-    J = len(parents)
-    rot = np.stack([_rodrigues(p) for p in pose])
-    world = [None] * J
-    for k in range(J):
-        local = np.eye(4)
-        local[:3, :3] = rot[k]
-        local[:3, 3] = joints_rest[k] - (joints_rest[parents[k]] if parents[k] >= 0 else 0.0)
-        world[k] = local if parents[k] < 0 else world[parents[k]] @ local
-    skin = []
-    for k in range(J):
-        unrest = np.eye(4)
-        unrest[:3, 3] = -joints_rest[k]
-        skin.append(world[k] @ unrest)
-    T = np.einsum("vj,jab->vab", weights, np.stack(skin))  # (V, 4, 4)
-    homo = np.concatenate([v_shaped, np.ones((len(v_shaped), 1))], axis=1)
-    verts = np.einsum("vab,vb->va", T, homo)[:, :3]
-    return verts, np.stack([w[:3, 3] for w in world])
-
-
-def _rodrigues(v):
-    """scipy-free textbook Rodrigues for the reference (cos / sin of the angle directly)."""
-    t = np.linalg.norm(v)
-    if t < 1e-12:
-        return np.eye(3)
-    k = v / t
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(t) * K + (1.0 - np.cos(t)) * (K @ K)
+    """The 4x4 chain (tests/hands/reference.py) with scipy's rotations. One example."""
+    return chain_skinning(v_shaped, joints_rest, Rotation.from_rotvec(pose).as_matrix(), weights,
+                          parents)
 
 
 def _problem(rng, parents, V=60, batch=()):
@@ -109,7 +85,7 @@ def test_axis_angle_to_matrix_is_rodrigues():
     rng = np.random.default_rng(2)
     aa = np.concatenate([rng.normal(0.0, 1.5, (20, 3)), np.zeros((1, 3)), [[1e-7, 0, 0]]])
     R = axis_angle_to_matrix(aa)
-    np.testing.assert_allclose(R, np.stack([_rodrigues(v) for v in aa]), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(R, Rotation.from_rotvec(aa).as_matrix(), rtol=0, atol=1e-12)
     np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape),
                                atol=1e-12)
 

@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 from sgf_jax.data.fixtures import fake_mano_arrays, write_fake_mano
 from sgf_jax.hands import mano as M
 from sgf_jax.io.pickles import UnsafePickleError
+from tests.hands.reference import chain_skinning
 
 
 # ------------------------------------------------------------------ chumpy look-alikes for pickling
@@ -91,17 +92,7 @@ def reference_lbs(a, pose48, betas, trans_m, tips):
     Jr = a["J_regressor"].dot(v_shaped)
     R = Rotation.from_rotvec(pose48.reshape(16, 3)).as_matrix()
     v_posed = v_shaped + a["posedirs"].dot(np.concatenate([(r - np.eye(3)).ravel() for r in R[1:]]))
-    G = np.zeros((16, 4, 4))
-    for i in range(16):
-        local = np.eye(4)
-        local[:3, :3] = R[i]
-        local[:3, 3] = Jr[i] - (Jr[parents[i]] if i else 0)
-        G[i] = local if i == 0 else G[parents[i]] @ local
-    joints = G[:, :3, 3].copy()
-    for i in range(16):
-        G[i, :3, 3] -= G[i, :3, :3] @ Jr[i]
-    T = np.tensordot(a["weights"], G, axes=(1, 0))  # (V, 4, 4)
-    verts = np.einsum("vab,vb->va", T, np.c_[v_posed, np.ones(len(v_posed))])[:, :3]
+    verts, joints = chain_skinning(v_posed, Jr, R, a["weights"], parents)
     return verts + trans_m, joints + trans_m, (verts + trans_m)[list(tips)]
 
 
