@@ -2,10 +2,10 @@
 search, which skins the hand ~30 times per frame (data/synth/grasp._close).
 
 `hands.base.lbs` calls this for numpy inputs; jnp inputs (under jit, differentiable) take the
-array form in base.py. The arithmetic is that form's, element by element: Rodrigues as in
-`geometry.rotations.axis_angle_to_matrix`, the world transforms composed parent first, a
-vertex's [R | t] blended from its joints' (zero weights skipped: a procedural-hand vertex has at
-most two). tests/hands/test_lbs.py checks both against a homogeneous-transform chain;
+array form in base.py. The same formulas as that form (equal to ~1e-13 mm in float64, sums in
+another order): Rodrigues as in `geometry.rotations.axis_angle_to_matrix`, the world transforms
+composed parent first, a vertex's [R | t] blended from its joints' (zero weights skipped: a
+procedural-hand vertex has at most two). tests/hands/test_lbs.py checks both against a homogeneous-transform chain;
 `python benchmarks/hand_lbs.py` times them (~40 numpy calls of a few microseconds each against
 one loop over 780 vertices).
 
