@@ -42,10 +42,16 @@ class Grasp(NamedTuple):
 
 def hand_verts_in_object(hand, grasp_local, shape, rot, trans):
     """Hand vertices (V, 3) in the object frame for anatomical angles + root rot + wrist trans."""
+    return _rotated_hand(hand, grasp_local, shape, rot) + trans
+
+
+def _rotated_hand(hand, grasp_local, shape, rot):
+    """hand_verts_in_object before the translation (placements that only move the hand share
+    it)."""
     pose = np.asarray(local_to_pose(np.asarray(grasp_local, np.float64)))
     pose[:3] = 0.0
     verts, _ = hand(pose, np.asarray(shape, np.float64), np.zeros(3))
-    return verts @ rot.T + trans
+    return verts @ rot.T
 
 
 def penetration_depth(verts_obj, obj):
@@ -207,8 +213,9 @@ def sample_grasp(rng, hand, obj, cam_dir, cfg, max_tries=12):
         local = _preshape(rng)
         gap = rng.uniform(*cfg.palm_gap_mm)
         trans = p + n * gap - rot @ palm_point
+        rotated = _rotated_hand(hand, local, shape, rot)
         for _ in range(6):  # back off until the whole hand is clear
-            sd = obj.sdf(hand_verts_in_object(hand, local, shape, rot, trans))
+            sd = obj.sdf(rotated + trans)
             if sd.min() >= -cfg.contact_tol_mm:
                 break
             trans = trans + n * (cfg.contact_tol_mm - sd.min())
@@ -216,7 +223,7 @@ def sample_grasp(rng, hand, obj, cam_dir, cfg, max_tries=12):
             break
     else:  # no clean placement (deeply concave spots): back off further, contact or not
         for _ in range(30):
-            sd = obj.sdf(hand_verts_in_object(hand, local, shape, rot, trans))
+            sd = obj.sdf(rotated + trans)
             if sd.min() >= -cfg.contact_tol_mm:
                 break
             trans = trans + n * (cfg.contact_tol_mm - sd.min() + 1.0)
