@@ -127,6 +127,17 @@ def _finger_links(hand):
     return links
 
 
+def _link_segments(links, fingers):
+    """(vertex ids of the fingers' links, concatenated; the link index of each id)."""
+    parts = [v for f in fingers for v in links[f]]
+    return np.concatenate(parts), np.repeat(np.arange(len(parts)), [len(v) for v in parts])
+
+
+def _touching_links(touching, link_of, num_fingers):
+    """(num_fingers, 3) bool: does any vertex of each finger's 3 links touch."""
+    return np.bincount(link_of[touching], minlength=3 * num_fingers).reshape(-1, 3) > 0
+
+
 def _close(hand, obj, local, shape, rot, trans, cfg, links):
     """Flex free joints step by step until contact or joint limit (GraspIt-style).
 
@@ -153,14 +164,10 @@ def _close(hand, obj, local, shape, rot, trans, cfg, links):
         verts, _ = lbs(v_shaped, j_rest, aa, hand.weights, hand.parents)
         fingers = tuple(np.flatnonzero(active))
         if fingers not in segments:
-            parts = [v for f in fingers for v in links[f]]
-            segments[fingers] = (np.concatenate(parts),
-                                 np.repeat(np.arange(len(parts)), [len(v) for v in parts]))
+            segments[fingers] = _link_segments(links, fingers)
         ids, link_of = segments[fingers]
         touching = obj.sdf(verts[ids] @ rot.T + trans) < -cfg.contact_tol_mm
-        # (fingers, 3 links): does any vertex of the link touch
-        hits = np.bincount(link_of[touching], minlength=3 * len(fingers)).reshape(-1, 3) > 0
-        for f, hit in zip(fingers, hits):
+        for f, hit in zip(fingers, _touching_links(touching, link_of, len(fingers))):
             j = list(FINGERS[f].joints)
             if not hit.any():
                 local[j] = prop[j]
@@ -176,14 +183,15 @@ def _close(hand, obj, local, shape, rot, trans, cfg, links):
 def _release(hand, obj, local, shape, rot, trans, cfg, links, steps=8, rate=0.03):
     """Open fingers that the pose noise pushed into the object: the joints up to the deepest
     touching link extend by `rate` per step until the finger is clear (or `steps` run out)."""
+    ids, link_of = _link_segments(links, range(len(FINGERS)))
     for _ in range(steps):
         sd = obj.sdf(hand_verts_in_object(hand, local, shape, rot, trans))
         clear = True
-        for f, spec in enumerate(FINGERS):
-            hit = [bool((sd[v] < -cfg.contact_tol_mm).any()) for v in links[f]]
-            if any(hit):
+        hits = _touching_links(sd[ids] < -cfg.contact_tol_mm, link_of, len(FINGERS))
+        for spec, hit in zip(FINGERS, hits):
+            if hit.any():
                 clear = False
-                k = len(hit) - 1 - hit[::-1].index(True)  # most distal touching link
+                k = 2 - int(np.argmax(hit[::-1]))  # most distal touching link
                 local[list(spec.joints[:k + 1]), 0] -= rate
         local = clamp_local(local)
         if clear:
