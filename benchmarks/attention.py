@@ -1,24 +1,32 @@
-"""GraFormer self-attention on CPU: layouts, and blocked attention's time and memory.
+"""GraFormer self-attention on CPU: layouts, blocked attention, and the fused C++ kernel.
 
-    python benchmarks/attention.py [--nodes 3340,2562,778] [--batch 1] [--reps 5] [--block 1024]
+    python benchmarks/attention.py [--nodes 3340,2562,778] [--batch 1] [--heads 4] [--channels 32]
+                                   [--dropout 0.0] [--reps 5] [--block 1024] [--forms ...]
+    python benchmarks/attention.py --nodes 942,780,162 --batch 4 --channels 16 --dropout 0.1   # tiny config
 
-The two attention matmuls (Q K^T and P V) with softmax, d = 128, 4 heads, float32, jit; fwd and
-fwd+bwd (gradients w.r.t. q, k, v). 'token-major' contracts the (B, N, h, c) projections in place
-(sgf_jax before session 2); 'heads-major' transposes them to (B, h, N, c) first (session 2);
-'blocked' is models/graformer.attention_core as MultiHeadAttention runs it now: heads-major, query
-rows in blocks of --block, each block recomputed in the backward. Medians, ratios in the same run,
-agreement, and XLA's temporary memory of each compiled fwd+bwd (memory_analysis) printed.
+softmax(q k^T / sqrt(c)) v per head, float32, jit; fwd and fwd+bwd (gradients w.r.t. q, k, v of
+sum(out * g) for a fixed random g, i.e. one vjp). Forms:
+  token-major: contracts the (B, N, h, c) projections in place (sgf_jax before session 2);
+  heads-major: transposes them to (B, h, N, c) first (session 2);
+  xla:         graformer.attention_core's XLA form, unblocked (with --dropout: its dropout);
+  blocked:     the same, query rows in blocks of --block, each block recomputed in the backward;
+  kernel:      graformer.attention_core on the fused C++ kernel (attention_ops; what 'auto' runs
+               on one CPU device): one block of query rows in cache at a time, no N^2 array.
+token-major and heads-major have no dropout (left out when --dropout > 0). Ratios are against
+'xla' measured in the same run; forms are timed in turns. Printed too: agreement with 'xla' (the
+kernel drops the same elements for the same key) and XLA's temporary memory of each compiled
+fwd+bwd (memory_analysis; the kernel's own buffers, O(threads x rows x N), are not in it).
 """
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
+import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-from _timing import median_ms
 
 
 def token_major(q, k, v):
@@ -34,41 +42,69 @@ def heads_major(q, k, v):
     return jnp.einsum("bhqk,bhkc->bhqc", p, v).transpose(0, 2, 1, 3)
 
 
-def blocked(q, k, v, block):
+def core(impl, block, dropout, key):
     from sgf_jax.models.graformer import attention_core
-    q, k, v = (t.transpose(0, 2, 1, 3) for t in (q, k, v))
-    return attention_core(q, k, v, block=block).transpose(0, 2, 1, 3)
+
+    def f(q, k, v):
+        q, k, v = (t.transpose(0, 2, 1, 3) for t in (q, k, v))
+        return attention_core(q, k, v, dropout=dropout, key=key if dropout else None, block=block,
+                              impl=impl).transpose(0, 2, 1, 3)
+    return f
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--nodes", default="3340,2562,778")
     ap.add_argument("--batch", type=int, default=1)
+    ap.add_argument("--heads", type=int, default=4)
+    ap.add_argument("--channels", type=int, default=32, help="per head (the paper: 128 / 4 heads)")
+    ap.add_argument("--dropout", type=float, default=0.0, help="on the probabilities (xla, blocked, kernel)")
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--block", type=int, default=1024, help="query rows per block of 'blocked'")
+    ap.add_argument("--forms", default="token-major,heads-major,xla,blocked,kernel")
     args = ap.parse_args()
     import sgf_jax  # noqa: F401  (the XLA:CPU flags, as in every sgf_jax run)
+    from sgf_jax.models import cpu_kernels
     print(f"jax {jax.__version__} backend {jax.default_backend()}, {os.cpu_count()} CPUs, "
-          f"load average {os.getloadavg()[0]:.2f} at start; batch {args.batch}, 4 heads x 32")
+          f"load average {os.getloadavg()[0]:.2f} at start; batch {args.batch}, {args.heads} heads x "
+          f"{args.channels}, dropout {args.dropout}; median of {args.reps}")
+    key = jax.random.PRNGKey(5)
+    all_forms = {"token-major": token_major, "heads-major": heads_major,
+                 "xla": core("xla", 0, args.dropout, key), "blocked": core("xla", args.block, args.dropout, key),
+                 "kernel": core("cpu_kernel", 0, args.dropout, key)}
+    names = [f for f in args.forms.split(",") if not (args.dropout and f in ("token-major", "heads-major"))]
+    if "kernel" in names and not cpu_kernels.usable(jnp.float32):
+        print("  (the C++ kernels are not in use here: 'kernel' left out)")
+        names.remove("kernel")
     rng = np.random.default_rng(0)
     for n in (int(s) for s in args.nodes.split(",")):
-        q, k, v = (jnp.asarray(rng.standard_normal((args.batch, n, 4, 32), np.float32)) for _ in range(3))
-        res, mem = {}, {}
-        forms = (("token-major", token_major), ("heads-major", heads_major),
-                 ("blocked", lambda q, k, v: blocked(q, k, v, args.block)))
-        for name, f in forms:
-            grad = jax.jit(jax.grad(lambda q, k, v, f=f: jnp.sum(f(q, k, v) ** 2), argnums=(0, 1, 2)))
-            mem[name] = grad.lower(q, k, v).compile().memory_analysis().temp_size_in_bytes / 2**20
-            res[name] = (median_ms(jax.jit(f), (q, k, v), args.reps), median_ms(grad, (q, k, v), args.reps))
-        diff = float(jnp.abs(token_major(q, k, v) - heads_major(q, k, v)).max())
-        diff_b = float(jnp.abs(blocked(q, k, v, args.block) - heads_major(q, k, v)).max())
-        (tf, tb), (hf, hb), (bf, bb) = res["token-major"], res["heads-major"], res["blocked"]
-        print(f"N {n:5d}  token-major fwd {tf:7.1f} ms fwd+bwd {tb:7.1f} ms   heads-major fwd {hf:7.1f} ms "
-              f"fwd+bwd {hb:7.1f} ms   {tf / hf:4.2f}x / {tb / hb:4.2f}x   max diff {diff:.1e}", flush=True)
-        print(f"         blocked({args.block}) fwd {bf:7.1f} ms fwd+bwd {bb:7.1f} ms ({hb / bb:4.2f}x vs heads-major)"
-              f"   fwd+bwd temp memory: heads-major {mem['heads-major']:8.1f} MiB, blocked "
-              f"{mem['blocked']:8.1f} MiB ({mem['heads-major'] / max(mem['blocked'], 1e-9):4.1f}x less)   "
-              f"max diff {diff_b:.1e}", flush=True)
+        shape = (args.batch, n, args.heads, args.channels)
+        q, k, v, g = (jnp.asarray(rng.standard_normal(shape, np.float32)) for _ in range(4))
+        fns, mem, outs = {}, {}, {}
+        for name in names:
+            f = all_forms[name]
+            fwd = jax.jit(f)
+            bwd = jax.jit(jax.grad(lambda q, k, v, f=f: jnp.sum(f(q, k, v) * g), argnums=(0, 1, 2)))
+            mem[name] = bwd.lower(q, k, v).compile().memory_analysis().temp_size_in_bytes / 2**20
+            outs[name] = (fwd(q, k, v), bwd(q, k, v))  # compiles, warms up
+            fns[name, "fwd"], fns[name, "bwd"] = fwd, bwd
+        times = {key_: [] for key_ in fns}
+        for _ in range(args.reps):  # in turns: a shared machine's load hits every form alike
+            for key_, fn in fns.items():
+                t = time.perf_counter()
+                jax.block_until_ready(fn(q, k, v))
+                times[key_].append(time.perf_counter() - t)
+        med = {key_: statistics.median(ts) * 1e3 for key_, ts in times.items()}
+        print(f"N {n:5d}")
+        for name in names:
+            line = (f"  {name:12s} fwd {med[name, 'fwd']:8.1f} ms   fwd+bwd {med[name, 'bwd']:8.1f} ms   "
+                    f"fwd+bwd temp memory {mem[name]:8.1f} MiB")
+            if "xla" in names and name != "xla":
+                (o0, g0), (o1, g1) = outs["xla"], outs[name]
+                rel = max(float(jnp.abs(a - b).max() / jnp.abs(a).max()) for a, b in zip((o0,) + g0, (o1,) + g1))
+                line += (f"   vs xla: {med['xla', 'fwd'] / med[name, 'fwd']:5.2f}x / "
+                         f"{med['xla', 'bwd'] / med[name, 'bwd']:5.2f}x faster, max rel diff {rel:.1e}")
+            print(line, flush=True)
     print(f"load average {os.getloadavg()[0]:.2f} at end")
 
 

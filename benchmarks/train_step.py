@@ -89,11 +89,11 @@ def measure(config, stage: str, batch: int, steps: int, compile_only: bool = Fal
     # Model FLOPs: XLA's count of the step as lowered (before optimisation). The blocked attention
     # (model.graformer.attention_block) recomputes each block in the backward and runs in a loop,
     # whose body XLA's count sees once: so count the same step lowered without blocking. XLA counts
-    # nothing inside the C++ CPU convolutions ('direct'): count a fresh trace in pure XLA
-    # (conv3d.portable(), the same function).
+    # nothing inside the C++ CPU kernels (convolutions, ChebConv, attention): on CPU count a fresh
+    # trace in pure XLA (conv3d.portable(), the same function).
     flops = _flops(lowered)
     blocked = stage == "shape" and int(config.model.graformer.get("attention_block", 0)) > 0
-    cpu_kernels = jax.default_backend() == "cpu" and config.model.conv_impl in ("auto", "direct")
+    cpu_kernels = jax.default_backend() == "cpu"
     if blocked or cpu_kernels:
         flat = config_lib.apply_overrides(copy.deepcopy(config), ["model.graformer.attention_block=0"])
         with conv3d.portable():

@@ -59,7 +59,7 @@ def base(pose_grid: int = 88, shape_grid: int = 44) -> ml_collections.ConfigDict
     c.model.graformer = ml_collections.ConfigDict({  # -> GraFormerConfig (all three GraFormers)
         "hidden": 128, "num_layers": 5, "num_heads": 4, "cheb_k": 2, "dropout": 0.25,
         "attn_dropout": 0.1, "gconv_dropout": 0.1, "graphnet_adjacency": "identity",
-        "graph_impl": "auto", "attention_block": 1024})
+        "graph_impl": "auto", "attention_block": 1024, "attention_impl": "auto"})
     c.model.shape = ml_collections.ConfigDict({  # -> ShapeGraFormerConfig (the ablation switches)
         "use_vd": True, "use_fv": True, "use_voxel_shape": True, "use_gcn": True,
         "use_transformer": True, "hand_only": False, "refine": True, "refine_stop_gradient": False,

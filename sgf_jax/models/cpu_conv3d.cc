@@ -2,9 +2,10 @@
 // a direct 3D convolution and its kernel gradient, the 3^3 convolution and its kernel gradient in
 // Winograd's F(2x2x2, 3x3x3) form, BatchNorm's per-channel statistics, and the
 // GraFormers' Chebyshev graph convolution (its basis, its Clenshaw sum, the whole layer with its
-// projections, and the layer's kernel gradient; the last sections of this file, which reuse the
-// convolution's micro-kernel for the projections; tests: tests/models/test_graph_ops.py, timings:
-// benchmarks/chebconv.py).
+// projections, and the layer's kernel gradient; tests: tests/models/test_graph_ops.py, timings:
+// benchmarks/chebconv.py) and their self-attention with dropout, forward and backward (tests:
+// tests/models/test_attention_ops.py, timings: benchmarks/attention.py): the last sections of
+// this file, which reuse the convolution's micro-kernels for their products.
 //
 // XLA's CPU backend has no fast 3D convolution (issue 8) and its 2D convolution and GEMM kernels
 // run the voxel CNNs' layers at about half of what this CPU can do. The two convolution kernels
@@ -35,6 +36,7 @@
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
+#include <initializer_list>
 #include <thread>
 #include <tuple>
 #include <vector>
@@ -1196,6 +1198,246 @@ void cheb_wgrad(ffi::ThreadPool* pool, const Csr& a, const float* u, const float
     }
 }
 
+// ---- fused self-attention (the GraFormers' MultiHeadAttention core) -------------------------
+//
+// Per item m of M (= batch x heads), with q, k, v (N, c) the item's rows:
+//   forward : S = (q k^T) * scale, P = softmax over each row of S, Pd = P . D (dropout: D = keep /
+//             (1 - rate), keep from the mask below), o = Pd v; stats (N, 2) = each row's max of S
+//             and sum of exp(S - max)
+//   backward: P recomputed from S and the stats, dPd = do v^T, dS = P . (dPd . D - rowsum(do . o))
+//             * scale, dq = dS k, dk = dS^T q, dv = Pd^T do
+// Query rows go in blocks of R whose S, P and dPd (R x NP floats, NP = N rounded up to the vector
+// width) stay in this thread's cache: the (M, N, N) scores and probabilities are never written
+// (XLA's form writes several arrays of that size, forward and backward). The products are the
+// convolution's micro-kernels: project_rows (a block of rows times a plane in panels) for S, o,
+// dPd and dq, tn_rows (a transposed product accumulated over a block's rows) for dk and dv, with
+// each item's k^T, v (and in the backward v^T, k) packed in panels once. The score columns past N
+// are padding: their panels are zero, and -inf before the softmax, so they carry 0 everywhere.
+// The dropout mask is graformer.mask_bits' counter hash of the element's index (m N + i) N + j
+// under the two words, so the kernel drops exactly the elements XLA's form drops for one key.
+
+typedef int32_t vi __attribute__((vector_size(VW * 4)));
+typedef uint32_t vu __attribute__((vector_size(VW * 4)));
+
+// exp(x), lane by lane: Cephes' expf (x = n ln2 + r, |r| <= ln2 / 2, exp(r) by its degree-7
+// polynomial, 2^n from the exponent bits; relative error ~1e-7); 0 below -87.3 (where 2^n would
+// leave the normal range), +inf-free above 88.4 (clamped), NaN stays NaN.
+inline vf vexp(vf x) {
+  const vi under = x < -87.33654f;
+  x = x > 88.37626f ? vf{} + 88.37626f : x;
+  x = x < -87.33654f ? vf{} - 87.33654f : x;
+  const vf magic = vf{} + 12582912.f;  // 1.5 * 2^23: adding it rounds to the nearest integer
+  const vf n = (x * 1.44269504088896341f + magic) - magic;
+  vf r = x - n * 0.693359375f;
+  r = r - n * -2.12194440e-4f;
+  vf p = r * 1.9875691500e-4f + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  p = p * (r * r) + r + 1.f;
+  const vi e = (__builtin_convertvector(n, vi) + 127) << 23;
+  const vf res = p * (vf)e;
+  return under ? vf{} : res;
+}
+
+inline vu vfmix32(vu x) {  // graformer._fmix32
+  x ^= x >> 16;
+  x *= 0x85EBCA6Bu;
+  x ^= x >> 13;
+  x *= 0xC2B2AE35u;
+  return x ^ (x >> 16);
+}
+
+struct AttnShape {
+  int64_t M, N, c;  // items, nodes (queries = keys), channels per head
+  int64_t NP, cP;   // N and c rounded up to the vector width
+  int64_t R;        // query rows per block
+  float scale;      // on q k^T
+  uint32_t threshold;  // dropout: keep where the 16-bit hash >= threshold (0: no dropout)
+  float keep_scale;    // 1 / (1 - rate), on the kept probabilities
+  uint32_t w0, w1;     // the mask's words
+};
+
+AttnShape attn_shape(int64_t M, int64_t N, int64_t c, float scale, int64_t threshold, float keep_scale,
+                     const uint32_t* words) {
+  constexpr int64_t kRows = ConvBlocks<kMaxGroup>::kMost;  // project_rows' register block
+  const int64_t NP = (N + VW - 1) / VW * VW;
+  const int64_t R = std::max<int64_t>(kRows, std::min<int64_t>(8 * kRows, 16384 / NP / kRows * kRows));
+  return {M, N, c, NP, (c + VW - 1) / VW * VW, R, scale, static_cast<uint32_t>(threshold), keep_scale,
+          words[0], words[1]};
+}
+
+// The panels (pack_plane's layout) of a plane of `rows` rows x OP channels whose element (t, o) is
+// at(t, o) (at returns 0 for the padding).
+template <typename At>
+void pack_plane_of(int64_t rows, int64_t OP, float* dst, At at) {
+  vector_groups(OP / VW, [&](auto nv, int64_t v0) {
+    constexpr int64_t PW = nv() * VW;
+    const int64_t o0 = v0 * VW;
+    float* d = dst + rows * o0;
+    for (int64_t t = 0; t < rows; ++t)
+      for (int64_t l = 0; l < PW; ++l) d[t * PW + l] = at(t, o0 + l);
+  });
+}
+
+// a (N, c) rows -> panels of a^T (c rows x NP) / of a (NP rows x cP), zero-padded
+void pack_transposed(const AttnShape& s, const float* a, float* dst) {
+  pack_plane_of(s.c, s.NP, dst, [&](int64_t t, int64_t o) { return o < s.N ? a[o * s.c + t] : 0.f; });
+}
+void pack_rows(const AttnShape& s, const float* a, int64_t rows, int64_t valid, float* dst) {
+  pack_plane_of(rows, s.cP, dst, [&](int64_t t, int64_t o) { return t < valid && o < s.c ? a[t * s.c + o] : 0.f; });
+}
+
+// Whether the elements of mask indices idx (one per lane) are kept: their 16-bit hash >= threshold.
+inline vi kept(const AttnShape& s, vu idx) {
+  const vu bits = vfmix32(vfmix32(idx * 0x9E3779B9u + s.w0) ^ s.w1) >> 16;
+  return bits >= s.threshold;
+}
+
+// The mask indices of query row i's first VW elements, (m N + i) N + lane (< 2^32: attn_of checks
+// M N^2 when dropping).
+inline vu row_index(const AttnShape& s, int64_t m, int64_t i) {
+  vu idx;
+  for (int l = 0; l < VW; ++l) idx[l] = static_cast<uint32_t>((m * s.N + i) * s.N + l);
+  return idx;
+}
+
+inline float hsum(vf v) {
+  float t = 0.f;
+  for (int l = 0; l < VW; ++l) t += v[l];
+  return t;
+}
+
+// One row of q k^T (NP floats, the first N valid) -> S = q k^T * scale with the padding -inf;
+// returns S's max.
+inline float scale_row(const AttnShape& s, float* row) {
+  for (int64_t j = s.N; j < s.NP; ++j) row[j] = -__builtin_inff();
+  vf m = vf{} - __builtin_inff();
+  for (int64_t j = 0; j < s.NP; j += VW) {
+    const vf x = *reinterpret_cast<vf*>(row + j) * s.scale;
+    *reinterpret_cast<vf*>(row + j) = x;
+    m = x > m ? x : m;
+  }
+  float mx = m[0];
+  for (int l = 1; l < VW; ++l) mx = std::max(mx, m[l]);
+  return mx;
+}
+
+// Forward, one row of query i: q k^T -> the dropped probabilities Pd in place; st = (max, sum of
+// exp(S - max)).
+inline void softmax_row(const AttnShape& s, int64_t m, int64_t i, float* row, float* st) {
+  const float mx = scale_row(s, row);
+  vf acc{};
+  for (int64_t j = 0; j < s.NP; j += VW) {
+    const vf e = vexp(*reinterpret_cast<vf*>(row + j) - mx);
+    *reinterpret_cast<vf*>(row + j) = e;
+    acc += e;
+  }
+  const float sum = hsum(acc), inv = 1.f / sum;
+  st[0] = mx;
+  st[1] = sum;
+  if (!s.threshold) {
+    for (int64_t j = 0; j < s.NP; j += VW) *reinterpret_cast<vf*>(row + j) *= inv;
+    return;
+  }
+  const float kinv = inv * s.keep_scale;
+  vu idx = row_index(s, m, i);
+  for (int64_t j = 0; j < s.NP; j += VW, idx += VW) {
+    vf* x = reinterpret_cast<vf*>(row + j);
+    *x = kept(s, idx) ? *x * kinv : vf{};
+  }
+}
+
+// Backward, one row of query i: q k^T -> P (in place) from the forward's st, and Pd into pd
+// (when dropping).
+inline void probs_row(const AttnShape& s, int64_t m, int64_t i, float* row, const float* st, float* pd) {
+  scale_row(s, row);
+  const float mx = st[0], inv = 1.f / st[1];
+  vu idx = row_index(s, m, i);
+  for (int64_t j = 0; j < s.NP; j += VW, idx += VW) {
+    const vf p = vexp(*reinterpret_cast<vf*>(row + j) - mx) * inv;
+    *reinterpret_cast<vf*>(row + j) = p;
+    if (s.threshold) *reinterpret_cast<vf*>(pd + j) = kept(s, idx) ? p * s.keep_scale : vf{};
+  }
+}
+
+// q, k, v (M, N, c) -> o (M, N, c), stats (M, N, 2)
+void attn_forward(ffi::ThreadPool* pool, const AttnShape& s, const float* q, const float* k, const float* v,
+                  float* o, float* stats) {
+  const int64_t N = s.N, c = s.c, NP = s.NP, kt_size = c * NP, v_size = NP * s.cP;
+  Floats kt = aligned_floats(s.M * kt_size), vp = aligned_floats(s.M * v_size);
+  parallel_for(pool, s.M, 1, max_workers(), [&](int64_t m0, int64_t m1, int) {
+    for (int64_t m = m0; m < m1; ++m) {
+      pack_transposed(s, k + m * N * c, kt.get() + m * kt_size);
+      pack_rows(s, v + m * N * c, NP, N, vp.get() + m * v_size);
+    }
+  });
+  const int64_t nb = (N + s.R - 1) / s.R;
+  parallel_for(pool, s.M * nb, 1, max_workers(), [&](int64_t u0, int64_t u1, int) {
+    Floats S = aligned_floats(s.R * NP);
+    for (int64_t u = u0; u < u1; ++u) {
+      const int64_t m = u / nb, i0 = (u % nb) * s.R, n = std::min(s.R, N - i0);
+      project_rows(q + (m * N + i0) * c, n, c, kt.get() + m * kt_size, NP, NP, S.get());
+      for (int64_t r = 0; r < n; ++r) softmax_row(s, m, i0 + r, S.get() + r * NP, stats + (m * N + i0 + r) * 2);
+      project_rows(S.get(), n, NP, vp.get() + m * v_size, c, s.cP, o + (m * N + i0) * c);
+    }
+  });
+}
+
+// The gradients dq, dk, dv (M, N, c) of <g, o> from q, k, v, o, g = do (M, N, c), stats (M, N, 2)
+void attn_backward(ffi::ThreadPool* pool, const AttnShape& s, const float* q, const float* k, const float* v,
+                   const float* o, const float* g, const float* stats, float* dq, float* dk, float* dv) {
+  const int64_t N = s.N, c = s.c, NP = s.NP, cP = s.cP, R = s.R;
+  parallel_for(pool, s.M, 1, max_workers(), [&](int64_t m0, int64_t m1, int) {
+    Floats kt = aligned_floats(c * NP), vt = aligned_floats(c * NP), kp = aligned_floats(NP * cP);
+    Floats P = aligned_floats(R * NP), E = aligned_floats(R * NP), blk = aligned_floats(R * cP);
+    Floats Pd = aligned_floats(s.threshold ? R * NP : VW);
+    Floats dka = aligned_floats(N * cP), dva = aligned_floats(N * cP);
+    const float* pd = s.threshold ? Pd.get() : P.get();  // the dropped probabilities
+    for (int64_t m = m0; m < m1; ++m) {
+      const int64_t off = m * N * c;
+      pack_transposed(s, k + off, kt.get());
+      pack_transposed(s, v + off, vt.get());
+      pack_rows(s, k + off, NP, N, kp.get());
+      std::memset(dka.get(), 0, N * cP * sizeof(float));
+      std::memset(dva.get(), 0, N * cP * sizeof(float));
+      for (int64_t i0 = 0; i0 < N; i0 += R) {
+        const int64_t n = std::min(R, N - i0);
+        const float* qb = q + off + i0 * c;
+        const float* gb = g + off + i0 * c;
+        project_rows(qb, n, c, kt.get(), NP, NP, P.get());  // q k^T
+        for (int64_t r = 0; r < n; ++r)
+          probs_row(s, m, i0 + r, P.get() + r * NP, stats + (m * N + i0 + r) * 2, s.threshold ? Pd.get() + r * NP : nullptr);
+        pack_rows(s, gb, n, n, blk.get());
+        tn_rows(pd, NP, N, blk.get(), n, dva.get(), cP, true);  // dv += Pd^T do
+        project_rows(gb, n, c, vt.get(), NP, NP, E.get());      // dPd = do v^T
+        for (int64_t r = 0; r < n; ++r) {
+          float di = 0.f;  // rowsum(do . o) = sum_j P_j dP_j
+          for (int64_t x = 0; x < c; ++x) di += gb[r * c + x] * o[off + (i0 + r) * c + x];
+          float* e = E.get() + r * NP;
+          const float* p = P.get() + r * NP;
+          const float* d = pd + r * NP;
+          for (int64_t j = 0; j < NP; j += VW) {  // dS = P . (dPd . D - di) * scale
+            const vf pv = *reinterpret_cast<const vf*>(p + j);
+            vf dp = *reinterpret_cast<const vf*>(e + j);
+            // D: keep_scale where Pd != 0 (kept; where P == 0 dS is 0 either way), else 0
+            if (s.threshold) dp = *reinterpret_cast<const vf*>(d + j) != 0.f ? dp * s.keep_scale : vf{};
+            *reinterpret_cast<vf*>(e + j) = pv * (dp - di) * s.scale;
+          }
+        }
+        project_rows(E.get(), n, NP, kp.get(), c, cP, dq + off + i0 * c);  // dq = dS k
+        pack_rows(s, qb, n, n, blk.get());
+        tn_rows(E.get(), NP, N, blk.get(), n, dka.get(), cP, true);  // dk += dS^T q
+      }
+      for (int64_t j = 0; j < N; ++j) {
+        std::memcpy(dk + off + j * c, dka.get() + j * cP, c * sizeof(float));
+        std::memcpy(dv + off + j * c, dva.get() + j * cP, c * sizeof(float));
+      }
+    }
+  });
+}
+
 // Checks a CSR operand triple against N nodes; fills `a`.
 ffi::Error csr_of(ffi::Buffer<ffi::S32>& ptr, ffi::Buffer<ffi::S32>& col, ffi::Buffer<ffi::F32>& val, int64_t n,
                   Csr* a) {
@@ -1302,6 +1544,59 @@ ffi::Error ChebWgradImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> u, ffi::Buf
   return ffi::Error::Success();
 }
 
+
+// Checks the attention operands: q, k, v (and o, g) (..., N, c) alike, stats (..., N, 2), the
+// words (2,); fills `s`.
+ffi::Error attn_of(Dims qd, std::initializer_list<Dims> same, Dims sd, ffi::Buffer<ffi::U32>& words, float scale,
+                   int64_t threshold, float keep_scale, AttnShape* s) {
+  int64_t m, n, c, ms, ns, two;
+  if (!items_of(qd, &m, &n, &c) || n == 0 || c == 0)
+    return ffi::Error::InvalidArgument("sgf_attention: q must be (..., N, c) with N, c > 0");
+  for (Dims d : same)
+    if (d.size() != qd.size() || !std::equal(d.begin(), d.end(), qd.begin()))
+      return ffi::Error::InvalidArgument("sgf_attention: q, k, v (and o, do) must have one shape");
+  if (!items_of(sd, &ms, &ns, &two) || ms != m || ns != n || two != 2)
+    return ffi::Error::InvalidArgument("sgf_attention: stats must be (..., N, 2)");
+  if (words.element_count() != 2) return ffi::Error::InvalidArgument("sgf_attention: words must be (2,)");
+  if (threshold < 0 || threshold > 65536)
+    return ffi::Error::InvalidArgument("sgf_attention: threshold must be in [0, 65536]");
+  if (threshold > 0 && m * n * n >= (int64_t{1} << 32))
+    return ffi::Error::InvalidArgument("sgf_attention: the dropout mask's 32-bit counter is too small for M N^2");
+  *s = attn_shape(m, n, c, scale, threshold, keep_scale, words.typed_data());
+  return ffi::Error::Success();
+}
+
+// q, k, v (..., N, c), words (2,) -> o (..., N, c), stats (..., N, 2) (attn_forward).
+ffi::Error AttnImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> v,
+                    ffi::Buffer<ffi::U32> words, ffi::ResultBuffer<ffi::F32> o, ffi::ResultBuffer<ffi::F32> stats,
+                    float keep_scale, float scale, int64_t threshold) {
+  AttnShape s;
+  if (auto err = attn_of(q.dimensions(), {k.dimensions(), v.dimensions(), o->dimensions()}, stats->dimensions(),
+                         words, scale, threshold, keep_scale, &s);
+      err.failure())
+    return err;
+  attn_forward(&pool, s, q.typed_data(), k.typed_data(), v.typed_data(), o->typed_data(), stats->typed_data());
+  return ffi::Error::Success();
+}
+
+// q, k, v, o, do (..., N, c), stats (..., N, 2), words (2,) -> dq, dk, dv (..., N, c) (attn_backward).
+ffi::Error AttnBwdImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k,
+                       ffi::Buffer<ffi::F32> v, ffi::Buffer<ffi::F32> o, ffi::Buffer<ffi::F32> g,
+                       ffi::Buffer<ffi::F32> stats, ffi::Buffer<ffi::U32> words, ffi::ResultBuffer<ffi::F32> dq,
+                       ffi::ResultBuffer<ffi::F32> dk, ffi::ResultBuffer<ffi::F32> dv, float keep_scale, float scale,
+                       int64_t threshold) {
+  AttnShape s;
+  if (auto err = attn_of(q.dimensions(),
+                         {k.dimensions(), v.dimensions(), o.dimensions(), g.dimensions(), dq->dimensions(),
+                          dk->dimensions(), dv->dimensions()},
+                         stats.dimensions(), words, scale, threshold, keep_scale, &s);
+      err.failure())
+    return err;
+  attn_backward(&pool, s, q.typed_data(), k.typed_data(), v.typed_data(), o.typed_data(), g.typed_data(),
+                stats.typed_data(), dq->typed_data(), dk->typed_data(), dv->typed_data());
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 // (attributes in name order)
@@ -1334,5 +1629,12 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChebLayer, ChebLayerImpl,
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChebWgrad, ChebWgradImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfAttention, AttnImpl,
+                              ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::U32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
+                                  .Attr<float>("keep_scale").Attr<float>("scale").Attr<int64_t>("threshold"));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfAttentionBwd, AttnBwdImpl,
+                              ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::U32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
+                                  .Attr<float>("keep_scale").Attr<float>("scale").Attr<int64_t>("threshold"));
 
 extern "C" int sgf_conv3d_vector_width() { return VW; }

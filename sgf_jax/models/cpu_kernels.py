@@ -9,7 +9,9 @@ one-pass per-channel statistics kernels that norm.py's BatchNorm and bias use, a
 Chebyshev graph convolution (the whole layer with its projections, its basis T_k(L) X and its
 Clenshaw sum, graph_ops.py): XLA:CPU's gathers and scatters run those propagations at a fraction
 of the memory speed, and the (B, N, (K + 1) F) basis between them and the projection costs a
-write and a read of its own.
+write and a read of its own. Last, the GraFormers' self-attention with its dropout, forward and
+backward, fused (attention_ops.py): XLA writes and reads the (B, h, N, N) scores and
+probabilities several times per step.
 
 `load()` compiles the source once per machine with the system C++ compiler (``$CXX``, else ``c++``
 / ``g++``) for the host CPU (-march=native), caches the library under $SGF_JAX_CACHE (default
@@ -45,6 +47,8 @@ CHEB_BASIS_TARGET = "sgf_cheb_basis"
 CHEB_SUM_TARGET = "sgf_cheb_sum"
 CHEB_LAYER_TARGET = "sgf_cheb_layer"
 CHEB_WGRAD_TARGET = "sgf_cheb_wgrad"
+ATTENTION_TARGET = "sgf_attention"
+ATTENTION_BWD_TARGET = "sgf_attention_bwd"
 _lock = threading.Lock()
 _portable = contextvars.ContextVar("sgf_jax_cpu_kernels_portable", default=False)
 
@@ -83,7 +87,8 @@ def usable(dtype) -> bool:
 TARGETS = {CONV_TARGET: "SgfConv3d", WGRAD_TARGET: "SgfConv3dWgrad", WINOGRAD_TARGET: "SgfConv3dWinograd",
            WINOGRAD_WGRAD_TARGET: "SgfConv3dWinogradWgrad", MOMENTS_TARGET: "SgfChannelMoments",
            DOTS_TARGET: "SgfChannelDots", CHEB_BASIS_TARGET: "SgfChebBasis", CHEB_SUM_TARGET: "SgfChebSum",
-           CHEB_LAYER_TARGET: "SgfChebLayer", CHEB_WGRAD_TARGET: "SgfChebWgrad"}
+           CHEB_LAYER_TARGET: "SgfChebLayer", CHEB_WGRAD_TARGET: "SgfChebWgrad",
+           ATTENTION_TARGET: "SgfAttention", ATTENTION_BWD_TARGET: "SgfAttentionBwd"}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -16,12 +16,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sgf_jax.models import graph_ops
+from sgf_jax.models import attention_ops, graph_ops
 from sgf_jax.models.common import compute_dtype, torch_cheb_xavier_normal
 
 ADJACENCIES = ("identity", "learned")
 
 dense_init = nn.initializers.xavier_uniform()
+ATTENTION_IMPLS = ("auto", "xla", "cpu_kernel")  # GraFormerConfig.attention_impl
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +41,9 @@ class GraFormerConfig:
     attention_block: graphs with more nodes than this run attention in blocks of this many query
       rows, each block's scores recomputed in the backward pass (attention_core): memory
       O(B h block N) instead of O(B h N^2), for one more attention forward of compute. 0: never.
+      (XLA's form only: the fused kernel never holds N^2 values.)
+    attention_impl: 'auto' (the fused C++ kernel where it can run: float32 on one CPU device;
+      attention_ops), 'cpu_kernel' (the kernel or an error), or 'xla' (attention_core's XLA form).
     """
     in_features: int = 1715
     out_features: int = 3
@@ -55,6 +59,7 @@ class GraFormerConfig:
     use_transformer: bool = True
     graph_impl: str = "auto"
     attention_block: int = 1024
+    attention_impl: str = "auto"
     dtype: str = "float32"
 
     def __post_init__(self):
@@ -69,6 +74,9 @@ class GraFormerConfig:
         if self.graph_impl not in ("auto",) + graph_ops.CHEB_IMPLS:
             raise ValueError(f"GraFormerConfig.graph_impl must be one of {('auto',) + graph_ops.CHEB_IMPLS}, "
                              f"got {self.graph_impl!r}")
+        if self.attention_impl not in ATTENTION_IMPLS:
+            raise ValueError(f"GraFormerConfig.attention_impl must be one of {ATTENTION_IMPLS}, "
+                             f"got {self.attention_impl!r}")
         if self.cheb_k < 0:
             raise ValueError(f"GraFormerConfig.cheb_k must be >= 0, got {self.cheb_k}")
         compute_dtype(self.dtype)
@@ -223,6 +231,18 @@ def _fmix32(x):
     return x ^ (x >> 16)
 
 
+def mask_words(key) -> jax.Array:
+    """The two uint32 words mask_bits keys its hash with (the fused attention kernel takes them)."""
+    return jax.random.bits(key, (2,), jnp.uint32)
+
+
+def dropout_threshold(rate: float) -> tuple[int, float]:
+    """(threshold, scale) of inverted dropout at `rate` on 16-bit hashes: keep where bits >=
+    threshold (probability 1 - rate, exact to 2^-16), scale the kept by 1 / that probability."""
+    threshold = int(round(rate * (1 << DROPOUT_BITS)))
+    return threshold, (1 << DROPOUT_BITS) / ((1 << DROPOUT_BITS) - threshold)
+
+
 def mask_bits(key, shape) -> jax.Array:
     """uint16 random bits of `shape` for dropout masks: a counter-based hash of the element's index
     under two 32-bit words drawn from `key` (two rounds of _fmix32, keyed before each). Elementwise
@@ -234,7 +254,7 @@ def mask_bits(key, shape) -> jax.Array:
     n = int(np.prod(shape))
     if n >= 1 << 32:
         raise ValueError(f"mask_bits: {n} elements, the counter is 32-bit (split the mask into blocks)")
-    words = jax.random.bits(key, (2,), jnp.uint32)
+    words = mask_words(key)
     x = jax.lax.iota(jnp.uint32, n).reshape(shape)
     x = _fmix32(x * jnp.uint32(0x9E3779B9) + words[0])
     return (_fmix32(x ^ words[1]) >> 16).astype(jnp.uint16)
@@ -244,11 +264,10 @@ def _dropout(x, rate: float, key):
     """Inverted dropout from 16-bit random integers (mask_bits: the same mask for the same key
     wherever it is redrawn, e.g. in a blocked attention's backward): each element kept with
     probability 1 - rate (exact to 2^-16) and scaled by the inverse of that probability."""
-    threshold = int(round(rate * (1 << DROPOUT_BITS)))
+    threshold, scale = dropout_threshold(rate)
     if threshold == 0:
         return x
     keep = mask_bits(key, x.shape) >= threshold
-    scale = (1 << DROPOUT_BITS) / ((1 << DROPOUT_BITS) - threshold)
     return jnp.where(keep, x * jnp.asarray(scale, x.dtype), jnp.zeros((), x.dtype))
 
 
@@ -266,8 +285,14 @@ class Dropout(nn.Module):
         return _dropout(x, self.rate, self.make_rng("dropout"))
 
 
-def attention_core(q, k, v, *, dropout: float = 0.0, key=None, block: int = 0):
+def attention_core(q, k, v, *, dropout: float = 0.0, key=None, block: int = 0, impl: str = "auto"):
     """softmax(q k^T / sqrt(c)) v per head, with dropout on the probabilities;  q, k, v (B, h, N, c).
+
+    impl 'auto' runs the fused C++ kernel where it can (float32 on one CPU device;
+    attention_ops.form), 'cpu_kernel' there only (an error elsewhere, but XLA's form inside
+    conv3d.portable()): the same function, and for one key the same dropout mask as the unblocked
+    XLA form below, computed in cache with no N^2 array (`block` does not apply to it).
+    impl 'xla', or 'auto' where the kernel can't run:
 
     The scores are softmaxed in float32 and used in q's dtype. With block > 0 and N > block, the
     query rows go in ceil(N / block) equal blocks (rows rounded up to a multiple of 8, the last
@@ -278,8 +303,17 @@ def attention_core(q, k, v, *, dropout: float = 0.0, key=None, block: int = 0):
     equal the unblocked computation's (without dropout; tests/models/test_graformer.py).
     dropout > 0 needs `key`; dropout = 0 is the deterministic (eval) computation.
     """
+    if impl not in ATTENTION_IMPLS:
+        raise ValueError(f"attention_core: impl must be one of {ATTENTION_IMPLS}, got {impl!r}")
     b, h, n, c = q.shape
     scale = np.float32(1.0 / np.sqrt(c))
+    if dropout > 0 and key is None:
+        raise ValueError("attention_core: dropout > 0 needs a PRNG key")
+    threshold, keep_scale = dropout_threshold(dropout) if dropout > 0 else (0, 1.0)
+    if attention_ops.form(impl, q, threshold) == "cpu_kernel":
+        words = mask_words(key) if threshold else None
+        return attention_ops.attention(q, k, v, scale=scale, words=words, threshold=threshold,
+                                       keep_scale=keep_scale).astype(q.dtype)
 
     def rows(qb, kb=None):
         logits = jnp.einsum("bhqc,bhkc->bhqk", qb, k).astype(jnp.float32) * scale
@@ -288,8 +322,6 @@ def attention_core(q, k, v, *, dropout: float = 0.0, key=None, block: int = 0):
             probs = _dropout(probs, dropout, kb)
         return jnp.einsum("bhqk,bhkc->bhqc", probs, v)
 
-    if dropout > 0 and key is None:
-        raise ValueError("attention_core: dropout > 0 needs a PRNG key")
     if block <= 0 or n <= block:
         return rows(q, key)
     nb = -(-n // block)
@@ -310,6 +342,7 @@ class MultiHeadAttention(nn.Module):
     attn_dropout: float = 0.1
     dtype: Any = jnp.float32
     block: int = 0
+    impl: str = "auto"
 
     @nn.compact
     def __call__(self, x, deterministic: bool):
@@ -323,7 +356,7 @@ class MultiHeadAttention(nn.Module):
                    for nm in ("query", "key", "value"))
         rate = 0.0 if deterministic else float(self.attn_dropout)
         key = self.make_rng("dropout") if rate > 0 else None
-        out = attention_core(q, k, v, dropout=rate, key=key, block=self.block)
+        out = attention_core(q, k, v, dropout=rate, key=key, block=self.block, impl=self.impl)
         return dense("out")(out.transpose(0, 2, 1, 3).reshape(b, n, d))
 
 
@@ -365,7 +398,8 @@ class GraAttention(nn.Module):
     @nn.compact
     def __call__(self, x, deterministic: bool):
         cfg, dt = self.cfg, compute_dtype(self.cfg.dtype)
-        h = MultiHeadAttention(cfg.num_heads, cfg.attn_dropout, dt, cfg.attention_block, name="attention")(
+        h = MultiHeadAttention(cfg.num_heads, cfg.attn_dropout, dt, cfg.attention_block, cfg.attention_impl,
+                               name="attention")(
             LayerNorm(name="norm1")(x), deterministic)
         x = x + Dropout(cfg.dropout)(h, deterministic)
         h = GraphNet(self.graph, cfg.graphnet_adjacency, cfg.graph_impl, dt, name="graphnet")(

@@ -96,12 +96,12 @@ def _qkv(shape, seed=0):
 
 def test_blocked_attention_equals_unblocked_values_and_gradients():
     q, k, v = _qkv((2, 2, 37, 8))  # 37 rows: blocks of 8 with a zero-padded last block
-    loss = lambda block: (lambda q, k, v: jnp.sum(jnp.sin(attention_core(q, k, v, block=block))))
-    ref = attention_core(q, k, v)
+    loss = lambda block: (lambda q, k, v: jnp.sum(jnp.sin(attention_core(q, k, v, block=block, impl="xla"))))
+    ref = attention_core(q, k, v, impl="xla")
     ref_softmax = jnp.einsum("bhqk,bhkc->bhqc", jax.nn.softmax(
         jnp.einsum("bhqc,bhkc->bhqk", q, k) / np.sqrt(8), axis=-1), v)
     np.testing.assert_allclose(ref, ref_softmax, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(attention_core(q, k, v, block=8), ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(attention_core(q, k, v, block=8, impl="xla"), ref, rtol=1e-5, atol=1e-6)
     g0 = jax.jit(jax.grad(loss(0), argnums=(0, 1, 2)))(q, k, v)
     g1 = jax.jit(jax.grad(loss(8), argnums=(0, 1, 2)))(q, k, v)
     for a, b in zip(g0, g1):
@@ -132,11 +132,11 @@ def test_mask_bits_are_uniform_independent_and_a_function_of_the_key():
 def test_blocked_attention_dropout_is_per_block_redrawable_and_unbiased():
     q, k, v = _qkv((2, 2, 32, 8), seed=1)
     key = jax.random.PRNGKey(7)
-    blocked = lambda q, k, v: attention_core(q, k, v, dropout=0.25, key=key, block=8)
+    blocked = lambda q, k, v: attention_core(q, k, v, dropout=0.25, key=key, block=8, impl="xla")
 
     def by_hand(q, k, v):  # each block as an unblocked call with the block's key
         return jnp.concatenate([attention_core(q[:, :, 8 * i:8 * (i + 1)], k, v, dropout=0.25,
-                                               key=jax.random.fold_in(key, i)) for i in range(4)], 2)
+                                               key=jax.random.fold_in(key, i), impl="xla") for i in range(4)], 2)
 
     np.testing.assert_allclose(blocked(q, k, v), by_hand(q, k, v), rtol=1e-5, atol=1e-6)
     loss = lambda f: (lambda q, k, v: jnp.sum(jnp.sin(f(q, k, v))))
@@ -145,7 +145,7 @@ def test_blocked_attention_dropout_is_per_block_redrawable_and_unbiased():
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
     # with v = 1 each output is the sum of the kept, rescaled probabilities: 1 on average
     rows = attention_core(*_qkv((4, 4, 256, 8), seed=2)[:2], jnp.ones((4, 4, 256, 8)), dropout=0.25,
-                          key=key, block=64)[..., 0]
+                          key=key, block=64, impl="xla")[..., 0]
     assert abs(float(rows.mean()) - 1.0) < 0.02 and float(rows.std()) > 0.05
     with pytest.raises(ValueError, match="needs a PRNG key"):
         attention_core(q, k, v, dropout=0.1)
@@ -172,7 +172,7 @@ def test_activation_dropout_keeps_one_minus_rate_rescaled_and_is_identity_in_eva
 
 def test_graformer_blocked_attention_matches_unblocked():
     g = ico_graph(2)  # 162 nodes; block 64 -> 3 blocks
-    cfg = dataclasses.replace(TINY, num_layers=2, attention_block=0)
+    cfg = dataclasses.replace(TINY, num_layers=2, attention_block=0, attention_impl="xla")
     x = jax.random.normal(jax.random.PRNGKey(1), (2, g.num_nodes, cfg.in_features))
     plain, blocked = GraFormer(cfg, g), GraFormer(dataclasses.replace(cfg, attention_block=64), g)
     variables = plain.init(jax.random.PRNGKey(0), x)
