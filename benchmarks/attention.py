@@ -14,7 +14,8 @@ sum(out * g) for a fixed random g, i.e. one vjp). Forms:
                on one CPU device): one block of query rows in cache at a time, no N^2 array.
 token-major and heads-major have no dropout (left out when --dropout > 0). Ratios are against
 'xla' measured in the same run; forms are timed in turns. Printed too: agreement with 'xla' (the
-kernel drops the same elements for the same key) and XLA's temporary memory of each compiled
+kernel drops the same elements for the same key; 'blocked' draws each block's mask from a key of
+its own, so with dropout it differs) and XLA's temporary memory of each compiled
 fwd+bwd (memory_analysis; the kernel's own buffers, O(threads x rows x N), are not in it).
 """
 from __future__ import annotations
@@ -102,8 +103,9 @@ def main():
             if "xla" in names and name != "xla":
                 (o0, g0), (o1, g1) = outs["xla"], outs[name]
                 rel = max(float(jnp.abs(a - b).max() / jnp.abs(a).max()) for a, b in zip((o0,) + g0, (o1,) + g1))
+                other = " (other masks: a key per block)" if name == "blocked" and args.dropout and n > args.block else ""
                 line += (f"   vs xla: {med['xla', 'fwd'] / med[name, 'fwd']:5.2f}x / "
-                         f"{med['xla', 'bwd'] / med[name, 'bwd']:5.2f}x faster, max rel diff {rel:.1e}")
+                         f"{med['xla', 'bwd'] / med[name, 'bwd']:5.2f}x faster, max rel diff {rel:.1e}{other}")
             print(line, flush=True)
     print(f"load average {os.getloadavg()[0]:.2f} at end")
 

@@ -1209,7 +1209,7 @@ void cheb_wgrad(ffi::ThreadPool* pool, const Csr& a, const float* u, const float
 // Query rows go in blocks of R whose S, P and dPd (R x NP floats, NP = N rounded up to the vector
 // width) stay in this thread's cache: the (M, N, N) scores and probabilities are never written
 // (XLA's form writes several arrays of that size, forward and backward). The products are the
-// convolution's micro-kernels: project_rows (a block of rows times a plane in panels) for S, o,
+// convolution's register blocks: gemm_rows (a block of rows times a plane in panels) for S, o,
 // dPd and dq, tn_rows (a transposed product accumulated over a block's rows) for dk and dv, with
 // each item's k^T, v (and in the backward v^T, k) packed in panels once. The score columns past N
 // are padding: their panels are zero, and -inf before the softmax, so they carry 0 everywhere.
@@ -1247,6 +1247,54 @@ inline vu vfmix32(vu x) {  // graformer._fmix32
   x ^= x >> 13;
   x *= 0xC2B2AE35u;
   return x ^ (x >> 16);
+}
+
+// out (n x O, row stride os) = a (n x K, row stride as) @ w (K x OP, pack_plane's panels): the
+// attention's products. project_rows' register blocks without its convolution bookkeeping (an
+// output row's position, three integer divisions per block), which at K = c = 16 taps cost as
+// much as the block's multiply-adds.
+template <int RZ, int NV>
+void gemm_block(const float* a, int64_t as, int64_t K, const float* panel, float* out, int64_t os, int64_t O,
+                int64_t o0) {
+  vf acc[RZ][NV];
+  _Pragma("GCC unroll 32") for (int r = 0; r < RZ; ++r)
+    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] = vf{};
+  constexpr int64_t PW = NV * VW;
+  for (int64_t t = 0; t < K; ++t) {
+    vf wv[NV];
+    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) wv[v] = *reinterpret_cast<const vf*>(panel + t * PW + v * VW);
+    _Pragma("GCC unroll 32") for (int r = 0; r < RZ; ++r) {
+      const float x = a[r * as + t];
+      _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] += x * wv[v];
+    }
+  }
+  _Pragma("GCC unroll 32") for (int r = 0; r < RZ; ++r) {
+    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) {
+      const int64_t o = o0 + v * VW;
+      float* dst = out + r * os + o;
+      if (o + VW <= O) {
+        *reinterpret_cast<vfu*>(dst) = acc[r][v];
+      } else {
+        for (int64_t l = 0; l < O - o; ++l) dst[l] = acc[r][v][l];
+      }
+    }
+  }
+}
+
+using GemmBlockFn = void (*)(const float*, int64_t, int64_t, const float*, float*, int64_t, int64_t, int64_t);
+template <int NV> struct GemmBlocks {
+  template <int R> struct Make { static constexpr GemmBlockFn value = &gemm_block<R, NV>; };
+  static constexpr int kMost = block_rows<NV>();
+  static constexpr auto table = table_of<GemmBlockFn, Make>(std::make_integer_sequence<int, kMost>{});
+};
+
+void gemm_rows(const float* a, int64_t as, int64_t n, int64_t K, const float* w, int64_t O, int64_t OP, float* out,
+               int64_t os) {
+  balanced_blocks(n, GemmBlocks<kMaxGroup>::kMost, [&](int64_t r0, int64_t m) {
+    vector_groups(OP / VW, [&](auto nv, int64_t v0) {
+      GemmBlocks<nv()>::table[m - 1](a + r0 * as, as, K, w + K * v0 * VW, out + r0 * os, os, O, v0 * VW);
+    });
+  });
 }
 
 struct AttnShape {
@@ -1378,9 +1426,9 @@ void attn_forward(ffi::ThreadPool* pool, const AttnShape& s, const float* q, con
     Floats S = aligned_floats(s.R * NP);
     for (int64_t u = u0; u < u1; ++u) {
       const int64_t m = u / nb, i0 = (u % nb) * s.R, n = std::min(s.R, N - i0);
-      project_rows(q + (m * N + i0) * c, n, c, kt.get() + m * kt_size, NP, NP, S.get());
+      gemm_rows(q + (m * N + i0) * c, c, n, c, kt.get() + m * kt_size, NP, NP, S.get(), NP);
       for (int64_t r = 0; r < n; ++r) softmax_row(s, m, i0 + r, S.get() + r * NP, stats + (m * N + i0 + r) * 2);
-      project_rows(S.get(), n, NP, vp.get() + m * v_size, c, s.cP, o + (m * N + i0) * c);
+      gemm_rows(S.get(), NP, n, NP, vp.get() + m * v_size, c, s.cP, o + (m * N + i0) * c, c);
     }
   });
 }
@@ -1406,12 +1454,12 @@ void attn_backward(ffi::ThreadPool* pool, const AttnShape& s, const float* q, co
         const int64_t n = std::min(R, N - i0);
         const float* qb = q + off + i0 * c;
         const float* gb = g + off + i0 * c;
-        project_rows(qb, n, c, kt.get(), NP, NP, P.get());  // q k^T
+        gemm_rows(qb, c, n, c, kt.get(), NP, NP, P.get(), NP);  // q k^T
         for (int64_t r = 0; r < n; ++r)
           probs_row(s, m, i0 + r, P.get() + r * NP, stats + (m * N + i0 + r) * 2, s.threshold ? Pd.get() + r * NP : nullptr);
         pack_rows(s, gb, n, n, blk.get());
         tn_rows(pd, NP, N, blk.get(), n, dva.get(), cP, true);  // dv += Pd^T do
-        project_rows(gb, n, c, vt.get(), NP, NP, E.get());      // dPd = do v^T
+        gemm_rows(gb, c, n, c, vt.get(), NP, NP, E.get(), NP);  // dPd = do v^T
         for (int64_t r = 0; r < n; ++r) {
           float di = 0.f;  // rowsum(do . o) = sum_j P_j dP_j
           for (int64_t x = 0; x < c; ++x) di += gb[r * c + x] * o[off + (i0 + r) * c + x];
@@ -1426,7 +1474,7 @@ void attn_backward(ffi::ThreadPool* pool, const AttnShape& s, const float* q, co
             *reinterpret_cast<vf*>(e + j) = pv * (dp - di) * s.scale;
           }
         }
-        project_rows(E.get(), n, NP, kp.get(), c, cP, dq + off + i0 * c);  // dq = dS k
+        gemm_rows(E.get(), NP, n, NP, kp.get(), c, cP, dq + off + i0 * c, c);  // dq = dS k
         pack_rows(s, qb, n, n, blk.get());
         tn_rows(E.get(), NP, N, blk.get(), n, dka.get(), cP, true);  // dk += dS^T q
       }
