@@ -307,6 +307,13 @@ def layer(impl):  # the ChebConv layer, its input and kernel gradients
     return jax.jit(lambda x, kern: (f(x, kern),) + jax.grad(lambda *a: jnp.sum(f(*a) * probe), (0, 1))(x, kern))(x, kern)
 for a, b in zip(layer("cpu_kernel"), layer("gather")):
     worst = max(worst, float(jnp.abs(a - b).max() / jnp.abs(b).max()))
+from sgf_jax.models.graformer import attention_core
+q, k, v, probe = (randn(2, 2, 21, 12) for _ in range(4))  # N, c not multiples of either width
+def attention(impl):  # with dropout: the same mask on both
+    f = lambda q, k, v: attention_core(q, k, v, dropout=0.2, key=jax.random.PRNGKey(0), impl=impl)
+    return jax.jit(lambda *a: (f(*a),) + jax.grad(lambda *a: jnp.sum(f(*a) * probe), (0, 1, 2))(*a))(q, k, v)
+for a, b in zip(attention("cpu_kernel"), attention("xla")):
+    worst = max(worst, float(jnp.abs(a - b).max() / jnp.abs(b).max()))
 print("WORST", worst)
 """
 
@@ -314,7 +321,8 @@ print("WORST", worst)
 def test_kernels_built_for_another_vector_width_compute_the_same(tmp_path):
     """-DSGF_JAX_VECTOR_WIDTH builds the kernels for a vector width the CPU lacks (16 on AVX2) or
     a narrower one (8 on AVX-512), as an artifact exported on another machine has its loader do:
-    the Winograd and direct convolutions with their gradients, and the ChebConv layer, equal XLA."""
+    the Winograd and direct convolutions with their gradients, the ChebConv layer and the fused
+    attention, equal XLA."""
     import subprocess
     import sys
     _kernels_or_skip()
