@@ -280,14 +280,59 @@ void conv_forward(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, co
   });
 }
 
-// out rows (n, O) = rows (n, C) @ w (C, OP), w packed (pack_panels)
-// Block of rows outer, channel groups inner: the block's rows (at most kMost x C floats) stay in L1
-// while w's panels stream past, as the direct convolution's input rows do.
-void project_rows(const float* rows, int64_t n, int64_t C, const float* w, int64_t O, int64_t OP, float* out) {
-  const ConvShape s{1, 1, 1, n, C, 1, 1, 1, O, OP, 1, 1, n, 0, 1, 0, 1};
-  balanced_blocks(n, ConvBlocks<kMaxGroup>::kMost, [&](int64_t z0, int64_t m) {
-    vector_groups(OP / VW, [&](auto nv, int64_t v0) { ConvBlocks<nv()>::table[m - 1](s, rows, w, out, 0, z0, v0); });
+// out (n x O, row stride os) = a (n x K, row stride as) @ w (K x OP, pack_plane's panels): the
+// GEMMs of the Winograd convolution, the ChebConv layer and the attention. The direct
+// convolution's register blocks (conv_block's sums in conv_block's order) without its
+// bookkeeping (an output row's position, three integer divisions per block, which at K = 16 taps
+// cost as much as the block's multiply-adds). Block of rows outer, channel groups inner: the
+// block's rows (at most kMost x K floats) stay in L1 while w's panels stream past.
+template <int RZ, int NV>
+void gemm_block(const float* a, int64_t as, int64_t K, const float* panel, float* out, int64_t os, int64_t O,
+                int64_t o0) {
+  vf acc[RZ][NV];
+  _Pragma("GCC unroll 32") for (int r = 0; r < RZ; ++r)
+    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] = vf{};
+  constexpr int64_t PW = NV * VW;
+  for (int64_t t = 0; t < K; ++t) {
+    vf wv[NV];
+    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) wv[v] = *reinterpret_cast<const vf*>(panel + t * PW + v * VW);
+    _Pragma("GCC unroll 32") for (int r = 0; r < RZ; ++r) {
+      const float x = a[r * as + t];
+      _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] += x * wv[v];
+    }
+  }
+  _Pragma("GCC unroll 32") for (int r = 0; r < RZ; ++r) {
+    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) {
+      const int64_t o = o0 + v * VW;
+      float* dst = out + r * os + o;
+      if (o + VW <= O) {
+        *reinterpret_cast<vfu*>(dst) = acc[r][v];
+      } else {
+        for (int64_t l = 0; l < O - o; ++l) dst[l] = acc[r][v][l];
+      }
+    }
+  }
+}
+
+using GemmBlockFn = void (*)(const float*, int64_t, int64_t, const float*, float*, int64_t, int64_t, int64_t);
+template <int NV> struct GemmBlocks {
+  template <int R> struct Make { static constexpr GemmBlockFn value = &gemm_block<R, NV>; };
+  static constexpr int kMost = block_rows<NV>();
+  static constexpr auto table = table_of<GemmBlockFn, Make>(std::make_integer_sequence<int, kMost>{});
+};
+
+void gemm_rows(const float* a, int64_t as, int64_t n, int64_t K, const float* w, int64_t O, int64_t OP, float* out,
+               int64_t os) {
+  balanced_blocks(n, GemmBlocks<kMaxGroup>::kMost, [&](int64_t r0, int64_t m) {
+    vector_groups(OP / VW, [&](auto nv, int64_t v0) {
+      GemmBlocks<nv()>::table[m - 1](a + r0 * as, as, K, w + K * v0 * VW, out + r0 * os, os, O, v0 * VW);
+    });
   });
+}
+
+// out rows (n, O) = rows (n, C) @ w (C, OP), w packed (pack_panels), both row-major
+void project_rows(const float* rows, int64_t n, int64_t C, const float* w, int64_t O, int64_t OP, float* out) {
+  gemm_rows(rows, C, n, C, w, O, OP, out, O);
 }
 
 // ---- kernel gradient -----------------------------------------------------------------------
@@ -1249,54 +1294,6 @@ inline vu vfmix32(vu x) {  // graformer._fmix32
   return x ^ (x >> 16);
 }
 
-// out (n x O, row stride os) = a (n x K, row stride as) @ w (K x OP, pack_plane's panels): the
-// attention's products. project_rows' register blocks without its convolution bookkeeping (an
-// output row's position, three integer divisions per block), which at K = c = 16 taps cost as
-// much as the block's multiply-adds.
-template <int RZ, int NV>
-void gemm_block(const float* a, int64_t as, int64_t K, const float* panel, float* out, int64_t os, int64_t O,
-                int64_t o0) {
-  vf acc[RZ][NV];
-  _Pragma("GCC unroll 32") for (int r = 0; r < RZ; ++r)
-    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] = vf{};
-  constexpr int64_t PW = NV * VW;
-  for (int64_t t = 0; t < K; ++t) {
-    vf wv[NV];
-    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) wv[v] = *reinterpret_cast<const vf*>(panel + t * PW + v * VW);
-    _Pragma("GCC unroll 32") for (int r = 0; r < RZ; ++r) {
-      const float x = a[r * as + t];
-      _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] += x * wv[v];
-    }
-  }
-  _Pragma("GCC unroll 32") for (int r = 0; r < RZ; ++r) {
-    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) {
-      const int64_t o = o0 + v * VW;
-      float* dst = out + r * os + o;
-      if (o + VW <= O) {
-        *reinterpret_cast<vfu*>(dst) = acc[r][v];
-      } else {
-        for (int64_t l = 0; l < O - o; ++l) dst[l] = acc[r][v][l];
-      }
-    }
-  }
-}
-
-using GemmBlockFn = void (*)(const float*, int64_t, int64_t, const float*, float*, int64_t, int64_t, int64_t);
-template <int NV> struct GemmBlocks {
-  template <int R> struct Make { static constexpr GemmBlockFn value = &gemm_block<R, NV>; };
-  static constexpr int kMost = block_rows<NV>();
-  static constexpr auto table = table_of<GemmBlockFn, Make>(std::make_integer_sequence<int, kMost>{});
-};
-
-void gemm_rows(const float* a, int64_t as, int64_t n, int64_t K, const float* w, int64_t O, int64_t OP, float* out,
-               int64_t os) {
-  balanced_blocks(n, GemmBlocks<kMaxGroup>::kMost, [&](int64_t r0, int64_t m) {
-    vector_groups(OP / VW, [&](auto nv, int64_t v0) {
-      GemmBlocks<nv()>::table[m - 1](a + r0 * as, as, K, w + K * v0 * VW, out + r0 * os, os, O, v0 * VW);
-    });
-  });
-}
-
 struct AttnShape {
   int64_t M, N, c;  // items, nodes (queries = keys), channels per head
   int64_t NP, cP;   // N and c rounded up to the vector width
@@ -1309,7 +1306,7 @@ struct AttnShape {
 
 AttnShape attn_shape(int64_t M, int64_t N, int64_t c, float scale, int64_t threshold, float keep_scale,
                      const uint32_t* words) {
-  constexpr int64_t kRows = ConvBlocks<kMaxGroup>::kMost;  // project_rows' register block
+  constexpr int64_t kRows = GemmBlocks<kMaxGroup>::kMost;  // gemm_rows' register block
   const int64_t NP = (N + VW - 1) / VW * VW;
   const int64_t R = std::max<int64_t>(kRows, std::min<int64_t>(8 * kRows, 16384 / NP / kRows * kRows));
   return {M, N, c, NP, (c + VW - 1) / VW * VW, R, scale, static_cast<uint32_t>(threshold), keep_scale,
