@@ -9,9 +9,9 @@ Variants:
   tiny  (default) 32^3 input, 16^3 heatmaps / shapes, PoseNet / VoxelNet at half width, one
         64-wide GraFormer layer, an icosphere-2 object (162 vertices), a 160 x 120 depth image,
         batch 4, 500 PoseNet steps + 400 shape steps. Measured on a 2-core CPU from a fresh home
-        (object registration, the C++ kernels' build and compiles included; session 13, AMD EPYC):
-        8 min 16 s wall; on 64 held-out frames of unseen objects PoseNet hand J err 43.2 mm vs
-        76.0 mm for the mean pose, hand V err 51.2 vs 72.5 mm, object V err 50.6 vs 57.4 mm
+        (object registration, the C++ kernels' build and compiles included; session 14, AMD EPYC):
+        5 min 28 s wall; on 64 held-out frames of unseen objects PoseNet hand J err 43.2 mm vs
+        76.0 mm for the mean pose, hand V err 51.3 vs 72.5 mm, object V err 50.6 vs 57.4 mm
         (meshes still contracted toward the mean shape; object corners 103 vs 93 mm, worse than
         the mean). Raise train.*_steps for real meshes.
   paper the paper's sizes (88^3 / 44^3, sphere 2562, d=128 x 5 layers, refinement on), for a GPU.
