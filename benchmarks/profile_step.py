@@ -5,8 +5,8 @@
     python benchmarks/profile_step.py --config configs/synth.py:paper --batch 1 --steps 2
     python benchmarks/profile_step.py model.graformer.attention_impl=xla   # any dotted override
 
-Builds the task, state and jitted step as benchmarks/train_step.py does (the training loop's
-step), runs a few warm-up steps, then traces --steps steps with jax.profiler and reads the trace
+Builds the task, state and jitted step with benchmarks/train_step.py's build_step (the training
+loop's step), runs a few warm-up steps, then traces --steps steps with jax.profiler and reads the trace
 back (jax.profiler.ProfileData). Prints the wall time per step (the profiler adds some), each
 XLA thread's busy time, the time per kind of op (HLO op names without their numeric suffix:
 'ffi_call' are the project's C++ kernels, 'dot_general' XLA's matmuls, '*_fusion' its fused
@@ -27,9 +27,7 @@ import time
 import jax
 
 from sgf_jax import config as config_lib
-from sgf_jax.training import optim, sharding as sharding_lib, step as step_lib
-from sgf_jax.training.state import create_state
-from sgf_jax.training.task import build_task
+from train_step import build_step
 
 _META = re.compile(r"^\s*(?:ROOT )?%?([\w.\-]+) = .*?metadata=\{op_name=\"([^\"]*)\"")
 _TARGET = re.compile(r"custom_call_target=\"([^\"]*)\"")
@@ -59,16 +57,8 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     config = config_lib.apply_overrides(config_lib.load_config(args.config), list(args.overrides))
     batch = args.batch or config.data.batch_size
-    jax.config.update("jax_default_prng_impl", config.prng_impl)  # as the training loop does
-    task = build_task(config)
-    sharding = sharding_lib.Sharding.create()
-    example = sharding.global_batch(task.example_batch(batch))
-    rng = jax.random.PRNGKey(0)
-    variables = jax.jit(task.init)(rng, example)
-    tx = optim.make_optimizer(config_lib.view(optim.OptimConfig, config.optim), 1000)
-    state = jax.jit(lambda v, r: create_state(v, tx, task.trained_modules(args.stage), r))(variables, rng)
-    compiled = step_lib.compile_train_step(task, tx, args.stage, sharding, state, example).lower(
-        state, example).compile()
+    _, _, _, state, example, step_fn = build_step(config, args.stage, batch)
+    compiled = step_fn.lower(state, example).compile()
     sources = op_sources(compiled.as_text())
     for _ in range(args.warmup):
         state, metrics = compiled(state, example)

@@ -68,11 +68,9 @@ def _flops(staged) -> float | None:
         return None
 
 
-def measure(config, stage: str, batch: int, steps: int, compile_only: bool = False) -> dict:
-    """Build, compile and time ``steps`` train steps of ``stage``; returns the figures.
-
-    compile_only: stop after compiling (memory analysis and FLOPs, no step is run: for a batch
-    whose step would not fit this machine)."""
+def build_step(config, stage: str, batch: int):
+    """The training loop's jitted step of ``stage`` for ``config`` and what it runs on:
+    (task, tx, sharding, state, example, step_fn), one example batch repeated to ``batch``."""
     jax.config.update("jax_default_prng_impl", config.prng_impl)  # as the training loop does
     task = build_task(config)
     sharding = sharding_lib.Sharding.create()
@@ -82,6 +80,15 @@ def measure(config, stage: str, batch: int, steps: int, compile_only: bool = Fal
     tx = optim.make_optimizer(config_lib.view(optim.OptimConfig, config.optim), 1000)
     state = jax.jit(lambda v, r: create_state(v, tx, task.trained_modules(stage), r))(variables, rng)
     step_fn = step_lib.compile_train_step(task, tx, stage, sharding, state, example)
+    return task, tx, sharding, state, example, step_fn
+
+
+def measure(config, stage: str, batch: int, steps: int, compile_only: bool = False) -> dict:
+    """Build, compile and time ``steps`` train steps of ``stage``; returns the figures.
+
+    compile_only: stop after compiling (memory analysis and FLOPs, no step is run: for a batch
+    whose step would not fit this machine)."""
+    task, tx, sharding, state, example, step_fn = build_step(config, stage, batch)
     t = time.perf_counter()
     lowered = step_fn.lower(state, example)
     compiled = lowered.compile()
