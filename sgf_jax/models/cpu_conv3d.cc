@@ -280,15 +280,14 @@ void conv_forward(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, co
   });
 }
 
-// out (n x O, row stride os) = a (n x K, row stride as) @ w (K x OP, pack_plane's panels): the
-// GEMMs of the Winograd convolution, the ChebConv layer and the attention. The direct
+// One register block of out (RZ rows x O, row-major) = a (RZ rows x K, row-major) @ w (K x OP,
+// pack_plane's panels), the channel vectors [o0, o0 + NV * VW): project_rows' micro-kernel, for
+// the GEMMs of the Winograd convolution, the ChebConv layer and the attention. The direct
 // convolution's register blocks (conv_block's sums in conv_block's order) without its
 // bookkeeping (an output row's position, three integer divisions per block, which at K = 16 taps
-// cost as much as the block's multiply-adds). Block of rows outer, channel groups inner: the
-// block's rows (at most kMost x K floats) stay in L1 while w's panels stream past.
+// cost as much as the block's multiply-adds).
 template <int RZ, int NV>
-void gemm_block(const float* a, int64_t as, int64_t K, const float* panel, float* out, int64_t os, int64_t O,
-                int64_t o0) {
+void gemm_block(const float* a, int64_t K, const float* panel, float* out, int64_t O, int64_t o0) {
   vf acc[RZ][NV];
   _Pragma("GCC unroll 32") for (int r = 0; r < RZ; ++r)
     _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] = vf{};
@@ -297,14 +296,14 @@ void gemm_block(const float* a, int64_t as, int64_t K, const float* panel, float
     vf wv[NV];
     _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) wv[v] = *reinterpret_cast<const vf*>(panel + t * PW + v * VW);
     _Pragma("GCC unroll 32") for (int r = 0; r < RZ; ++r) {
-      const float x = a[r * as + t];
+      const float x = a[r * K + t];
       _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] += x * wv[v];
     }
   }
   _Pragma("GCC unroll 32") for (int r = 0; r < RZ; ++r) {
     _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) {
       const int64_t o = o0 + v * VW;
-      float* dst = out + r * os + o;
+      float* dst = out + r * O + o;
       if (o + VW <= O) {
         *reinterpret_cast<vfu*>(dst) = acc[r][v];
       } else {
@@ -314,25 +313,22 @@ void gemm_block(const float* a, int64_t as, int64_t K, const float* panel, float
   }
 }
 
-using GemmBlockFn = void (*)(const float*, int64_t, int64_t, const float*, float*, int64_t, int64_t, int64_t);
+using GemmBlockFn = void (*)(const float*, int64_t, const float*, float*, int64_t, int64_t);
 template <int NV> struct GemmBlocks {
   template <int R> struct Make { static constexpr GemmBlockFn value = &gemm_block<R, NV>; };
   static constexpr int kMost = block_rows<NV>();
   static constexpr auto table = table_of<GemmBlockFn, Make>(std::make_integer_sequence<int, kMost>{});
 };
 
-void gemm_rows(const float* a, int64_t as, int64_t n, int64_t K, const float* w, int64_t O, int64_t OP, float* out,
-               int64_t os) {
+// out rows (n, O) = rows (n, C) @ w (C, OP), w packed (pack_panels), both row-major.
+// Block of rows outer, channel groups inner: the block's rows (at most kMost x C floats) stay in
+// L1 while w's panels stream past.
+void project_rows(const float* rows, int64_t n, int64_t C, const float* w, int64_t O, int64_t OP, float* out) {
   balanced_blocks(n, GemmBlocks<kMaxGroup>::kMost, [&](int64_t r0, int64_t m) {
     vector_groups(OP / VW, [&](auto nv, int64_t v0) {
-      GemmBlocks<nv()>::table[m - 1](a + r0 * as, as, K, w + K * v0 * VW, out + r0 * os, os, O, v0 * VW);
+      GemmBlocks<nv()>::table[m - 1](rows + r0 * C, C, w + C * v0 * VW, out + r0 * O, O, v0 * VW);
     });
   });
-}
-
-// out rows (n, O) = rows (n, C) @ w (C, OP), w packed (pack_panels), both row-major
-void project_rows(const float* rows, int64_t n, int64_t C, const float* w, int64_t O, int64_t OP, float* out) {
-  gemm_rows(rows, C, n, C, w, O, OP, out, O);
 }
 
 // ---- kernel gradient -----------------------------------------------------------------------
@@ -1254,7 +1250,7 @@ void cheb_wgrad(ffi::ThreadPool* pool, const Csr& a, const float* u, const float
 // Query rows go in blocks of R whose S, P and dPd (R x NP floats, NP = N rounded up to the vector
 // width) stay in this thread's cache: the (M, N, N) scores and probabilities are never written
 // (XLA's form writes several arrays of that size, forward and backward). The products are the
-// convolution's register blocks: gemm_rows (a block of rows times a plane in panels) for S, o,
+// convolution's register blocks: project_rows (a block of rows times a plane in panels) for S, o,
 // dPd and dq, tn_rows (a transposed product accumulated over a block's rows) for dk and dv, with
 // each item's k^T, v (and in the backward v^T, k) packed in panels once. The score columns past N
 // are padding: their panels are zero, and -inf before the softmax, so they carry 0 everywhere.
@@ -1306,7 +1302,7 @@ struct AttnShape {
 
 AttnShape attn_shape(int64_t M, int64_t N, int64_t c, float scale, int64_t threshold, float keep_scale,
                      const uint32_t* words) {
-  constexpr int64_t kRows = GemmBlocks<kMaxGroup>::kMost;  // gemm_rows' register block
+  constexpr int64_t kRows = GemmBlocks<kMaxGroup>::kMost;  // project_rows' register block
   const int64_t NP = (N + VW - 1) / VW * VW;
   const int64_t R = std::max<int64_t>(kRows, std::min<int64_t>(8 * kRows, 16384 / NP / kRows * kRows));
   return {M, N, c, NP, (c + VW - 1) / VW * VW, R, scale, static_cast<uint32_t>(threshold), keep_scale,
@@ -1423,9 +1419,9 @@ void attn_forward(ffi::ThreadPool* pool, const AttnShape& s, const float* q, con
     Floats S = aligned_floats(s.R * NP);
     for (int64_t u = u0; u < u1; ++u) {
       const int64_t m = u / nb, i0 = (u % nb) * s.R, n = std::min(s.R, N - i0);
-      gemm_rows(q + (m * N + i0) * c, c, n, c, kt.get() + m * kt_size, NP, NP, S.get(), NP);
+      project_rows(q + (m * N + i0) * c, n, c, kt.get() + m * kt_size, NP, NP, S.get());
       for (int64_t r = 0; r < n; ++r) softmax_row(s, m, i0 + r, S.get() + r * NP, stats + (m * N + i0 + r) * 2);
-      gemm_rows(S.get(), NP, n, NP, vp.get() + m * v_size, c, s.cP, o + (m * N + i0) * c, c);
+      project_rows(S.get(), n, NP, vp.get() + m * v_size, c, s.cP, o + (m * N + i0) * c);
     }
   });
 }
@@ -1451,12 +1447,12 @@ void attn_backward(ffi::ThreadPool* pool, const AttnShape& s, const float* q, co
         const int64_t n = std::min(R, N - i0);
         const float* qb = q + off + i0 * c;
         const float* gb = g + off + i0 * c;
-        gemm_rows(qb, c, n, c, kt.get(), NP, NP, P.get(), NP);  // q k^T
+        project_rows(qb, n, c, kt.get(), NP, NP, P.get());  // q k^T
         for (int64_t r = 0; r < n; ++r)
           probs_row(s, m, i0 + r, P.get() + r * NP, stats + (m * N + i0 + r) * 2, s.threshold ? Pd.get() + r * NP : nullptr);
         pack_rows(s, gb, n, n, blk.get());
         tn_rows(pd, NP, N, blk.get(), n, dva.get(), cP, true);  // dv += Pd^T do
-        gemm_rows(gb, c, n, c, vt.get(), NP, NP, E.get(), NP);  // dPd = do v^T
+        project_rows(gb, n, c, vt.get(), NP, NP, E.get());  // dPd = do v^T
         for (int64_t r = 0; r < n; ++r) {
           float di = 0.f;  // rowsum(do . o) = sum_j P_j dP_j
           for (int64_t x = 0; x < c; ++x) di += gb[r * c + x] * o[off + (i0 + r) * c + x];
@@ -1471,7 +1467,7 @@ void attn_backward(ffi::ThreadPool* pool, const AttnShape& s, const float* q, co
             *reinterpret_cast<vf*>(e + j) = pv * (dp - di) * s.scale;
           }
         }
-        gemm_rows(E.get(), NP, n, NP, kp.get(), c, cP, dq + off + i0 * c, c);  // dq = dS k
+        project_rows(E.get(), n, NP, kp.get(), c, cP, dq + off + i0 * c);  // dq = dS k
         pack_rows(s, qb, n, n, blk.get());
         tn_rows(E.get(), NP, N, blk.get(), n, dka.get(), cP, true);  // dk += dS^T q
       }
