@@ -10,11 +10,7 @@ from sgf_jax.geometry.graph import mesh_graph
 from sgf_jax.geometry.icosphere import icosphere
 from sgf_jax.models import attention_ops, cpu_kernels
 from sgf_jax.models.graformer import GraFormer, GraFormerConfig, attention_core
-
-
-def _kernels_or_skip():
-    if not cpu_kernels.usable(jnp.float32):
-        pytest.skip("the C++ CPU kernels are not in use here (no compiler, GPU, or several devices)")
+from tests.models.kernels import kernels_or_skip
 
 
 def _qkvg(shape, seed):
@@ -35,7 +31,7 @@ def _value_and_grads(impl, q, k, v, g, dropout=0.0, key=None):
     ((2, 1, 9, 32), 0.5),    # fewer rows than one register block, two channel vectors
 ])
 def test_kernel_equals_xla_values_and_gradients(shape, dropout):
-    _kernels_or_skip()
+    kernels_or_skip()
     q, k, v, g = _qkvg(shape, seed=shape[2])
     key = jax.random.PRNGKey(11) if dropout else None
     o_ref, g_ref = _value_and_grads("xla", q, k, v, g, dropout, key)
@@ -51,7 +47,7 @@ def test_kernel_equals_xla_values_and_gradients(shape, dropout):
 def test_graformer_trains_the_same_on_the_kernel_and_on_xla():
     """A whole GraFormer in training mode (attention dropout on, same rng): the kernel and XLA's
     attention give the same loss and parameter gradients."""
-    _kernels_or_skip()
+    kernels_or_skip()
     _, faces = icosphere(1)
     graph = mesh_graph(faces, 42)
     cfg = GraFormerConfig(in_features=6, hidden=16, num_layers=1, num_heads=2, attn_dropout=0.3)
@@ -71,7 +67,7 @@ def test_graformer_trains_the_same_on_the_kernel_and_on_xla():
 
 
 def test_auto_runs_the_kernel_only_where_it_may():
-    _kernels_or_skip()
+    kernels_or_skip()
     q, k, v, _ = _qkvg((1, 2, 20, 8), seed=0)
     hlo = lambda fn, *a: jax.jit(fn).lower(*a).as_text()
     fwd = lambda q, k, v: attention_core(q, k, v)

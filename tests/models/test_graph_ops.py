@@ -8,6 +8,7 @@ from scipy.spatial import Delaunay
 from sgf_jax.geometry.graph import dense_laplacian, mesh_graph
 from sgf_jax.models import cpu_kernels, graph_ops
 from sgf_jax.models.graformer import ChebConv, GraFormerConfig
+from tests.models.kernels import kernels_or_skip
 
 
 def random_mesh_graph(n=40, seed=0):
@@ -119,11 +120,6 @@ def test_chebconv_init_scale_is_the_official_xavier():
 
 # --- the C++ Chebyshev kernels (graph_ops 'cpu_kernel') -----------------------------------------
 
-def _kernels_or_skip():
-    if not cpu_kernels.usable(jnp.float32):
-        pytest.skip("the C++ CPU kernels are not in use here (no compiler, GPU, or several devices)")
-
-
 def asymmetric_graph(n, seed=4):
     """A mesh graph whose edge weights are perturbed per direction, so A != A^T (the kernels'
     gradients run over A^T's own CSR rows)."""
@@ -150,7 +146,7 @@ LAYER_CASES = [(0, 2, 5, 7), (1, 1, 16, 16), (2, 3, 64, 20), (2, 8, 20, 37), (3,
 
 @pytest.mark.parametrize("k,batch,f,o", LAYER_CASES)
 def test_kernel_layer_equals_dense_reference_and_gather(k, batch, f, o):
-    _kernels_or_skip()
+    kernels_or_skip()
     tables, w = asymmetric_graph(300)
     rng = np.random.default_rng(k)
     x = rng.normal(size=(batch, tables.num_nodes, f)).astype(np.float32)
@@ -182,7 +178,7 @@ def test_kernel_layer_equals_dense_reference_and_gather(k, batch, f, o):
 
 
 def test_kernel_basis_and_sum_equal_dense_reference():
-    _kernels_or_skip()
+    kernels_or_skip()
     tables, w = asymmetric_graph(120)
     rng = np.random.default_rng(5)
     for k, batch, f in ((1, 2, 16), (2, 3, 37), (3, 1, 5)):
@@ -209,7 +205,7 @@ def test_kernel_basis_and_sum_equal_dense_reference():
 def test_auto_runs_the_kernel_only_where_it_may():
     """'auto': the C++ layer kernel in float32 on one CPU device; pure XLA ('gather') inside
     conv3d.portable() (exports), in bfloat16, and for learned (traced) edge weights."""
-    _kernels_or_skip()
+    kernels_or_skip()
     tables, w = asymmetric_graph(40)
     x = jnp.ones((2, tables.num_nodes, 4), jnp.float32)
     kern, bias = jnp.ones((3, 4, 4)) * 0.1, jnp.zeros((4,))

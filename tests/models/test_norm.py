@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from sgf_jax.models import norm
+from tests.models.kernels import kernels_or_skip
 
 
 @pytest.mark.parametrize("shape", [(2, 4, 4, 4, 8), (3, 5, 3, 7, 6), (1, 2, 2, 2, 300), (4, 16)])
@@ -90,19 +91,12 @@ def test_gradients_through_the_batch_statistics():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
 
 
-def _kernels_or_skip():
-    from sgf_jax.models import cpu_kernels
-    if not cpu_kernels.usable(jnp.float32):
-        pytest.skip("the C++ CPU kernels are not in use here (no compiler, GPU, or several devices)")
-    return cpu_kernels
-
-
 def test_statistics_kernels_equal_xla_and_are_in_the_program():
     """On CPU the batch statistics and the backward's sums are C++ kernels; inside portable() the
     same function is pure XLA. Values, running statistics and gradients agree, with a conv bias as
     BatchNorm's shift and a channel count that is not a SIMD multiple."""
     from sgf_jax.models import conv3d
-    ck = _kernels_or_skip()
+    ck = kernels_or_skip()
     rng = np.random.default_rng(4)
     x = jnp.asarray(rng.standard_normal((2, 5, 4, 6, 19)) * 2 + 3, jnp.float32)
     shift = jnp.asarray(rng.standard_normal(19), jnp.float32)
@@ -157,7 +151,7 @@ def test_shift_is_a_bias_added_before_the_batch_norm():
 def test_kernel_statistics_are_centred_and_sums_differentiable():
     """A large mean: the kernel's variance is centred (no E[x^2] - E[x]^2 cancellation in float32);
     channel_sum by the kernel has the gradient of a sum."""
-    _kernels_or_skip()
+    kernels_or_skip()
     rng = np.random.default_rng(6)
     x = rng.standard_normal((1, 20, 20, 20, 16)) * 0.01 + 100.0
     mean, var, _ = jax.jit(lambda x: norm._stats(x, jnp.zeros(16, jnp.float32)))(jnp.asarray(x, jnp.float32))
@@ -228,7 +222,7 @@ def test_blocks_with_the_bias_in_the_batch_norm_equal_flax_layers(which):
 def test_statistics_kernels_are_bitwise_reproducible():
     """The statistics kernels add their per-chunk partial sums in chunk order: the same bits in
     every run, whichever thread takes which chunk."""
-    _kernels_or_skip()
+    kernels_or_skip()
     rng = np.random.default_rng(8)
     x = jnp.asarray(rng.normal(3.0, 2.0, size=(2, 16, 16, 16, 16)).astype(np.float32))  # 8192 rows
     g = jnp.asarray(rng.normal(size=x.shape).astype(np.float32))
