@@ -93,6 +93,20 @@ def cache_root() -> pathlib.Path:
     return pathlib.Path(os.environ.get("SGF_JAX_CACHE", "~/.cache/sgf_jax")).expanduser()
 
 
+def enable_compilation_cache(path: str | os.PathLike) -> None:
+    """XLA's persistent compilation cache in `path` ('' = leave it off): a resumed or repeated run,
+    evaluation or inference skips the compiles of programs that took 2 s or more (the train and
+    evaluate entry points: config.train.compilation_cache; infer: --compilation-cache)."""
+    if not str(path):
+        return
+    import jax
+
+    directory = pathlib.Path(path).expanduser()
+    directory.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(directory))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+
+
 def _cache_file() -> pathlib.Path:
     return cache_root() / "xla_cpu_flags.json"
 

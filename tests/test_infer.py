@@ -28,6 +28,16 @@ def synthetic_depth(z0=500.0, radius=60.0):
     return np.where(np.isfinite(t), t, 1500.0).astype(np.float32)
 
 
+@pytest.fixture(autouse=True)
+def cache_dirs(monkeypatch):
+    """The compilation-cache directory each infer.main call asks for, none of them enabled (a
+    persistent XLA cache would outlive the test in this process)."""
+    from sgf_jax import runtime
+    asked = []
+    monkeypatch.setattr(runtime, "enable_compilation_cache", asked.append)
+    return asked
+
+
 @pytest.fixture(scope="module")
 def model_dir(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("model"))
@@ -90,6 +100,19 @@ def test_command_line_center_and_errors(model_dir, tmp_path, capsys):
     assert infer.main(["--model", model_dir, "--depth", str(frame), "--intrinsics", "60,60,320,240",
                        "--out", str(out)]) == 1
     assert "principal point" in capsys.readouterr().err
+
+
+def test_compilation_cache_default_and_off(model_dir, tmp_path, cache_dirs):
+    """infer keeps XLA's compiled model where training keeps its programs (a second run skips the
+    compile); --compilation-cache= turns it off, another folder moves it."""
+    from sgf_jax import runtime
+    frame = tmp_path / "f.npy"
+    np.save(frame, synthetic_depth())
+    args = ["--model", model_dir, "--depth", str(frame), "--intrinsics", INTRINSICS, "--no-preview"]
+    assert infer.main([*args, "--out", str(tmp_path / "a")]) == 0
+    assert infer.main([*args, "--out", str(tmp_path / "b"), "--compilation-cache="]) == 0
+    assert infer.main([*args, "--out", str(tmp_path / "c"), "--compilation-cache", str(tmp_path / "x")]) == 0
+    assert [str(d) for d in cache_dirs] == [str(runtime.cache_root() / "xla"), "", str(tmp_path / "x")]
 
 
 def test_artifact_of_another_version_is_refused(model_dir, tmp_path, capsys):

@@ -31,10 +31,12 @@ def main(argv=None) -> int:
     p.add_argument("--dexycb-results", help="write the dex-ycb-toolkit HPE results file (DexYCB S1) here")
     a, rest = p.parse_known_args(argv)
 
+    from sgf_jax import runtime
     from sgf_jax.evaluate import runner
 
     try:
         config = runner.resolve_config(a.workdir, a.config, rest, a.step)
+        runtime.enable_compilation_cache(config.train.get("compilation_cache", ""))  # as the run had it
         settings = runner.EvalSettings(split=a.split or config.data.val_split, batch_size=a.batch_size,
                                        max_batches=a.max_batches, picture_rows=a.picture_rows,
                                        ho3d_submission=a.ho3d_submission, dexycb_results=a.dexycb_results)

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from sgf_jax import config as config_lib
+from sgf_jax import config as config_lib, runtime
 from sgf_jax.training import checkpointing, optim, sharding as sharding_lib, step as step_lib
 from sgf_jax.training.metrics import MetricsWriter
 from sgf_jax.training.state import TrainState, create_state, parameter_overview, split_params
@@ -85,16 +85,6 @@ def setup_logging(level: int = logging.INFO) -> None:
         logging.getLogger(name).setLevel(logging.WARNING)
 
 
-def enable_compilation_cache(path: str) -> None:
-    """XLA's persistent compilation cache: a resumed or repeated run skips the compiles."""
-    if not path:
-        return
-    directory = Path(path).expanduser()
-    directory.mkdir(parents=True, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", str(directory))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
-
-
 def _fmt_time(seconds: float) -> str:
     seconds = int(max(0, seconds))
     h, rem = divmod(seconds, 3600)
@@ -144,7 +134,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     checkpoint if any), then validate. Returns the final metrics dict ('status' says how it ended:
     'done' or 'preempted'). Raises NonFiniteLossError on a NaN/inf loss."""
     workdir = Path(workdir)
-    enable_compilation_cache(config.train.compilation_cache)
+    runtime.enable_compilation_cache(config.train.compilation_cache)
     jax.config.update("jax_default_prng_impl", config.prng_impl)
     is_main = jax.process_index() == 0
     if is_main:
