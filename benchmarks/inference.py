@@ -14,6 +14,12 @@ in-process jitted HandObjectNet.infer with conv_impl 'auto', and, as the baselin
 XLA's native conv3d ('xla'; --no-xla to skip), all in this run. The artifact is loaded in this
 process, which has run sgf_jax: it reuses sgf_jax's kernels (the same source) instead of building
 its own; a process without sgf_jax builds them once per machine (artifact.py).
+
+--cli N: also the whole command a user runs on one depth frame, `python -m sgf_jax.infer` (start-up,
+loading, the model's compile, the crop, the forward, meshes and preview written), N runs of each
+form in turns, in fresh processes, on a synthetic frame of the config's size: with XLA's
+persistent compilation cache off (--compilation-cache=) and on (a temporary cache folder, filled
+by one warm-up run beforehand; the kernels are built by a warm-up run too). Medians and the ratio.
 """
 from __future__ import annotations
 
@@ -52,6 +58,40 @@ def in_process(task, variables, impl: str):
     return lambda inputs: jax.block_until_ready(fn(flat, inputs))
 
 
+def time_cli(art_dir: str, config, reps: int) -> None:
+    """`python -m sgf_jax.infer` wall seconds, compilation cache off vs on (see the docstring)."""
+    import statistics
+    import subprocess
+    import sys
+
+    from sgf_jax.data import sources, synth
+
+    work = tempfile.mkdtemp(prefix="sgf_infer_cli_")
+    frame = sources.make_source("synth", "val", synth_config=synth.SynthConfig(
+        height=config.data.image_height, width=config.data.image_width, sphere_level=2, sphere_iters=200))[0]
+    np.save(os.path.join(work, "frame.npy"), frame["depth"])
+    K = frame["K"]
+    forms = {"cache off": ["--compilation-cache="], "cache on": ["--compilation-cache", os.path.join(work, "xla")]}
+
+    def run(extra) -> float:
+        cmd = [sys.executable, "-m", "sgf_jax.infer", "--model", art_dir, "--depth", os.path.join(work, "frame.npy"),
+               "--intrinsics", f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}", "--out", os.path.join(work, "out"), *extra]
+        t = time.perf_counter()
+        subprocess.run(cmd, check=True, capture_output=True)
+        return time.perf_counter() - t
+
+    warm = {name: run(extra) for name, extra in forms.items()}
+    times = {name: [] for name in forms}
+    for _ in range(reps):
+        for name, extra in forms.items():
+            times[name].append(run(extra))
+    med = {name: statistics.median(ts) for name, ts in times.items()}
+    for name, ts in times.items():
+        print(f"python -m sgf_jax.infer, 1 frame, {name:9s}: median {med[name]:6.2f} s "
+              f"({', '.join(f'{t:.2f}' for t in ts)}; warm-up run {warm[name]:.2f} s)")
+    print(f"cache on vs off: {med['cache off'] / med['cache on']:.2f}x faster")
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="configs/synth.py:tiny")
@@ -59,6 +99,8 @@ def main(argv=None) -> None:
     p.add_argument("--batches", default="1,8")
     p.add_argument("--reps", type=int, default=5)
     p.add_argument("--no-xla", action="store_true", help="skip the native-conv3d in-process baseline")
+    p.add_argument("--cli", type=int, default=0, metavar="N",
+                   help="also time N runs of python -m sgf_jax.infer, compilation cache off vs on")
     args = p.parse_args(argv)
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind}, load average "
           f"{os.getloadavg()[0]:.2f} at start")
@@ -108,6 +150,8 @@ def main(argv=None) -> None:
             print(f"batch {b:3d}  artifact / in-process auto = {res['artifact'] / res['in-process auto']:.2f}")
         if "artifact portable" in res:
             print(f"batch {b:3d}  artifact portable / artifact = {res['artifact portable'] / res['artifact']:.2f}")
+    if args.cli:
+        time_cli(art_dir, config_lib.load_config(args.config) if task is None else task.config, args.cli)
 
 
 if __name__ == "__main__":
