@@ -110,20 +110,34 @@ def build(cache_dir: pathlib.Path | None = None) -> pathlib.Path:
     return ffi_build.build(SOURCE, cache_dir or _cache_dir())
 
 
-@functools.cache
 def load() -> Kernels | None:
-    """The built and registered kernels, or None (with one warning saying why) where they can't be had."""
+    """The built and registered kernels, or None (with one warning saying why) where they can't be had.
+    Thread-safe: a caller that comes while another builds waits for that build."""
+    with _lock:
+        return _load()
+
+
+def load_in_background() -> threading.Thread:
+    """Start load() on a thread of its own, so that a first use's build (~9 s of g++ on two CPUs)
+    overlaps the caller's other start-up work (the training loop's data and model set-up): the
+    first trace that needs the kernels then waits only for what is left of it."""
+    thread = threading.Thread(target=load, name="sgf_jax-cpu-kernels", daemon=True)
+    thread.start()
+    return thread
+
+
+@functools.cache
+def _load() -> Kernels | None:
     if os.environ.get(ENV, "1") == "0":
         return None
-    with _lock:
-        try:
-            path = build()
-            lib = ffi_build.register(path, TARGETS)
-            width = int(lib.sgf_conv3d_vector_width())
-        except (BuildError, OSError, AttributeError) as e:
-            warnings.warn(f"sgf_jax: the C++ CPU kernels are unavailable, using the slower 'stacked2d' "
-                          f"convolutions and XLA's BatchNorm sums instead ({ENV}=0 silences this): {e}",
-                          RuntimeWarning,
-                          stacklevel=2)
-            return None
+    try:
+        path = build()
+        lib = ffi_build.register(path, TARGETS)
+        width = int(lib.sgf_conv3d_vector_width())
+    except (BuildError, OSError, AttributeError) as e:
+        warnings.warn(f"sgf_jax: the C++ CPU kernels are unavailable, using the slower 'stacked2d' "
+                      f"convolutions and XLA's BatchNorm sums instead ({ENV}=0 silences this): {e}",
+                      RuntimeWarning,
+                      stacklevel=3)
+        return None
     return Kernels(path=path, vector_width=width)

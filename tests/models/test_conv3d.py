@@ -272,9 +272,9 @@ def test_kernel_build_errors_say_why(tmp_path, monkeypatch):
     assert not [p for p in tmp_path.iterdir() if p.name != "cxx"]  # nothing half-written left (.so, .tmp, .o)
     monkeypatch.setattr(cpu_kernels, "build", lambda: (_ for _ in ()).throw(cpu_kernels.BuildError("boom")))
     with pytest.warns(RuntimeWarning, match="stacked2d.*boom"):
-        assert cpu_kernels.load.__wrapped__() is None
+        assert cpu_kernels._load.__wrapped__() is None
     monkeypatch.setenv(cpu_kernels.ENV, "0")
-    assert cpu_kernels.load.__wrapped__() is None
+    assert cpu_kernels._load.__wrapped__() is None
 
 
 
