@@ -5,6 +5,7 @@ largest magnitude (observed ~2e-6: only summation order differs).
 """
 
 import os
+import warnings
 
 import flax.linen as nn
 import jax
@@ -277,6 +278,34 @@ def test_kernel_build_errors_say_why(tmp_path, monkeypatch):
     assert cpu_kernels._load.__wrapped__() is None
 
 
+
+def test_load_waits_for_a_build_in_progress(monkeypatch):
+    """The training loop starts the kernels' build on a thread (load_in_background) while the model
+    is set up: a load() that comes meanwhile waits for that build instead of starting another, and
+    both see the same kernels."""
+    import threading
+    import time
+    started, builds = threading.Event(), []
+    real = cpu_kernels.load()
+
+    def slow_build():
+        builds.append(threading.current_thread().name)
+        started.set()
+        time.sleep(0.3)
+        return real.path if real else (_ for _ in ()).throw(cpu_kernels.BuildError("no kernels here"))
+
+    monkeypatch.setattr(cpu_kernels, "build", slow_build)
+    cpu_kernels._load.cache_clear()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # where this machine has no kernels
+            thread = cpu_kernels.load_in_background()
+            assert started.wait(10)
+            got = cpu_kernels.load()
+            thread.join(10)
+        assert builds == ["sgf_jax-cpu-kernels"] and got == real
+    finally:
+        cpu_kernels._load.cache_clear()  # the next load() registers the real build again (the same library)
 
 def test_kernel_source_pieces_cover_every_handler_once():
     """The build compiles cpu_conv3d.cc as one piece per CPU (up to its SGF_JAX_GROUPS groups):
