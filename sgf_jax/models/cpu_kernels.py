@@ -112,18 +112,9 @@ def build(cache_dir: pathlib.Path | None = None) -> pathlib.Path:
 
 def load() -> Kernels | None:
     """The built and registered kernels, or None (with one warning saying why) where they can't be had.
-    Thread-safe: a caller that comes while another builds waits for that build."""
+    Thread-safe: a caller that comes while another thread builds them waits for that build."""
     with _lock:
         return _load()
-
-
-def load_in_background() -> threading.Thread:
-    """Start load() on a thread of its own, so that a first use's build (~9 s of g++ on two CPUs)
-    overlaps the caller's other start-up work (the training loop's data and model set-up): the
-    first trace that needs the kernels then waits only for what is left of it."""
-    thread = threading.Thread(target=load, name="sgf_jax-cpu-kernels", daemon=True)
-    thread.start()
-    return thread
 
 
 @functools.cache

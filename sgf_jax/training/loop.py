@@ -144,9 +144,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     sharding = sharding_lib.Sharding.create()
     local_bs = sharding.check_batch_size(config.data.batch_size)
     if task is None:
-        if jax.default_backend() == "cpu":  # a first run's kernel build overlaps the data set-up
-            from sgf_jax.models import cpu_kernels
-            cpu_kernels.load_in_background()
         from sgf_jax.training.task import build_task  # the real models, imported lazily
         task = build_task(config)
     optim_cfg = config_lib.view(optim.OptimConfig, config.optim)

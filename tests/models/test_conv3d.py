@@ -280,9 +280,8 @@ def test_kernel_build_errors_say_why(tmp_path, monkeypatch):
 
 
 def test_load_waits_for_a_build_in_progress(monkeypatch):
-    """The training loop starts the kernels' build on a thread (load_in_background) while the model
-    is set up: a load() that comes meanwhile waits for that build instead of starting another, and
-    both see the same kernels."""
+    """A load() that comes while another thread builds the kernels waits for that build instead of
+    starting another (and registering the targets twice), and both see the same kernels."""
     import threading
     import time
     started, builds = threading.Event(), []
@@ -299,11 +298,12 @@ def test_load_waits_for_a_build_in_progress(monkeypatch):
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # where this machine has no kernels
-            thread = cpu_kernels.load_in_background()
+            thread = threading.Thread(target=cpu_kernels.load, name="first")
+            thread.start()
             assert started.wait(10)
             got = cpu_kernels.load()
             thread.join(10)
-        assert builds == ["sgf_jax-cpu-kernels"] and got == real
+        assert builds == ["first"] and got == real
     finally:
         cpu_kernels._load.cache_clear()  # the next load() registers the real build again (the same library)
 
