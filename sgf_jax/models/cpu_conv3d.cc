@@ -45,18 +45,6 @@
 
 namespace ffi = xla::ffi;
 
-// The FFI handlers at the end of this file come in SGF_JAX_GROUPS groups, so that the build can
-// compile the file as several pieces side by side and link them (ffi_build.py: one piece per CPU
-// up to one per group, each compiled with -DSGF_JAX_PIECE=<bit i set: it defines group i>; a
-// build without SGF_JAX_PIECE compiles the file whole). GCC compiles only the code in the
-// anonymous namespace that a piece's handlers reach.
-#define SGF_JAX_GROUPS 4
-#if defined(SGF_JAX_PIECE)
-#define SGF_JAX_IN_GROUP(i) ((SGF_JAX_PIECE >> (i)) & 1)
-#else
-#define SGF_JAX_IN_GROUP(i) 1
-#endif
-
 namespace {
 
 // Floats per vector: the CPU's widest, unless the build asks for another (an exported artifact's
@@ -1652,18 +1640,14 @@ ffi::Error AttnBwdImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buffe
 
 }  // namespace
 
-// (attributes in name order; the groups: SGF_JAX_GROUPS above)
-#if SGF_JAX_IN_GROUP(0)
+// (attributes in name order)
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfConv3d, ConvImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
                                   .Attr<int64_t>("x_hi").Attr<int64_t>("x_lo").Attr<int64_t>("y_hi").Attr<int64_t>("y_lo"));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfConv3dWgrad, WgradImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
                                   .Attr<int64_t>("x_hi").Attr<int64_t>("x_lo").Attr<int64_t>("y_hi").Attr<int64_t>("y_lo"));
-extern "C" int sgf_conv3d_vector_width() { return VW; }
-#endif
 
-#if SGF_JAX_IN_GROUP(1)
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfConv3dWinograd, WinoImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
 
@@ -1674,9 +1658,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChannelMoments, MomentsImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChannelDots, DotsImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
-#endif
 
-#if SGF_JAX_IN_GROUP(2)
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChebBasis, ChebBasisImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChebSum, ChebSumImpl,
@@ -1688,13 +1670,12 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChebLayer, ChebLayerImpl,
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChebWgrad, ChebWgradImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
-#endif
 
-#if SGF_JAX_IN_GROUP(3)
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfAttention, AttnImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::U32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
                                   .Attr<float>("keep_scale").Attr<float>("scale").Attr<int64_t>("threshold"));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfAttentionBwd, AttnBwdImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::U32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
                                   .Attr<float>("keep_scale").Attr<float>("scale").Attr<int64_t>("threshold"));
-#endif
+
+extern "C" int sgf_conv3d_vector_width() { return VW; }

@@ -268,15 +268,14 @@ def test_kernel_build_errors_say_why(tmp_path, monkeypatch):
     bad.chmod(0o755)
     monkeypatch.setattr(ffi_build.shutil, "which", lambda name: str(bad) if name == str(bad) else None)
     monkeypatch.setenv("CXX", str(bad))
-    with pytest.raises(cpu_kernels.BuildError, match=r"(?s)compiling .*cpu_conv3d.cc( \(piece \d of \d\))? failed.*boom: no such header"):
+    with pytest.raises(cpu_kernels.BuildError, match="(?s)cpu_conv3d.cc failed.*boom: no such header"):
         cpu_kernels.build(tmp_path)
-    assert not [p for p in tmp_path.iterdir() if p.name != "cxx"]  # nothing half-written left (.so, .tmp, .o)
+    assert not list(tmp_path.glob("*.so")) and not list(tmp_path.glob("*.tmp"))  # nothing half-written left
     monkeypatch.setattr(cpu_kernels, "build", lambda: (_ for _ in ()).throw(cpu_kernels.BuildError("boom")))
     with pytest.warns(RuntimeWarning, match="stacked2d.*boom"):
         assert cpu_kernels._load.__wrapped__() is None
     monkeypatch.setenv(cpu_kernels.ENV, "0")
     assert cpu_kernels._load.__wrapped__() is None
-
 
 
 def test_load_waits_for_a_build_in_progress(monkeypatch):
@@ -307,26 +306,6 @@ def test_load_waits_for_a_build_in_progress(monkeypatch):
     finally:
         cpu_kernels._load.cache_clear()  # the next load() registers the real build again (the same library)
 
-def test_kernel_source_pieces_cover_every_handler_once():
-    """The build compiles cpu_conv3d.cc as one piece per CPU (up to its SGF_JAX_GROUPS groups):
-    every FFI handler, and the vector-width symbol, lies in exactly one group, and for any CPU
-    count the pieces' masks cover every group exactly once (the library each kernel test loads is
-    that linked build wherever the machine has two CPUs or more)."""
-    import re
-    text = cpu_kernels.SOURCE.read_text()
-    groups = int(re.search(r"^#define SGF_JAX_GROUPS (\d+)$", text, re.M).group(1))
-    blocks = re.findall(r"^#if SGF_JAX_IN_GROUP\((\d+)\)\n(.*?)^#endif$", text, re.M | re.S)
-    assert sorted(int(g) for g, _ in blocks) == list(range(groups))
-    defined = [re.findall(r"XLA_FFI_DEFINE_HANDLER_SYMBOL\((\w+),", body) for _, body in blocks]
-    assert sorted(sum(defined, [])) == sorted(cpu_kernels.TARGETS.values())
-    assert sum("sgf_conv3d_vector_width" in body for _, body in blocks) == 1
-    assert len(re.findall(r"XLA_FFI_DEFINE_HANDLER_SYMBOL\(", text)) == len(cpu_kernels.TARGETS)  # none outside
-    for cpus in range(1, 2 * groups + 1):
-        masks = ffi_build.pieces(text, cpus)
-        assert len(masks) == (min(cpus, groups) if cpus > 1 else 0)
-        if masks:
-            assert sorted(g for m in masks for g in range(groups) if m >> g & 1) == list(range(groups))
-    assert ffi_build.pieces("int main() {}", 8) == []  # a source without groups builds whole
 
 _OTHER_WIDTH = """
 import sys
