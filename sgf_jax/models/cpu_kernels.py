@@ -27,7 +27,6 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import dataclasses
-import functools
 import os
 import pathlib
 import threading
@@ -110,14 +109,20 @@ def build(cache_dir: pathlib.Path | None = None) -> pathlib.Path:
     return ffi_build.build(SOURCE, cache_dir or _cache_dir())
 
 
+_UNSET = object()
+_loaded: object = _UNSET  # load()'s answer, once it has one (the targets are registered once per process)
+
+
 def load() -> Kernels | None:
     """The built and registered kernels, or None (with one warning saying why) where they can't be had.
     Thread-safe: a caller that comes while another thread builds them waits for that build."""
+    global _loaded
     with _lock:
-        return _load()
+        if _loaded is _UNSET:
+            _loaded = _load()
+        return _loaded
 
 
-@functools.cache
 def _load() -> Kernels | None:
     if os.environ.get(ENV, "1") == "0":
         return None

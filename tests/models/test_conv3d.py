@@ -5,7 +5,6 @@ largest magnitude (observed ~2e-6: only summation order differs).
 """
 
 import os
-import warnings
 
 import flax.linen as nn
 import jax
@@ -273,38 +272,40 @@ def test_kernel_build_errors_say_why(tmp_path, monkeypatch):
     assert not list(tmp_path.glob("*.so")) and not list(tmp_path.glob("*.tmp"))  # nothing half-written left
     monkeypatch.setattr(cpu_kernels, "build", lambda: (_ for _ in ()).throw(cpu_kernels.BuildError("boom")))
     with pytest.warns(RuntimeWarning, match="stacked2d.*boom"):
-        assert cpu_kernels._load.__wrapped__() is None
+        assert cpu_kernels._load() is None
     monkeypatch.setenv(cpu_kernels.ENV, "0")
-    assert cpu_kernels._load.__wrapped__() is None
+    assert cpu_kernels._load() is None
 
 
-def test_load_waits_for_a_build_in_progress(monkeypatch):
+def test_load_waits_for_a_build_in_progress(monkeypatch, tmp_path):
     """A load() that comes while another thread builds the kernels waits for that build instead of
-    starting another (and registering the targets twice), and both see the same kernels."""
+    starting another (and registering the targets twice), and both see the same kernels. (A fake
+    build and registration: this process keeps the kernels it has registered.)"""
     import threading
     import time
     started, builds = threading.Event(), []
-    real = cpu_kernels.load()
 
     def slow_build():
         builds.append(threading.current_thread().name)
         started.set()
         time.sleep(0.3)
-        return real.path if real else (_ for _ in ()).throw(cpu_kernels.BuildError("no kernels here"))
+        return tmp_path / "fake.so"
+
+    class FakeLib:
+        def sgf_conv3d_vector_width(self):
+            return 8
 
     monkeypatch.setattr(cpu_kernels, "build", slow_build)
-    cpu_kernels._load.cache_clear()
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # where this machine has no kernels
-            thread = threading.Thread(target=cpu_kernels.load, name="first")
-            thread.start()
-            assert started.wait(10)
-            got = cpu_kernels.load()
-            thread.join(10)
-        assert builds == ["first"] and got == real
-    finally:
-        cpu_kernels._load.cache_clear()  # the next load() registers the real build again (the same library)
+    monkeypatch.setattr(cpu_kernels.ffi_build, "register", lambda path, targets: FakeLib())
+    monkeypatch.setattr(cpu_kernels, "_loaded", cpu_kernels._UNSET)
+    monkeypatch.delenv(cpu_kernels.ENV, raising=False)
+    thread = threading.Thread(target=cpu_kernels.load, name="first")
+    thread.start()
+    assert started.wait(10)
+    got = cpu_kernels.load()
+    thread.join(10)
+    assert builds == ["first"] and got == cpu_kernels.Kernels(path=tmp_path / "fake.so", vector_width=8)
+    assert cpu_kernels.load() is got and builds == ["first"]
 
 
 _OTHER_WIDTH = """
