@@ -28,7 +28,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-preview", action="store_true", help="skip preview.png")
     p.add_argument("--compilation-cache", default=None,
                    help="XLA's persistent compilation cache: a later run skips the model's compile "
-                        "(default: $SGF_JAX_CACHE/xla, i.e. ~/.cache/sgf_jax/xla, as training's; '' = off)")
+                        "(default: $SGF_JAX_CACHE/xla; unset, that is training's ~/.cache/sgf_jax/xla; '' = off)")
     a = p.parse_args(argv)
 
     from sgf_jax import runtime

@@ -2,7 +2,8 @@
 and one an entry point makes by restarting itself.
 
 Three of them: the CPU library flags, glibc's malloc settings (opt-in), and glibc's transparent
-huge pages (the train entry point).
+huge pages (the train entry point). Also here, called by the train, evaluate and infer entry points:
+`enable_compilation_cache(path)`, XLA's persistent compilation cache.
 
 **XLA flags.**
 
