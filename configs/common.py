@@ -87,7 +87,7 @@ def base(pose_grid: int = 88, shape_grid: int = 44) -> ml_collections.ConfigDict
     c.train.checkpoint_every = 2_000
     c.train.keep_checkpoints = 3
     c.train.async_checkpoint = False
-    c.train.compilation_cache = "~/.cache/sgf_jax/xla"  # '' = off
+    c.train.compilation_cache = "default"  # $SGF_JAX_CACHE/xla (unset: ~/.cache/sgf_jax/xla); '' = off; or a folder
     c.train.init_from = ""  # another run's workdir: start from its checkpointed modules
     c.train.init_from_modules = ()  # () = every module both models share
 

@@ -7,7 +7,8 @@ Writes OUTDIR/<frame>/hand.ply, object.ply, joints.json (mm, OpenCV camera frame
 plus OUTDIR/summary.json. Without --center the crop center is estimated from the depth (the
 method is written to joints.json). Exit status: 0 all frames ok, 1 some failed, 2 nothing ran.
 The compiled model is kept in XLA's persistent cache (--compilation-cache, by default training's
-~/.cache/sgf_jax/xla), so a later run on the same machine starts without its compile.
+$SGF_JAX_CACHE/xla, ~/.cache/sgf_jax/xla when that is unset), so a later run on the same machine
+starts without its compile.
 """
 from __future__ import annotations
 
@@ -26,16 +27,16 @@ def main(argv=None) -> int:
     p.add_argument("--size", help="WxH every frame must have (default: the first frame's size)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--no-preview", action="store_true", help="skip preview.png")
-    p.add_argument("--compilation-cache", default=None,
+    p.add_argument("--compilation-cache", default="default",
                    help="XLA's persistent compilation cache: a later run skips the model's compile "
-                        "(default: $SGF_JAX_CACHE/xla; unset, that is training's ~/.cache/sgf_jax/xla; '' = off)")
+                        "(default: $SGF_JAX_CACHE/xla, ~/.cache/sgf_jax/xla when that is unset, as "
+                        "training's; '' = off)")
     a = p.parse_args(argv)
 
     from sgf_jax import runtime
     from sgf_jax.inference import artifact, frames, predict  # after parsing: --help stays fast
 
-    runtime.enable_compilation_cache(runtime.cache_root() / "xla" if a.compilation_cache is None
-                                     else a.compilation_cache)
+    runtime.enable_compilation_cache(a.compilation_cache)
 
     try:
         center = tuple(frames.parse_floats(a.center, 3, "--center x,y,z")) if a.center else None

@@ -94,15 +94,30 @@ def cache_root() -> pathlib.Path:
     return pathlib.Path(os.environ.get("SGF_JAX_CACHE", "~/.cache/sgf_jax")).expanduser()
 
 
-def enable_compilation_cache(path: str | os.PathLike) -> None:
-    """XLA's persistent compilation cache in `path` ('' = leave it off): a resumed or repeated run,
-    evaluation or inference skips the compiles of programs that took 2 s or more (the train and
-    evaluate entry points: config.train.compilation_cache; infer: --compilation-cache)."""
+DEFAULT_COMPILATION_CACHE = "default"  # = cache_root() / "xla"
+
+
+def compilation_cache_dir(path: str | os.PathLike) -> pathlib.Path | None:
+    """The folder `path` names for XLA's persistent compilation cache: 'default' is
+    $SGF_JAX_CACHE/xla (~/.cache/sgf_jax/xla when that is unset, as every sgf_jax cache), '' is
+    none (off), anything else a folder ('~' expanded; './default' for a folder of that name)."""
     if not str(path):
+        return None
+    if str(path) == DEFAULT_COMPILATION_CACHE:
+        return cache_root() / "xla"
+    return pathlib.Path(path).expanduser()
+
+
+def enable_compilation_cache(path: str | os.PathLike) -> None:
+    """XLA's persistent compilation cache in `path` (compilation_cache_dir: 'default', '' = leave it
+    off, or a folder): a resumed or repeated run, evaluation or inference skips the compiles of
+    programs that took 2 s or more (the train and evaluate entry points:
+    config.train.compilation_cache; infer: --compilation-cache)."""
+    directory = compilation_cache_dir(path)
+    if directory is None:
         return
     import jax
 
-    directory = pathlib.Path(path).expanduser()
     directory.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(directory))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)

@@ -112,7 +112,8 @@ def test_compilation_cache_default_and_off(model_dir, tmp_path, cache_dirs):
     assert infer.main([*args, "--out", str(tmp_path / "a")]) == 0
     assert infer.main([*args, "--out", str(tmp_path / "b"), "--compilation-cache="]) == 0
     assert infer.main([*args, "--out", str(tmp_path / "c"), "--compilation-cache", str(tmp_path / "x")]) == 0
-    assert [str(d) for d in cache_dirs] == [str(runtime.cache_root() / "xla"), "", str(tmp_path / "x")]
+    assert [runtime.compilation_cache_dir(d) for d in cache_dirs] == [runtime.cache_root() / "xla", None,
+                                                                       tmp_path / "x"]
 
 
 def test_artifact_of_another_version_is_refused(model_dir, tmp_path, capsys):

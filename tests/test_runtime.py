@@ -119,3 +119,18 @@ def test_entry_point_restarts_itself_with_transparent_huge_pages(tmp_path):
     starts, tunables, faults_off, _ = run(**{runtime.THP_ENV: "0"})
     assert len(starts) == 1 and tunables == ""
     assert faults_off > 10_000 > 4_000 > faults_on  # 16,384 pages of 4 KiB; 32 of 2 MiB
+
+
+def test_compilation_cache_default_follows_sgf_jax_cache(tmp_path, monkeypatch):
+    """'default' (the train config's and infer's) is $SGF_JAX_CACHE/xla like every sgf_jax cache,
+    ~/.cache/sgf_jax/xla without it; '' is off; a path is that folder."""
+    from sgf_jax import config as config_lib
+    assert config_lib.load_config("configs/synth.py").train.compilation_cache == runtime.DEFAULT_COMPILATION_CACHE
+    monkeypatch.setenv("SGF_JAX_CACHE", str(tmp_path / "c"))
+    assert runtime.compilation_cache_dir("default") == tmp_path / "c" / "xla"
+    monkeypatch.delenv("SGF_JAX_CACHE")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert runtime.compilation_cache_dir("default") == tmp_path / "home" / ".cache" / "sgf_jax" / "xla"
+    assert runtime.compilation_cache_dir("") is None
+    assert runtime.compilation_cache_dir("~/x") == tmp_path / "home" / "x"
+    assert runtime.compilation_cache_dir("./default") == runtime.pathlib.Path("default")
