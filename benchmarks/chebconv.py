@@ -11,13 +11,17 @@ Two measurements per form, each fwd and fwd+bwd (gradient w.r.t. the input), jit
   'layer': the whole ChebConv layer F -> F (basis + the (K+1) F x F projections + bias); its
            fwd+bwd also with the gradients w.r.t. the kernel and bias (as in training).
 Ratios are against segment_sum and dense measured in the same run; the forms are timed in turns
-(one call of each per round) so a shared machine's changing load hits all of them alike. All forms must agree
-(checked here too, max abs difference printed).
+(each round runs every form --burst times in a row and times all but the first call, which takes
+the previous form's buffer release: _round_robin) so a shared machine's changing load hits all of
+them alike. All forms must agree (checked here too, max abs difference printed).
+
+    python benchmarks/chebconv.py --reps 10 --forms segment_sum,cpu_kernel,dense [--burst 1]
 """
 from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
 import time
 
@@ -41,18 +45,36 @@ def _graph():
     return union(hand_graph, sphere), what
 
 
-def _round_robin(fns: dict, x, reps: int) -> dict:
-    """Median ms of each jitted fn, timed in turns (one call of each per round), so that a shared,
-    fluctuating machine load hits every form alike."""
+def _round_robin(fns: dict, x, reps: int, burst: int) -> tuple[dict, dict]:
+    """Median ms of each jitted fn, timed in turns so that a shared, fluctuating machine load hits
+    every form alike: each of `reps` rounds runs every form `burst` times in a row and times all
+    but the first of them. XLA releases a call's large buffers after its results are ready (the
+    segment_sum forms' ~130 MB, mapped afresh and unmapped on every call under glibc's defaults),
+    and that work slows whatever runs next (printed: the untimed first calls, e.g. the C++ layer's
+    forward ~23 ms there vs ~17 ms timed; benchmarks/README, session 16). The untimed first call
+    of a burst takes the previous form's release, so each form's timed calls carry its own.
+    burst=1: every call timed, each right after another form.
+    Returns the medians (ms) and, for burst > 1, those of the untimed first calls too, and each
+    form's median minor page faults per timed call (getrusage: the kernel zero-filling freshly
+    mapped memory)."""
     for fn in fns.values():
         jax.block_until_ready(fn(x))  # compile + warm up
     times = {k: [] for k in fns}
+    first = {k: [] for k in fns}
+    faults = {k: [] for k in fns}
     for _ in range(reps):
         for k, fn in fns.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(x))
-            times[k].append(time.perf_counter() - t0)
-    return {k: statistics.median(v) * 1e3 for k, v in times.items()}
+            for i in range(burst):
+                f0, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter()
+                jax.block_until_ready(fn(x))
+                t, f = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0
+                if burst > 1 and i == 0:
+                    first[k].append(t)
+                else:
+                    times[k].append(t)
+                    faults[k].append(f)
+    med = lambda d, scale=1e3: {k: statistics.median(v) * scale for k, v in d.items() if v}
+    return med(times), med(first), med(faults, 1)
 
 
 def main():
@@ -61,6 +83,9 @@ def main():
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--features", type=int, default=128)
     ap.add_argument("--forms", default="dense,segment_sum,sorted_segment,gather,cpu_kernel")
+    ap.add_argument("--burst", type=int, default=3,
+                    help="calls of one form in a row per round, all but the first timed (1: each call timed, "
+                         "right after another form's; _round_robin)")
     ap.add_argument("--thp", action="store_true",
                     help="restart with glibc's transparent-huge-page tunable first, as python -m sgf_jax.train does")
     args = ap.parse_args()
@@ -77,7 +102,8 @@ def main():
     print(f"jax {jax.__version__} backend {jax.default_backend()} ({jax.devices()[0].device_kind}), "
           f"GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}; "
           f"graph: {what} + icosphere 4 -> N={n}, E={len(graph.senders)}, max in-degree "
-          f"{tables.fwd_src.shape[1]}; F={f}, batch {b}, K=2; median of {args.reps}")
+          f"{tables.fwd_src.shape[1]}; F={f}, batch {b}, K=2; median of {args.reps} rounds x "
+          f"{max(args.burst - 1, 1)} timed call(s) per form (--burst {args.burst})")
     x = jax.random.normal(jax.random.PRNGKey(0), (b, n, f), jnp.float32)
     w = graph.weights
 
@@ -99,11 +125,17 @@ def main():
         train = jax.jit(jax.grad(lambda p, x, conv=conv: jnp.sum(jnp.square(conv.apply(p, x))), argnums=(0, 1)))
         fns[impl, "layer", "train"] = lambda x, train=train, params=params: train(params, x)
         outs[impl, "train"] = jax.tree.leaves(fns[impl, "layer", "train"](x))
-    med = _round_robin(fns, x, args.reps)
+    med, first, faults = _round_robin(fns, x, args.reps, max(args.burst, 1))
     results = {(i, k): (med[i, k, "fwd"], med[i, k, "bwd"]) for i in forms for k in ("basis", "layer")}
     for (impl, kind), (tf, tb) in results.items():
         extra = f"   fwd+bwd with the param grads {med[impl, kind, 'train']:8.1f} ms" if kind == "layer" else ""
-        print(f"  {impl:15s} {kind}: fwd {tf:8.1f} ms   fwd+bwd {tb:8.1f} ms{extra}")
+        print(f"  {impl:15s} {kind}: fwd {tf:8.1f} ms   fwd+bwd {tb:8.1f} ms{extra}   page faults per call "
+              f"{faults[impl, kind, 'fwd']:.0f} / {faults[impl, kind, 'bwd']:.0f}")
+    if first:
+        print("the untimed first call of each burst (right after another form's calls; not in the ratios):")
+        for impl in forms:
+            print(f"  {impl:15s} layer: fwd {first[impl, 'layer', 'fwd']:8.1f} ms   fwd+bwd "
+                  f"{first[impl, 'layer', 'bwd']:8.1f} ms   with the param grads {first[impl, 'layer', 'train']:8.1f} ms")
 
     ref = forms[0]
     print(f"\nagreement with {ref} (max abs diff, fwd / grad):")
