@@ -40,7 +40,7 @@ pool's arenas are created at its threads' first malloc; sgf_jax does it at impor
 SGF_JAX_MALLOC=1), and leaves alone any `MALLOC_*` variable the user set (glibc read those at
 start).
 
-**Transparent huge pages (the train entry point; SGF_JAX_THP=0 turns it off).** The other way to
+**Transparent huge pages (the train and evaluate entry points; SGF_JAX_THP=0 turns it off).** The other way to
 cut those page faults: glibc >= 2.35 asks the kernel for 2 MiB pages on the memory it maps when
 started with GLIBC_TUNABLES=glibc.malloc.hugetlb=1 (madvise(MADV_HUGEPAGE); Linux's
 transparent_hugepage mode 'madvise' or 'always'), so each fault maps 512 times more memory; the
@@ -49,7 +49,9 @@ starts, so `python -m sgf_jax.train` restarts itself with it at once (`reexec_wi
 os.execve, same pid and arguments; not when the variable names the tunable already, not when
 JAX's backends run). The PoseNet 88^3 train step: 1.10x faster, 115,600 -> ~570 page faults per
 step, compile time unchanged (benchmarks/malloc.py --setting thp: alternating processes; figures
-in benchmarks/README.md). PyTorch in the same processes did not gain (0.91x there).
+in benchmarks/README.md). PyTorch in the same processes did not gain (0.91x there). The paper
+config's forward (what evaluate runs per batch): 1.04-1.06x (session 16). infer does not restart:
+the restart (~0.1 s) would cost about what it saves on one paper-size frame (~60 ms).
 """
 from __future__ import annotations
 

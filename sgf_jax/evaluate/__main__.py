@@ -54,4 +54,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    from sgf_jax import runtime
+
+    runtime.reexec_with_thp()  # as training: XLA's per-batch buffers fault in 2 MiB pages (runtime.py)
     sys.exit(main())

@@ -187,3 +187,18 @@ def test_ho3d_submission_predicts_every_evaluation_frame(tmp_path, monkeypatch):
     assert np.all(np.asarray(xyz)[..., 2] < 0)  # metres, OpenGL: in front of the camera at z < 0
     assert zipfile.ZipFile(out / "pred.zip").namelist() == ["pred.json"]
     assert "frames with < min_points in the crop" in runner.format_table(summary)
+
+
+def test_entry_point_restarts_with_transparent_huge_pages_first(tmp_path, monkeypatch):
+    """python -m sgf_jax.evaluate calls runtime.reexec_with_thp before anything else, as training
+    does (the restart itself: tests/test_runtime.py), then runs main: here a missing workdir, exit 2."""
+    import runpy
+    import sys
+
+    from sgf_jax import runtime
+    calls = []
+    monkeypatch.setattr(runtime, "reexec_with_thp", lambda: calls.append("thp"))
+    monkeypatch.setattr(sys, "argv", ["sgf_jax.evaluate", "--workdir", str(tmp_path / "missing")])
+    with pytest.raises(SystemExit) as exit_:
+        runpy.run_module("sgf_jax.evaluate", run_name="__main__")
+    assert len(calls) == 1 and exit_.value.code == 2
