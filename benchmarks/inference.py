@@ -20,6 +20,11 @@ loading, the model's compile, the crop, the forward, meshes and preview written)
 form in turns, in fresh processes, on a synthetic frame of the config's size: with XLA's
 persistent compilation cache off (--compilation-cache=) and on (a temporary cache folder, filled
 by one warm-up run beforehand; the kernels are built by a warm-up run too). Medians and the ratio.
+
+--folder N: `python -m sgf_jax.infer` on a folder of N synthetic frames, --no-preview, once per
+--folder-batches size (default 1,4,8: frames per model call), in turns, fresh processes, the
+compilation cache warm (one warm-up run of each size first): wall seconds, frames/s and the ratio
+against batch 1 measured in the same run.
 """
 from __future__ import annotations
 
@@ -92,6 +97,49 @@ def time_cli(art_dir: str, config, reps: int) -> None:
     print(f"cache on vs off: {med['cache off'] / med['cache on']:.2f}x faster")
 
 
+def _synth_frames(config, n: int, folder: str):
+    """n val-split synthetic depth frames of the config's size saved as .npy in folder -> intrinsics."""
+    from sgf_jax.data import sources, synth
+
+    src = sources.make_source("synth", "val", synth_config=synth.SynthConfig(
+        height=config.data.image_height, width=config.data.image_width, sphere_level=2, sphere_iters=200))
+    os.makedirs(folder, exist_ok=True)
+    for i in range(n):
+        frame = src[i]
+        np.save(os.path.join(folder, f"{i:04d}.npy"), frame["depth"])
+    K = frame["K"]
+    return f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"
+
+
+def time_folder(art_dir: str, config, n: int, batches: list[int], reps: int) -> None:
+    """`python -m sgf_jax.infer` on a folder of n frames per batch size (see the docstring)."""
+    import statistics
+    import subprocess
+    import sys
+
+    work = tempfile.mkdtemp(prefix="sgf_infer_folder_")
+    intrinsics = _synth_frames(config, n, os.path.join(work, "frames"))
+
+    def run(b) -> float:
+        cmd = [sys.executable, "-m", "sgf_jax.infer", "--model", art_dir, "--depth", os.path.join(work, "frames"),
+               "--intrinsics", intrinsics, "--out", os.path.join(work, f"out{b}"), "--no-preview",
+               "--batch-size", str(b), "--compilation-cache", os.path.join(work, "xla")]
+        t = time.perf_counter()
+        subprocess.run(cmd, check=True, capture_output=True)
+        return time.perf_counter() - t
+
+    warm = {b: run(b) for b in batches}
+    times = {b: [] for b in batches}
+    for _ in range(reps):
+        for b in batches:
+            times[b].append(run(b))
+    med = {b: statistics.median(ts) for b, ts in times.items()}
+    for b, ts in times.items():
+        ratio = f"  {med[batches[0]] / med[b]:.2f}x vs batch {batches[0]}" if b != batches[0] else ""
+        print(f"python -m sgf_jax.infer, {n} frames, --batch-size {b:2d}: median {med[b]:6.2f} s "
+              f"({n / med[b]:5.1f} frames/s; {', '.join(f'{t:.2f}' for t in ts)}; warm-up {warm[b]:.2f} s){ratio}")
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="configs/synth.py:tiny")
@@ -101,6 +149,10 @@ def main(argv=None) -> None:
     p.add_argument("--no-xla", action="store_true", help="skip the native-conv3d in-process baseline")
     p.add_argument("--cli", type=int, default=0, metavar="N",
                    help="also time N runs of python -m sgf_jax.infer, compilation cache off vs on")
+    p.add_argument("--folder", type=int, default=0, metavar="N",
+                   help="also time python -m sgf_jax.infer on a folder of N frames per --folder-batches size")
+    p.add_argument("--folder-batches", default="1,4,8")
+    p.add_argument("--folder-reps", type=int, default=3)
     args = p.parse_args(argv)
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind}, load average "
           f"{os.getloadavg()[0]:.2f} at start")
@@ -150,8 +202,11 @@ def main(argv=None) -> None:
             print(f"batch {b:3d}  artifact / in-process auto = {res['artifact'] / res['in-process auto']:.2f}")
         if "artifact portable" in res:
             print(f"batch {b:3d}  artifact portable / artifact = {res['artifact portable'] / res['artifact']:.2f}")
+    config = config_lib.load_config(args.config) if task is None else task.config
     if args.cli:
-        time_cli(art_dir, config_lib.load_config(args.config) if task is None else task.config, args.cli)
+        time_cli(art_dir, config, args.cli)
+    if args.folder:
+        time_folder(art_dir, config, args.folder, [int(b) for b in args.folder_batches.split(",")], args.folder_reps)
 
 
 if __name__ == "__main__":

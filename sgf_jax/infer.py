@@ -27,6 +27,9 @@ def main(argv=None) -> int:
     p.add_argument("--size", help="WxH every frame must have (default: the first frame's size)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--no-preview", action="store_true", help="skip preview.png")
+    p.add_argument("--batch-size", type=int, default=4,  # = predict.InferSettings.batch_size
+                   help="frames per model call (default %(default)s; more is faster on a GPU and, "
+                        "for small models, on a CPU)")
     p.add_argument("--compilation-cache", default="default",
                    help="XLA's persistent compilation cache: a later run skips the model's compile "
                         "(default: $SGF_JAX_CACHE/xla, ~/.cache/sgf_jax/xla when that is unset, as "
@@ -46,8 +49,10 @@ def main(argv=None) -> int:
             if not (w.isdigit() and h.isdigit()):
                 raise ValueError(f"--size: expected WxH such as 640x480, got {a.size!r}")
             size = (int(h), int(w))
+        if a.batch_size < 1:
+            raise ValueError(f"--batch-size must be a positive integer, got {a.batch_size}")
         settings = predict.InferSettings(depth_format=a.depth_format, center=center, size=size,
-                                         preview=not a.no_preview)
+                                         preview=not a.no_preview, batch_size=a.batch_size)
         summary = predict.run(a.model, a.depth, a.intrinsics, a.out, settings)
     except (artifact.ArtifactError, ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -128,3 +128,50 @@ def test_artifact_of_another_version_is_refused(model_dir, tmp_path, capsys):
     assert infer.main(["--model", str(d), "--depth", str(frame), "--intrinsics", INTRINSICS, "--out",
                        str(tmp_path / "o")]) == 2
     assert "artifact format version 0" in capsys.readouterr().err
+
+
+def test_frames_in_batches_match_one_at_a_time(model_dir, tmp_path, monkeypatch, capsys):
+    """Batched model calls (InferSettings.batch_size; the last batch padded to a power of two) write
+    the same meshes and joints as one frame per call; a bad frame in the middle drops out of its
+    batch only; --batch-size 0 is refused."""
+    from sgf_jax.inference import artifact
+    src = tmp_path / "frames"
+    src.mkdir()
+    for i, z0 in enumerate((480.0, 500.0, 520.0, 540.0, 560.0)):
+        np.save(src / f"f{i}.npy", synthetic_depth(z0=z0))
+    np.save(src / "f2b_empty.npy", np.zeros((H, W), np.float32))  # sorts between f2 and f3
+    sizes = []
+    call = artifact.Artifact.__call__
+    monkeypatch.setattr(artifact.Artifact, "__call__",
+                        lambda self, vp, vs, c, cube=None: sizes.append(len(vp)) or call(self, vp, vs, c, cube))
+
+    def joints(out, batch_size):
+        summary = predict.run(model_dir, str(src), INTRINSICS, str(out),
+                              predict.InferSettings(preview=False, batch_size=batch_size), progress=False)
+        assert [os.path.basename(p) for p in summary["ok"]] == [f"f{i}.npy" for i in range(5)]
+        assert list(summary["failed"]) == [str(src / "f2b_empty.npy")]
+        return {i: json.load(open(out / f"f{i}" / "joints.json")) for i in range(5)}
+
+    one = joints(tmp_path / "one", 1)
+    assert sizes == [1] * 5
+    assert np.abs(np.subtract(one[0]["hand_joints_mm"], one[4]["hand_joints_mm"])).max() > 1.0  # frames differ
+    sizes.clear()
+    two = joints(tmp_path / "two", 2)
+    assert sizes == [2, 2, 1]
+    sizes.clear()
+    eight = joints(tmp_path / "eight", 8)
+    assert sizes == [8]  # 5 frames padded to 8
+    import trimesh
+    for i in range(5):
+        for other in (two, eight):
+            assert other[i]["center_mm"] == one[i]["center_mm"]
+            np.testing.assert_allclose(other[i]["hand_joints_mm"], one[i]["hand_joints_mm"], atol=1e-3)
+        for name in ("hand.ply", "object.ply"):
+            a = trimesh.load(tmp_path / "one" / f"f{i}" / name, process=False).vertices
+            b = trimesh.load(tmp_path / "eight" / f"f{i}" / name, process=False).vertices
+            np.testing.assert_allclose(a, b, atol=1e-3)
+    with pytest.raises(ValueError, match="batch size"):
+        predict.InferSettings(batch_size=0)
+    assert infer.main(["--model", model_dir, "--depth", str(src), "--intrinsics", INTRINSICS,
+                       "--out", str(tmp_path / "x"), "--batch-size", "0"]) == 2
+    assert "--batch-size must be a positive integer" in capsys.readouterr().err

@@ -1,9 +1,11 @@
 """Depth frames -> meshes with an exported artifact: hand.ply, object.ply, joints.json, preview.png.
 
-`run(model_dir, depth, intrinsics, out_dir, ...) -> summary` processes every frame on its own: a
-frame that fails (unreadable, wrong size, empty crop, ...) is reported with its reason and the
-others still run. An artifact that cannot be loaded (another format version, mismatched
-manifest) stops everything before the first frame.
+`run(model_dir, depth, intrinsics, out_dir, ...) -> summary` reads and crops every frame on its
+own: a frame that fails (unreadable, wrong size, empty crop, ...) is reported with its reason and
+the others still run. The frames that crop go through the model `settings.batch_size` at a time
+(one artifact call per batch; a last, smaller batch is padded to the next power of two, so a run
+compiles at most log2(batch_size) + 1 batch shapes). An artifact that cannot be loaded (another
+format version, mismatched manifest) stops everything before the first frame.
 """
 from __future__ import annotations
 
@@ -27,13 +29,19 @@ OBJ_KEYS = ("obj_verts_refined", "obj_verts")
 @dataclasses.dataclass(frozen=True)
 class InferSettings:
     """depth_format: frames.FORMATS; center: (3,) mm or None (estimate); size: (H, W) or None
-    (the first frame's size); min_points: fewer crop points -> the frame fails; preview: write PNGs."""
+    (the first frame's size); min_points: fewer crop points -> the frame fails; preview: write PNGs;
+    batch_size: frames per model call (module docstring)."""
 
     depth_format: str = "auto"
     center: tuple[float, float, float] | None = None
     size: tuple[int, int] | None = None
     min_points: int = 32
     preview: bool = True
+    batch_size: int = 4
+
+    def __post_init__(self):
+        if not isinstance(self.batch_size, int) or self.batch_size < 1:
+            raise ValueError(f"batch size must be a positive integer, got {self.batch_size!r}")
 
 
 def _pick(out: dict, keys: tuple[str, ...], what: str) -> np.ndarray:
@@ -53,9 +61,19 @@ def _frame_dir(out_dir: str, path: str, used: set[str]) -> str:
     return os.path.join(out_dir, name)
 
 
-def predict_frame(art: artifact_lib.Artifact, path: str, K: np.ndarray, settings: InferSettings,
-                  expected_hw: tuple[int, int] | None, out_dir: str) -> tuple[dict, tuple[int, int]]:
-    """One frame -> files in out_dir; returns (its joints.json record, the depth's (H, W))."""
+@dataclasses.dataclass
+class _Frame:
+    """A frame read and cropped, waiting for its model call."""
+    path: str
+    depth: np.ndarray
+    center: frames.Center
+    grids: frames.Grids
+    out_dir: str
+
+
+def _prepare(art: artifact_lib.Artifact, path: str, K: np.ndarray, settings: InferSettings,
+             expected_hw: tuple[int, int] | None, out_dir: str) -> _Frame:
+    """Read one frame, find its crop center, voxelise its crop (FrameInputError / OSError: why not)."""
     depth = frames.read_depth(path, settings.depth_format, expected_hw)
     frames.check_intrinsics_fit(K, depth.shape, path)
     if settings.center is not None:
@@ -70,7 +88,23 @@ def predict_frame(art: artifact_lib.Artifact, path: str, K: np.ndarray, settings
                                    settings.min_points)
     except frames.FrameInputError as e:
         raise frames.FrameInputError(f"{path}: {e}") from None
-    out = art(grids.vd_pose[None], grids.vd_shape[None], center.xyz[None])
+    return _Frame(path, depth, center, grids, out_dir)
+
+
+def _model_batch(art: artifact_lib.Artifact, batch: list[_Frame]) -> list[dict]:
+    """One artifact call for the batch (padded with copies of its last frame to the next power of
+    two, see the module docstring) -> each frame's outputs, batch axis kept (1, ...)."""
+    n = len(batch)
+    size = 1 << (n - 1).bit_length()
+    rows = batch + [batch[-1]] * (size - n)
+    out = art(np.stack([f.grids.vd_pose for f in rows]), np.stack([f.grids.vd_shape for f in rows]),
+              np.stack([f.center.xyz for f in rows]))
+    return [{k: v[i:i + 1] for k, v in out.items()} for i in range(n)]
+
+
+def _write(art: artifact_lib.Artifact, frame: _Frame, K: np.ndarray, out: dict, settings: InferSettings) -> dict:
+    """A frame's outputs -> hand.ply, object.ply, joints.json (and preview.png); returns the record."""
+    path, out_dir = frame.path, frame.out_dir
     hand, obj = _pick(out, HAND_KEYS, "hand vertices"), _pick(out, OBJ_KEYS, "object vertices")
     os.makedirs(out_dir, exist_ok=True)
     trimesh.Trimesh(hand, art.hand_faces, process=False).export(os.path.join(out_dir, "hand.ply"))
@@ -78,8 +112,8 @@ def predict_frame(art: artifact_lib.Artifact, path: str, K: np.ndarray, settings
     record = {
         "frame": os.path.abspath(path),
         "units": "mm, camera frame (OpenCV: x right, y down, z forward)",
-        "center_mm": center.xyz.tolist(), "center_source": center.how,
-        "cube_mm": art.cube_mm, "crop_points": grids.num_points,
+        "center_mm": frame.center.xyz.tolist(), "center_source": frame.center.how,
+        "cube_mm": art.cube_mm, "crop_points": frame.grids.num_points,
         "joint_order": list(CANONICAL_NAMES),
     }
     for key in ("hand_joints", "pose_joints", "obj_corners"):
@@ -89,10 +123,17 @@ def predict_frame(art: artifact_lib.Artifact, path: str, K: np.ndarray, settings
         json.dump(record, f, indent=1)
     if settings.preview:
         joints = out.get("hand_joints", out.get("pose_joints"))
-        pictures.frame_preview(os.path.join(out_dir, "preview.png"), depth, K, hand, art.hand_faces, obj,
+        pictures.frame_preview(os.path.join(out_dir, "preview.png"), frame.depth, K, hand, art.hand_faces, obj,
                                art.obj_faces, None if joints is None else joints[0],
                                title=os.path.basename(path))
-    return record, depth.shape
+    return record
+
+
+def predict_frame(art: artifact_lib.Artifact, path: str, K: np.ndarray, settings: InferSettings,
+                  expected_hw: tuple[int, int] | None, out_dir: str) -> tuple[dict, tuple[int, int]]:
+    """One frame -> files in out_dir; returns (its joints.json record, the depth's (H, W))."""
+    frame = _prepare(art, path, K, settings, expected_hw, out_dir)
+    return _write(art, frame, K, _model_batch(art, [frame])[0], settings), frame.depth.shape
 
 
 def run(model_dir: str, depth: str, intrinsics: str, out_dir: str, settings: InferSettings = InferSettings(),
@@ -104,18 +145,47 @@ def run(model_dir: str, depth: str, intrinsics: str, out_dir: str, settings: Inf
     art = artifact_lib.load(model_dir)
     os.makedirs(out_dir, exist_ok=True)
     expected_hw = settings.size
-    ok, failed, used, how = [], {}, set(), None
+    done, failed, used, how = {}, {}, set(), None
+
+    def fail(path, e):
+        msg = str(e)
+        failed[path] = msg if path in msg else f"{path}: {msg}"
+
+    def flush(batch):
+        nonlocal how
+        if not batch:
+            return
+        try:
+            outs = _model_batch(art, batch)
+        except (ValueError, OSError) as e:  # the whole batch's call failed: each frame says why
+            for frame in batch:
+                fail(frame.path, e)
+            return
+        for frame, out in zip(batch, outs):
+            try:
+                record = _write(art, frame, K, out, settings)
+                how = how or record["center_source"]
+                done[frame.path] = True
+            except (ValueError, OSError) as e:
+                fail(frame.path, e)
+
+    batch: list[_Frame] = []
     for path in tqdm(paths, desc="frames", unit="frame", disable=not progress or len(paths) < 2):
         try:
-            record, hw = predict_frame(art, path, K, settings, expected_hw, _frame_dir(out_dir, path, used))
-            how = how or record["center_source"]
-            ok.append(path)
-            if expected_hw is None:  # one set of intrinsics: every frame must have the first one's size
-                expected_hw = hw
+            frame = _prepare(art, path, K, settings, expected_hw, _frame_dir(out_dir, path, used))
         except (ValueError, OSError) as e:  # FrameInputError and friends: report, go on
-            msg = str(e)
-            failed[path] = msg if path in msg else f"{path}: {msg}"
-    summary = {"out_dir": out_dir, "ok": ok, "failed": failed, "center_source": how}
+            fail(path, e)
+            continue
+        if expected_hw is None:  # one set of intrinsics: every frame must have the first one's size
+            expected_hw = frame.depth.shape
+        batch.append(frame)
+        if len(batch) == settings.batch_size:
+            flush(batch)
+            batch = []
+    flush(batch)
+    ok = [p for p in paths if p in done]  # in input order
+    summary = {"out_dir": out_dir, "ok": ok, "failed": {p: failed[p] for p in paths if p in failed},
+               "center_source": how}
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1)
     return summary
