@@ -25,6 +25,11 @@ by one warm-up run beforehand; the kernels are built by a warm-up run too). Medi
 --folder-batches size (default 1,4,8: frames per model call), in turns, fresh processes, the
 compilation cache warm (one warm-up run of each size first): wall seconds, frames/s and the ratio
 against batch 1 measured in the same run.
+
+--preview N: infer's picture of one frame (evaluate.pictures.frame_preview: depth + projected
+meshes, 3D view) on a synthetic frame and the artifact's outputs for it, N times each in turns:
+the fixed layout (what infer writes) vs matplotlib's tight layout (tight_layout=True). Medians and
+the ratio.
 """
 from __future__ import annotations
 
@@ -140,6 +145,43 @@ def time_folder(art_dir: str, config, n: int, batches: list[int], reps: int) -> 
               f"({n / med[b]:5.1f} frames/s; {', '.join(f'{t:.2f}' for t in ts)}; warm-up {warm[b]:.2f} s){ratio}")
 
 
+def time_preview(art, config, reps: int) -> None:
+    """frame_preview with the fixed vs the tight layout (see the docstring)."""
+    import statistics
+
+    from sgf_jax.evaluate import pictures
+    from sgf_jax.inference import frames
+
+    work = tempfile.mkdtemp(prefix="sgf_preview_")
+    intrinsics = _synth_frames(config, 1, work)
+    depth = np.load(os.path.join(work, "0000.npy"))
+    K = frames.intrinsics_matrix(intrinsics)
+    center = frames.estimate_center(depth, K, art.cube_mm)
+    grids = frames.voxel_grids(depth, K, center.xyz, art.cube_mm, art.pose_grid, art.shape_grid)
+    out = art(grids.vd_pose[None], grids.vd_shape[None], center.xyz[None])
+    hand = out.get("hand_verts_refined", out["hand_verts"])[0]
+    obj = out.get("obj_verts_refined", out["obj_verts"])[0]
+    joints = out.get("hand_joints", out.get("pose_joints"))[0]
+    forms = {"fixed layout": False, "tight layout": True}
+
+    def draw(tight):
+        t = time.perf_counter()
+        pictures.frame_preview(os.path.join(work, "preview.png"), depth, K, hand, art.hand_faces, obj,
+                               art.obj_faces, joints, title="0000.npy", tight_layout=tight)
+        return time.perf_counter() - t
+
+    for tight in forms.values():
+        draw(tight)  # warm-up (fonts, the 3D axes' first draw)
+    times = {name: [] for name in forms}
+    for _ in range(reps):
+        for name, tight in forms.items():
+            times[name].append(draw(tight))
+    med = {name: 1e3 * statistics.median(ts) for name, ts in times.items()}
+    for name in forms:
+        print(f"frame_preview, {len(art.hand_faces)} + {len(art.obj_faces)} faces, {name}: median {med[name]:6.1f} ms")
+    print(f"fixed vs tight layout: {med['tight layout'] / med['fixed layout']:.2f}x faster")
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="configs/synth.py:tiny")
@@ -153,6 +195,8 @@ def main(argv=None) -> None:
                    help="also time python -m sgf_jax.infer on a folder of N frames per --folder-batches size")
     p.add_argument("--folder-batches", default="1,4,8")
     p.add_argument("--folder-reps", type=int, default=3)
+    p.add_argument("--preview", type=int, default=0, metavar="N",
+                   help="also time N pictures of one frame, fixed vs tight layout")
     args = p.parse_args(argv)
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind}, load average "
           f"{os.getloadavg()[0]:.2f} at start")
@@ -205,6 +249,8 @@ def main(argv=None) -> None:
     config = config_lib.load_config(args.config) if task is None else task.config
     if args.cli:
         time_cli(art_dir, config, args.cli)
+    if args.preview:
+        time_preview(art, config, args.preview)
     if args.folder:
         time_folder(art_dir, config, args.folder, [int(b) for b in args.folder_batches.split(",")], args.folder_reps)
 

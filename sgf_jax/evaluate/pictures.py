@@ -32,9 +32,12 @@ def _equal_3d(ax, pts):
 
 def frame_preview(path: str, depth_mm: np.ndarray, K: np.ndarray, hand_verts: np.ndarray, hand_faces: np.ndarray,
                   obj_verts: np.ndarray, obj_faces: np.ndarray, joints: np.ndarray | None = None,
-                  title: str = "") -> None:
+                  title: str = "", tight_layout: bool = False) -> None:
     """Left: the depth image with projected hand (red) / object (blue) vertices and the joints;
-    right: a 3D view of both meshes (camera frame, mm; y and z flipped so up is up)."""
+    right: a 3D view of both meshes (camera frame, mm; y and z flipped so up is up). The panels
+    sit at fixed positions; tight_layout=True fits them with matplotlib's tight layout instead,
+    which draws the figure once more to measure it (1.47-1.48x slower: benchmarks/inference.py
+    --preview; infer writes one picture per frame)."""
     fig = plt.figure(figsize=(11, 5))
     ax = fig.add_subplot(1, 2, 1)
     valid = depth_mm[np.isfinite(depth_mm) & (depth_mm > 0)]
@@ -58,7 +61,10 @@ def frame_preview(path: str, depth_mm: np.ndarray, K: np.ndarray, hand_verts: np
     _equal_3d(ax3, np.concatenate([h, o]))
     ax3.view_init(elev=15, azim=-70)
     ax3.set_title("3D view (mm)", fontsize=9)
-    fig.tight_layout()
+    if tight_layout:
+        fig.tight_layout()
+    else:
+        fig.subplots_adjust(left=0.01, right=0.99, bottom=0.02, top=0.9, wspace=0.02)
     fig.savefig(path, dpi=90)
     plt.close(fig)
 
