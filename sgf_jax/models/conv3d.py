@@ -10,9 +10,10 @@ through faster primitives. ``impl``:
   'direct'     the project's C++ kernels (cpu_conv3d.cc via the XLA FFI, built on first use by
                cpu_kernels.py): a register-blocked direct convolution and kernel gradient, the input
                gradient as the same convolution of the padded output gradient with the flipped
-               kernel; a custom VJP. The 3^3 convolutions with enough channels (winograd_applies)
-               run all three in Winograd's F(2x2x2, 3x3x3) form instead (8 multiply-adds per output
-               and channel pair, not 27; without_winograd() switches it off). Runs float32
+               kernel; a custom VJP. The 3^3 and 5^3 convolutions with enough channels
+               (winograd_applies) run all three in Winograd's F(2x2x2, 3x3x3) / F(2x2x2, 5x5x5)
+               form instead (8 / 27 multiply-adds per output and channel pair, not 27 / 125;
+               without_winograd() switches it off). Runs float32
                stride-1 convolutions (1^3 included: their kernel
                gradient is a GEMM XLA:CPU runs slowly) on a single CPU device; everything else
                (bfloat16, strides, several devices, no compiler, inside portable()) runs 'stacked2d'.
@@ -165,18 +166,26 @@ def _ffi_conv(xp: Array, kernel: Array, pads) -> Array:
     return jax.ffi.ffi_call(cpu_kernels.CONV_TARGET, out, vmap_method="sequential")(xp, kp, **_zero_rows(pads))
 
 
-# Winograd F(2x2x2, 3x3x3) (cpu_conv3d.cc): the stride-1 3^3 convolutions with at least this many
-# input and output channels, and twice as many on one side, run forward pass and both gradients in
-# Winograd's form (8 multiply-adds per output and channel pair instead of 27, plus the transforms'
-# cost per channel). On the Zen 2 box, fwd+bwd: 8 -> 8 channels 3.1 ms vs 2.9 direct, 8 -> 16
-# 4.2 vs 5.5, 16 -> 16 6.2 vs 8.5 (batch 8, 16^3), 32 -> 32 at 44^3 52 vs 96 (benchmarks/README.md,
-# "Session 10").
+# Winograd F(2x2x2, 3x3x3) and F(2x2x2, 5x5x5) (cpu_conv3d.cc): the stride-1 3^3 and 5^3
+# convolutions with at least this many input and output channels, and twice as many on one side,
+# run forward pass and both gradients in Winograd's form (8 multiply-adds per output and channel
+# pair instead of 27, 27 instead of 125, plus the transforms' cost per channel). On the Zen 2 box,
+# 3^3 fwd+bwd: 8 -> 8 channels 3.1 ms vs 2.9 direct, 8 -> 16 4.2 vs 5.5, 16 -> 16 6.2 vs 8.5 (batch
+# 8, 16^3), 32 -> 32 at 44^3 52 vs 96 (benchmarks/README.md, "Session 10"); 5^3 on the Zen 3 box:
+# "Session 16".
 # Read at trace time.
 WINOGRAD_MIN_CHANNELS = 8
 # G of F(2, 3), the kernel's transform along one axis, in 3D: U = G g G^T per axis is one matrix
 # (64, 27) = G (x) G (x) G on the flattened taps, so the transform is one GEMM (no transposes)
 _WINOGRAD_G = np.array([[1, 0, 0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0, 0, 1]], np.float32)
 _WINOGRAD_G3 = np.kron(np.kron(_WINOGRAD_G, _WINOGRAD_G), _WINOGRAD_G)
+# G of F(2, 5) (the 5^3 kernels: 216 transformed positions per 2x2x2 outputs, 27 multiply-adds per
+# output and channel pair instead of 125; Lavin & Gray's construction at 0, 1, -1, 2, -2 and
+# infinity, whose B^T and A^T are in cpu_conv3d.cc), in float64 until the 3D product is cast
+_G5 = np.array([[1 / 4, 0, 0, 0, 0], [-1 / 6, -1 / 6, -1 / 6, -1 / 6, -1 / 6], [-1 / 6, 1 / 6, -1 / 6, 1 / 6, -1 / 6],
+                [1 / 24, 1 / 12, 1 / 6, 1 / 3, 2 / 3], [1 / 24, -1 / 12, 1 / 6, -1 / 3, 2 / 3], [0, 0, 0, 0, 1]])
+_WINOGRAD_G5_3 = np.kron(np.kron(_G5, _G5), _G5).astype(np.float32)
+_WINOGRAD_G3D = {3: _WINOGRAD_G3, 5: _WINOGRAD_G5_3}  # kernel size -> (positions, taps)
 
 
 @contextlib.contextmanager
@@ -193,16 +202,18 @@ def without_winograd():
 
 
 def winograd_applies(kernel_shape) -> bool:
-    """Whether the 'direct' lowering runs this stride-1 kernel (kx, ky, kz, Cin, Cout) as Winograd."""
+    """Whether the 'direct' lowering runs this stride-1 kernel (kx, ky, kz, Cin, Cout) as Winograd
+    (3^3: F(2, 3); 5^3: F(2, 5))."""
     lo, hi = sorted(kernel_shape[3:])
-    return (tuple(kernel_shape[:3]) == (3, 3, 3) and lo >= WINOGRAD_MIN_CHANNELS
+    k = tuple(kernel_shape[:3])
+    return (k in ((3, 3, 3), (5, 5, 5)) and lo >= WINOGRAD_MIN_CHANNELS
             and hi >= 2 * WINOGRAD_MIN_CHANNELS)
 
 
-def _winograd_input(xp: Array, width: int) -> Array:
-    """xp as the Winograd kernels take it: odd output extents (xp's minus 2) made even by a row of
-    zeros (whose outputs are cropped), channels zero-padded to a multiple of the vector width."""
-    extra = [(n - 2) % 2 for n in xp.shape[1:4]]
+def _winograd_input(xp: Array, width: int, k: int = 3) -> Array:
+    """xp as the Winograd kernels take it: odd output extents (xp's minus k - 1) made even by a row
+    of zeros (whose outputs are cropped), channels zero-padded to a multiple of the vector width."""
+    extra = [(n - k + 1) % 2 for n in xp.shape[1:4]]
     cpad = -xp.shape[-1] % width
     if any(extra) or cpad:
         xp = jnp.pad(xp, ((0, 0),) + tuple((0, e) for e in extra) + ((0, cpad),))
@@ -210,30 +221,32 @@ def _winograd_input(xp: Array, width: int) -> Array:
 
 
 def _ffi_winograd(xp: Array, kernel: Array) -> Array:
-    """VALID stride-1 conv of xp by the 3^3 kernel in Winograd's form (C++ kernel)."""
+    """VALID stride-1 conv of xp by the 3^3 or 5^3 kernel in Winograd's form (C++ kernel)."""
     width = cpu_kernels.load().vector_width
-    *_, cin, cout = kernel.shape
-    xw = _winograd_input(xp, width)
-    kp = jnp.pad(kernel.reshape(27, cin, cout), ((0, 0), (0, xw.shape[-1] - cin), (0, -cout % width)))
-    u = (jnp.asarray(_WINOGRAD_G3) @ kp.reshape(27, -1)).reshape(64, xw.shape[-1], -1)
-    even = tuple(n - 2 for n in xw.shape[1:4])
+    k, *_, cin, cout = kernel.shape
+    g3 = _WINOGRAD_G3D[k]
+    xw = _winograd_input(xp, width, k)
+    kp = jnp.pad(kernel.reshape(k ** 3, cin, cout), ((0, 0), (0, xw.shape[-1] - cin), (0, -cout % width)))
+    u = (jnp.asarray(g3) @ kp.reshape(k ** 3, -1)).reshape(len(g3), xw.shape[-1], -1)
+    even = tuple(n - k + 1 for n in xw.shape[1:4])
     y = jax.ffi.ffi_call(cpu_kernels.WINOGRAD_TARGET, jax.ShapeDtypeStruct((xp.shape[0], *even, cout), jnp.float32),
                          vmap_method="sequential")(xw, u)
-    out = tuple(n - 2 for n in xp.shape[1:4])
+    out = tuple(n - k + 1 for n in xp.shape[1:4])
     return y if even == out else y[:, :out[0], :out[1], :out[2]]
 
 
 def _winograd_wgrad(xp: Array, g: Array, kernel_shape) -> Array:
-    """The 3^3 kernel's gradient from xp and the output gradient g, in Winograd's form: the 64
-    transformed positions' sums by the C++ kernel, then dw = G^T dU G."""
+    """The 3^3 or 5^3 kernel's gradient from xp and the output gradient g, in Winograd's form: the
+    64 or 216 transformed positions' sums by the C++ kernel, then dw = G^T dU G."""
     width = cpu_kernels.load().vector_width
-    *_, cin, cout = kernel_shape
-    xw = _winograd_input(xp, width)
+    k, *_, cin, cout = kernel_shape
+    g3 = _WINOGRAD_G3D[k]
+    xw = _winograd_input(xp, width, k)
     cp, op = xw.shape[-1], cout + -cout % width
-    du = jax.ffi.ffi_call(cpu_kernels.WINOGRAD_WGRAD_TARGET, jax.ShapeDtypeStruct((64, cp, op), jnp.float32),
+    du = jax.ffi.ffi_call(cpu_kernels.WINOGRAD_WGRAD_TARGET, jax.ShapeDtypeStruct((len(g3), cp, op), jnp.float32),
                           vmap_method="sequential")(xw, g)
-    dw = (jnp.asarray(_WINOGRAD_G3.T) @ du.reshape(64, -1)).reshape(27, cp, op)
-    return dw[:, :cin, :cout].reshape(3, 3, 3, cin, cout)
+    dw = (jnp.asarray(g3.T) @ du.reshape(len(g3), -1)).reshape(k ** 3, cp, op)
+    return dw[:, :cin, :cout].reshape(k, k, k, cin, cout)
 
 
 def _direct_fwd(x, kernel, pads):

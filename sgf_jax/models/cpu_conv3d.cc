@@ -1,6 +1,7 @@
 // The project's C++ kernels for XLA:CPU, called through the XLA FFI (sgf_jax/models/cpu_kernels.py):
-// a direct 3D convolution and its kernel gradient, the 3^3 convolution and its kernel gradient in
-// Winograd's F(2x2x2, 3x3x3) form, BatchNorm's per-channel statistics, and the
+// a direct 3D convolution and its kernel gradient, the 3^3 and 5^3 convolutions and their kernel
+// gradients in Winograd's F(2x2x2, 3x3x3) and F(2x2x2, 5x5x5) forms, BatchNorm's per-channel
+// statistics, and the
 // GraFormers' Chebyshev graph convolution (its basis, its Clenshaw sum, the whole layer with its
 // projections, and the layer's kernel gradient; tests: tests/models/test_graph_ops.py, timings:
 // benchmarks/chebconv.py) and their self-attention with dropout, forward and backward (tests:
@@ -474,7 +475,12 @@ void tn_rows(const float* u, int64_t us, int64_t C, const float* g, int64_t n, f
   });
 }
 
-// ---- Winograd F(2x2x2, 3x3x3) forward ------------------------------------------------------
+// ---- Winograd F(2x2x2, 3x3x3) and F(2x2x2, 5x5x5) forward -----------------------------------
+//
+// Written out below for the 3^3 kernels; the 5^3 kernels (VoxelNet's Inception branches, 88% of
+// its multiply-adds) take the same path with 6x6x6 patches, 216 transformed positions and
+// F(2, 5)'s transforms (Wino5, WinoShape::P = 6; 27 multiply-adds per output and channel pair
+// instead of 125). The kernels tell the two apart by u's (dU's) first extent, 64 or 216.
 //
 // The stride-1 3^3 convolutions (most of PoseNet's FLOPs) in Winograd's minimal
 // filtering form (Lavin & Gray 2016, in 3D): each 2x2x2 block of outputs ("tile") is
@@ -495,11 +501,37 @@ void tn_rows(const float* u, int64_t us, int64_t C, const float* g, int64_t n, f
 
 struct WinoShape {
   int64_t B, TX, TY, TZ, CP, OP, O;
-  int64_t Xp() const { return 2 * TX + 2; }
-  int64_t Yp() const { return 2 * TY + 2; }
-  int64_t Zp() const { return 2 * TZ + 2; }
+  int64_t P = 4;  // the input patch's extent: 4 for F(2, 3) (3^3 kernels), 6 for F(2, 5) (5^3)
+  int64_t Xp() const { return 2 * TX + P - 2; }
+  int64_t Yp() const { return 2 * TY + P - 2; }
+  int64_t Zp() const { return 2 * TZ + P - 2; }
   int64_t tiles() const { return B * TX * TY * TZ; }
+  int64_t positions() const { return P * P * P; }  // transformed positions per tile (64 or 216)
 };
+
+// F(2, 5) along one axis (Lavin & Gray's construction at the points 0, 1, -1, 2, -2 and infinity;
+// the 3^3 form's F(2, 3) transforms are written out below): d (6) -> B^T d, m (6) -> A^T m (2),
+// and the gradient's g (2) -> A g (6). G (6 x 5), the kernel's, is in conv3d.py.
+struct Wino5 {
+  static constexpr float BT[6][6] = {{4, 0, -5, 0, 1, 0},  {0, -4, -4, 1, 1, 0}, {0, 4, -4, -1, 1, 0},
+                                     {0, -2, -1, 2, 1, 0}, {0, 2, -1, -2, 1, 0}, {0, 4, 0, -5, 0, 1}};
+  static constexpr float AT[2][6] = {{1, 1, 1, 1, 1, 0}, {0, 1, -1, 2, -2, 1}};
+};
+
+// sum_k c[k] a[k] over the nonzero constants c (the loops unroll and the zeros, ones and minus
+// ones fold at compile time; no 0 * x terms, which IEEE arithmetic would keep)
+template <int N>
+inline vf wino_dot(const float (&c)[N], const vf* a) {
+  vf acc{};
+  bool first = true;
+  _Pragma("GCC unroll 8") for (int k = 0; k < N; ++k) {
+    if (c[k] == 0.f) continue;
+    const vf t = c[k] == 1.f ? a[k] : c[k] == -1.f ? -a[k] : c[k] * a[k];
+    acc = first ? t : acc + t;
+    first = false;
+  }
+  return acc;
+}
 
 // tile n -> the (b, x, y, z) index of its first output
 inline void tile_origin(const WinoShape& s, int64_t n, int64_t* b, int64_t* x, int64_t* y, int64_t* z) {
@@ -576,9 +608,75 @@ inline void wino_output_tile(const WinoShape& s, const float* m, int64_t mstride
   }
 }
 
+// The F(2, 5) tiles: the 6x6x6 patch -> V[a * vstride] for the 216 positions a = (i * 6 + j) * 6 + k.
+inline void wino5_input_tile(const WinoShape& s, const float* xp, int64_t b, int64_t x, int64_t y, int64_t z,
+                             int64_t c, float* v, int64_t vstride) {
+  const int64_t sz = s.CP, sy = s.Zp() * sz, sx = s.Yp() * sy;
+  const float* p = xp + (((b * s.Xp() + x) * s.Yp() + y) * s.Zp() + z) * sz + c;
+  vf d[6][6][6];
+  _Pragma("GCC unroll 6") for (int i = 0; i < 6; ++i) {
+    _Pragma("GCC unroll 6") for (int j = 0; j < 6; ++j) {  // along z
+      vf a[6];
+      const float* q = p + i * sx + j * sy;
+      _Pragma("GCC unroll 6") for (int k = 0; k < 6; ++k) a[k] = *reinterpret_cast<const vfu*>(q + k * sz);
+      _Pragma("GCC unroll 6") for (int k = 0; k < 6; ++k) d[i][j][k] = wino_dot(Wino5::BT[k], a);
+    }
+    _Pragma("GCC unroll 6") for (int k = 0; k < 6; ++k) {  // along y
+      vf a[6];
+      _Pragma("GCC unroll 6") for (int j = 0; j < 6; ++j) a[j] = d[i][j][k];
+      _Pragma("GCC unroll 6") for (int j = 0; j < 6; ++j) d[i][j][k] = wino_dot(Wino5::BT[j], a);
+    }
+  }
+  _Pragma("GCC unroll 6") for (int j = 0; j < 6; ++j) {  // along x, stored
+    _Pragma("GCC unroll 6") for (int k = 0; k < 6; ++k) {
+      vf a[6];
+      _Pragma("GCC unroll 6") for (int i = 0; i < 6; ++i) a[i] = d[i][j][k];
+      _Pragma("GCC unroll 6") for (int i = 0; i < 6; ++i)
+        *reinterpret_cast<vf*>(v + ((i * 6 + j) * 6 + k) * vstride) = wino_dot(Wino5::BT[i], a);
+    }
+  }
+}
+
+// M[a * mstride] for the 216 positions -> the 2x2x2 outputs at (b, x, y, z), channels [o, min(o + VW, O)).
+inline void wino5_output_tile(const WinoShape& s, const float* m, int64_t mstride, int64_t b, int64_t x, int64_t y,
+                              int64_t z, int64_t o, float* out) {
+  vf e[6][6][2];
+  _Pragma("GCC unroll 6") for (int i = 0; i < 6; ++i) {
+    _Pragma("GCC unroll 6") for (int j = 0; j < 6; ++j) {
+      vf a[6];
+      const float* q = m + (i * 36 + j * 6) * mstride;
+      _Pragma("GCC unroll 6") for (int k = 0; k < 6; ++k) a[k] = *reinterpret_cast<const vf*>(q + k * mstride);
+      e[i][j][0] = wino_dot(Wino5::AT[0], a), e[i][j][1] = wino_dot(Wino5::AT[1], a);
+    }
+  }
+  vf f[6][2][2];
+  _Pragma("GCC unroll 6") for (int i = 0; i < 6; ++i)
+    _Pragma("GCC unroll 2") for (int k = 0; k < 2; ++k) {
+      vf a[6];
+      _Pragma("GCC unroll 6") for (int j = 0; j < 6; ++j) a[j] = e[i][j][k];
+      f[i][0][k] = wino_dot(Wino5::AT[0], a), f[i][1][k] = wino_dot(Wino5::AT[1], a);
+    }
+  const int64_t Xo = 2 * s.TX, Yo = 2 * s.TY, Zo = 2 * s.TZ, n = std::min<int64_t>(VW, s.O - o);
+  _Pragma("GCC unroll 2") for (int j = 0; j < 2; ++j) {
+    _Pragma("GCC unroll 2") for (int k = 0; k < 2; ++k) {
+      vf a[6];
+      _Pragma("GCC unroll 6") for (int i = 0; i < 6; ++i) a[i] = f[i][j][k];
+      const vf r[2] = {wino_dot(Wino5::AT[0], a), wino_dot(Wino5::AT[1], a)};
+      _Pragma("GCC unroll 2") for (int i = 0; i < 2; ++i) {
+        float* dst = out + (((b * Xo + x + i) * Yo + y + j) * Zo + z + k) * s.O + o;
+        if (n == VW) {
+          *reinterpret_cast<vfu*>(dst) = r[i];
+        } else {
+          for (int64_t l = 0; l < n; ++l) dst[l] = r[i][l];
+        }
+      }
+    }
+  }
+}
+
 // Tiles per chunk: V and M of a chunk within about 1 MB, at least 8 tiles.
 int64_t wino_chunk(const WinoShape& s) {
-  return std::max<int64_t>(8, std::min<int64_t>(256, (int64_t{1} << 20) / (64 * (s.CP + s.OP) * 4)));
+  return std::max<int64_t>(8, std::min<int64_t>(256, (int64_t{1} << 20) / (s.positions() * (s.CP + s.OP) * 4)));
 }
 
 // The input tiles [t0, t0 + m) of a chunk into V: tile t's 64 positions at V + t * CP, planes vs
@@ -587,7 +685,13 @@ inline void wino_input_chunk(const WinoShape& s, const float* xp, int64_t t0, in
   for (int64_t t = 0; t < m; ++t) {
     int64_t b, x, y, z;
     tile_origin(s, t0 + t, &b, &x, &y, &z);
-    for (int64_t c = 0; c < s.CP; c += VW) wino_input_tile(s, xp, b, x, y, z, c, V + t * s.CP + c, vs);
+    for (int64_t c = 0; c < s.CP; c += VW) {
+      if (s.P == 6) {
+        wino5_input_tile(s, xp, b, x, y, z, c, V + t * s.CP + c, vs);
+      } else {
+        wino_input_tile(s, xp, b, x, y, z, c, V + t * s.CP + c, vs);
+      }
+    }
   }
 }
 
@@ -599,8 +703,8 @@ void wino_forward(ffi::ThreadPool* pool, const WinoShape& s, const float* xp, co
   const int workers = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(max_workers(), chunks)));
   std::vector<Floats> vbuf, mbuf;
   for (int w = 0; w < workers; ++w) {
-    vbuf.push_back(aligned_floats(64 * vs));
-    mbuf.push_back(aligned_floats(64 * ms));
+    vbuf.push_back(aligned_floats(s.positions() * vs));
+    mbuf.push_back(aligned_floats(s.positions() * ms));
   }
   parallel_for(pool, chunks, 1, workers, [&](int64_t c0, int64_t c1, int worker) {
     float* V = vbuf[worker].get();
@@ -608,7 +712,7 @@ void wino_forward(ffi::ThreadPool* pool, const WinoShape& s, const float* xp, co
     for (int64_t chunk = c0; chunk < c1; ++chunk) {
       const int64_t t0 = chunk * nt, m = std::min(nt, n - t0);
       wino_input_chunk(s, xp, t0, m, V, vs);
-      for (int64_t a = 0; a < 64; ++a) {
+      for (int64_t a = 0; a < s.positions(); ++a) {
         const float* va = V + a * vs;
         const float* ua = u + a * s.CP * s.OP;
         float* ma = M + a * ms;
@@ -617,7 +721,13 @@ void wino_forward(ffi::ThreadPool* pool, const WinoShape& s, const float* xp, co
       for (int64_t t = 0; t < m; ++t) {
         int64_t b, x, yy, z;
         tile_origin(s, t0 + t, &b, &x, &yy, &z);
-        for (int64_t o = 0; o < s.O; o += VW) wino_output_tile(s, M + t * s.OP + o, ms, b, x, yy, z, o, y);
+        for (int64_t o = 0; o < s.O; o += VW) {
+          if (s.P == 6) {
+            wino5_output_tile(s, M + t * s.OP + o, ms, b, x, yy, z, o, y);
+          } else {
+            wino_output_tile(s, M + t * s.OP + o, ms, b, x, yy, z, o, y);
+          }
+        }
       }
     }
   });
@@ -678,11 +788,50 @@ inline void wino_grad_tile(const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Z
   }
 }
 
+// The F(2, 5) form's: the 2x2x2 gradient block -> D[a * dstride] for the 216 positions (A g per axis).
+inline void wino5_grad_tile(const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Zo, const float* g, int64_t b,
+                            int64_t x, int64_t y, int64_t z, int64_t o, float* d, int64_t dstride) {
+  const int64_t n = std::min<int64_t>(VW, s.O - o);
+  vf e[2][2][2];
+  _Pragma("GCC unroll 2") for (int i = 0; i < 2; ++i) {
+    _Pragma("GCC unroll 2") for (int j = 0; j < 2; ++j) {
+      _Pragma("GCC unroll 2") for (int k = 0; k < 2; ++k) {
+        e[i][j][k] = vf{};
+        if (x + i >= Xo || y + j >= Yo || z + k >= Zo) continue;
+        const float* p = g + (((b * Xo + x + i) * Yo + y + j) * Zo + z + k) * s.O + o;
+        if (n == VW) {
+          e[i][j][k] = *reinterpret_cast<const vfu*>(p);
+        } else {
+          for (int64_t l = 0; l < n; ++l) e[i][j][k][l] = p[l];
+        }
+      }
+    }
+  }
+  constexpr float A[6][2] = {{1, 0}, {1, 1}, {1, -1}, {1, 2}, {1, -2}, {0, 1}};  // Wino5::AT transposed
+  vf f[6][2][2];  // along x
+  _Pragma("GCC unroll 2") for (int j = 0; j < 2; ++j)
+    _Pragma("GCC unroll 2") for (int k = 0; k < 2; ++k) {
+      const vf a[2] = {e[0][j][k], e[1][j][k]};
+      _Pragma("GCC unroll 6") for (int i = 0; i < 6; ++i) f[i][j][k] = wino_dot(A[i], a);
+    }
+  _Pragma("GCC unroll 6") for (int i = 0; i < 6; ++i) {
+    vf h[6][2];  // along y
+    _Pragma("GCC unroll 2") for (int k = 0; k < 2; ++k) {
+      const vf a[2] = {f[i][0][k], f[i][1][k]};
+      _Pragma("GCC unroll 6") for (int j = 0; j < 6; ++j) h[j][k] = wino_dot(A[j], a);
+    }
+    _Pragma("GCC unroll 6") for (int j = 0; j < 6; ++j) {  // along z, stored
+      float* q = d + (i * 36 + j * 6) * dstride;
+      _Pragma("GCC unroll 6") for (int k = 0; k < 6; ++k) *reinterpret_cast<vf*>(q + k * dstride) = wino_dot(A[k], h[j]);
+    }
+  }
+}
+
 void wino_wgrad(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Zo, const float* xp,
                 const float* g, float* du) {
   const int64_t n = s.tiles(), nt = wino_chunk(s), chunks = (n + nt - 1) / nt;
   const int64_t vs = nt * s.CP + 16, ds = nt * s.OP + 16;  // planes a cache line apart (wino_forward)
-  const int64_t usize = 64 * s.CP * s.OP;
+  const int64_t usize = s.positions() * s.CP * s.OP;
   const int workers = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(max_workers(), chunks)));
   // fixed shares of whole chunks (several per worker, for balance, as far as their partials stay
   // within ~16 MB), each with its own partial dU
@@ -694,8 +843,8 @@ void wino_wgrad(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, int64_t Y
     std::memset(part.back().get(), 0, usize * 4);
   }
   for (int w = 0; w < workers; ++w) {
-    vbuf.push_back(aligned_floats(64 * vs));
-    dbuf.push_back(aligned_floats(64 * ds));
+    vbuf.push_back(aligned_floats(s.positions() * vs));
+    dbuf.push_back(aligned_floats(s.positions() * ds));
   }
   parallel_for(pool, chunks, per, workers, [&](int64_t c0, int64_t c1, int worker) {
     float* acc = part[c0 / per].get();
@@ -707,9 +856,15 @@ void wino_wgrad(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, int64_t Y
       for (int64_t t = 0; t < m; ++t) {
         int64_t b, x, yy, z;
         tile_origin(s, t0 + t, &b, &x, &yy, &z);
-        for (int64_t o = 0; o < s.OP; o += VW) wino_grad_tile(s, Xo, Yo, Zo, g, b, x, yy, z, o, D + t * s.OP + o, ds);
+        for (int64_t o = 0; o < s.OP; o += VW) {
+          if (s.P == 6) {
+            wino5_grad_tile(s, Xo, Yo, Zo, g, b, x, yy, z, o, D + t * s.OP + o, ds);
+          } else {
+            wino_grad_tile(s, Xo, Yo, Zo, g, b, x, yy, z, o, D + t * s.OP + o, ds);
+          }
+        }
       }
-      for (int64_t a = 0; a < 64; ++a) {
+      for (int64_t a = 0; a < s.positions(); ++a) {
         const float* va = V + a * vs;
         const float* da = D + a * ds;
         float* ua = acc + a * s.CP * s.OP;
@@ -890,11 +1045,11 @@ ffi::Error WinoImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Buffer<
   auto xd = xp.dimensions(), ud = u.dimensions(), yd = y->dimensions();
   if (xd.size() != 5 || ud.size() != 3 || yd.size() != 5)
     return ffi::Error::InvalidArgument("sgf_conv3d_winograd: input and output must be 5-D, the kernel (64, CP, OP)");
-  const WinoShape s{xd[0], yd[1] / 2, yd[2] / 2, yd[3] / 2, xd[4], ud[2], yd[4]};
-  if (ud[0] != 64 || ud[1] != s.CP || s.CP % VW || s.OP % VW || s.O > s.OP || yd[0] != s.B || yd[1] % 2 ||
-      yd[2] % 2 || yd[3] % 2 || xd[1] != s.Xp() || xd[2] != s.Yp() || xd[3] != s.Zp())
+  const WinoShape s{xd[0], yd[1] / 2, yd[2] / 2, yd[3] / 2, xd[4], ud[2], yd[4], ud[0] == 216 ? 6 : 4};
+  if ((ud[0] != 64 && ud[0] != 216) || ud[1] != s.CP || s.CP % VW || s.OP % VW || s.O > s.OP || yd[0] != s.B ||
+      yd[1] % 2 || yd[2] % 2 || yd[3] % 2 || xd[1] != s.Xp() || xd[2] != s.Yp() || xd[3] != s.Zp())
     return ffi::Error::InvalidArgument("sgf_conv3d_winograd: inconsistent shapes");
-  const Floats up = pack_panels(&pool, u.typed_data(), 64, s.CP, s.OP);
+  const Floats up = pack_panels(&pool, u.typed_data(), s.positions(), s.CP, s.OP);
   wino_forward(&pool, s, xp.typed_data(), up.get(), y->typed_data());
   return ffi::Error::Success();
 }
@@ -906,10 +1061,13 @@ ffi::Error WinoWgradImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Bu
   auto xd = xp.dimensions(), gd = g.dimensions(), ud = du->dimensions();
   if (xd.size() != 5 || gd.size() != 5 || ud.size() != 3)
     return ffi::Error::InvalidArgument("sgf_conv3d_winograd_wgrad: input and gradient must be 5-D, dU (64, CP, OP)");
-  const WinoShape s{xd[0], (xd[1] - 2) / 2, (xd[2] - 2) / 2, (xd[3] - 2) / 2, xd[4], ud[2], gd[4]};
-  bool ok = ud[0] == 64 && ud[1] == s.CP && s.CP % VW == 0 && s.OP % VW == 0 && s.O <= s.OP && gd[0] == s.B;
+  const int64_t P = ud[0] == 216 ? 6 : 4;
+  const WinoShape s{xd[0], (xd[1] - P + 2) / 2, (xd[2] - P + 2) / 2, (xd[3] - P + 2) / 2, xd[4], ud[2], gd[4], P};
+  bool ok = (ud[0] == 64 || ud[0] == 216) && ud[1] == s.CP && s.CP % VW == 0 && s.OP % VW == 0 && s.O <= s.OP &&
+            gd[0] == s.B;
   const int64_t t[3] = {s.TX, s.TY, s.TZ};
-  for (int i = 0; i < 3; ++i) ok = ok && xd[i + 1] == 2 * t[i] + 2 && (gd[i + 1] == 2 * t[i] || gd[i + 1] == 2 * t[i] - 1);
+  for (int i = 0; i < 3; ++i)
+    ok = ok && xd[i + 1] == 2 * t[i] + P - 2 && (gd[i + 1] == 2 * t[i] || gd[i + 1] == 2 * t[i] - 1);
   if (!ok) return ffi::Error::InvalidArgument("sgf_conv3d_winograd_wgrad: inconsistent shapes");
   wino_wgrad(&pool, s, gd[1], gd[2], gd[3], xp.typed_data(), g.typed_data(), du->typed_data());
   return ffi::Error::Success();

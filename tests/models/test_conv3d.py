@@ -19,10 +19,13 @@ RTOL = 2e-5
 FAST = [i for i in c3.IMPLS if i not in ("auto", "xla")]
 
 
-def _close(a, b):
+RTOL_F25 = 5 * RTOL  # Winograd F(2, 5) (the 5^3 kernels): transform constants up to 5 and 1/24 per axis
+
+
+def _close(a, b, rtol=RTOL):
     a, b = np.asarray(a), np.asarray(b)
     assert a.shape == b.shape
-    np.testing.assert_allclose(a, b, rtol=0, atol=RTOL * max(np.abs(b).max(), 1e-6))
+    np.testing.assert_allclose(a, b, rtol=0, atol=rtol * max(np.abs(b).max(), 1e-6))
 
 
 def _randn(seed, shape):
@@ -182,20 +185,21 @@ WINOGRAD_CASES = [
 ]
 
 
+@pytest.mark.parametrize("k", [3, 5])
 @pytest.mark.parametrize("b,shape,cin,cout,pads", WINOGRAD_CASES)
-def test_winograd_kernels_match_xla(b, shape, cin, cout, pads):
-    """The 3^3 convolutions with >= WINOGRAD_MIN_CHANNELS channels run forward, input gradient
-    and kernel gradient in Winograd's F(2x2x2, 3x3x3) form: the same values (to round-off, ~1e-6
-    of the largest here)."""
+def test_winograd_kernels_match_xla(b, shape, cin, cout, pads, k):
+    """The 3^3 and 5^3 convolutions with >= WINOGRAD_MIN_CHANNELS channels run forward, input
+    gradient and kernel gradient in Winograd's F(2x2x2, 3x3x3) / F(2x2x2, 5x5x5) form: the same
+    values (to round-off: ~1e-6 of the largest for F(2, 3), ~1e-5 for F(2, 5))."""
     _kernels_or_skip()
-    assert c3.winograd_applies((3, 3, 3, cin, cout)) and not c3.winograd_applies((5, 5, 5, cin, cout))
-    x, w = _randn(cin, (b,) + shape + (cin,)), _randn(cout, (3, 3, 3, cin, cout))
+    assert c3.winograd_applies((k, k, k, cin, cout)) and not c3.winograd_applies((7, 7, 7, cin, cout))
+    x, w = _randn(cin, (b,) + shape + (cin,)), _randn(cout, (k, k, k, cin, cout))
     fn = lambda i: jax.jit(lambda x, w: _grads(lambda a, b: c3.conv3d(a, b, 1, pads, i), x, w))
     text = fn("direct").lower(x, w).compile().as_text()
     assert cpu_kernels.WINOGRAD_TARGET in text and cpu_kernels.WINOGRAD_WGRAD_TARGET in text
     assert cpu_kernels.CONV_TARGET + "\"" not in text and cpu_kernels.WGRAD_TARGET not in text
     for g, r in zip(fn("direct")(x, w), fn("xla")(x, w)):
-        _close(g, r)
+        _close(g, r, RTOL if k == 3 else RTOL_F25)
 
 
 def test_winograd_under_vmap_and_switched_off():
@@ -210,12 +214,13 @@ def test_winograd_under_vmap_and_switched_off():
     assert c3.winograd_applies(w.shape)  # restored on leaving
 
 
-def test_winograd_kernel_gradient_is_bitwise_reproducible():
+@pytest.mark.parametrize("size", [3, 5])
+def test_winograd_kernel_gradient_is_bitwise_reproducible(size):
     """Like the direct kernel gradient: fixed shares of the tile chunks, added in share order."""
     _kernels_or_skip()
     rng = np.random.default_rng(7)
-    x = jnp.asarray(rng.normal(size=(2, 12, 12, 12, 16)).astype(np.float32))  # 432 tiles: 4 chunks
-    k = jnp.asarray(rng.normal(size=(3, 3, 3, 16, 16)).astype(np.float32))
+    x = jnp.asarray(rng.normal(size=(2, 12, 12, 12, 16)).astype(np.float32))  # 432 tiles: 4 chunks (3^3)
+    k = jnp.asarray(rng.normal(size=(size, size, size, 16, 16)).astype(np.float32))
     grad = jax.jit(jax.grad(lambda k: jnp.sum(jnp.sin(c3.conv3d(x, k, 1, "SAME", "direct")))))
     assert cpu_kernels.WINOGRAD_WGRAD_TARGET in grad.lower(k).compile().as_text()
     first = np.asarray(grad(k))
@@ -322,13 +327,14 @@ cpu_kernels.load = lambda: kernels  # sgf_jax's 'direct' and 'cpu_kernel' forms 
 rng = np.random.default_rng(0)
 randn = lambda *s: jnp.asarray(rng.standard_normal(s), jnp.float32)
 worst = 0.0
-for k, cin, cout in ((3, 16, 20), (5, 3, 9)):  # Winograd; direct (5^3)
+for k, cin, cout in ((3, 16, 20), (5, 16, 20), (5, 3, 9)):  # Winograd F(2, 3), F(2, 5); direct (5^3)
     x, w, probe = randn(2, 6, 7, 6, cin), randn(k, k, k, cin, cout), randn(2, 6, 7, 6, cout)
     def grads(impl):
         f = lambda x, w: jnp.sum(c3.conv3d(x, w, 1, "SAME", impl) * probe)
         return (c3.conv3d(x, w, 1, "SAME", impl),) + jax.grad(f, argnums=(0, 1))(x, w)
+    scale = 5.0 if (k, cin) == (5, 16) else 1.0  # F(2, 5) is held to RTOL_F25 = 5 RTOL
     for a, b in zip(jax.jit(lambda: grads("direct"))(), grads("xla")):
-        worst = max(worst, float(jnp.abs(a - b).max() / jnp.abs(b).max()))
+        worst = max(worst, float(jnp.abs(a - b).max() / jnp.abs(b).max()) / scale)
 v, f = icosphere(1)
 graph = mesh_graph(f, len(v))
 tables = graph_ops.tables_of(graph)
