@@ -573,6 +573,21 @@ inline void wino_input_tile(const WinoShape& s, const float* xp, int64_t b, int6
   }
 }
 
+// The outputs (b, x, y, z) and (b, x + 1, y, z), channels [o, min(o + VW, O)), from r: both
+// forward forms' last step.
+inline void wino_store_pair(const WinoShape& s, const vf (&r)[2], int64_t b, int64_t x, int64_t y, int64_t z,
+                            int64_t o, float* out) {
+  const int64_t Xo = 2 * s.TX, Yo = 2 * s.TY, Zo = 2 * s.TZ, n = std::min<int64_t>(VW, s.O - o);
+  _Pragma("GCC unroll 2") for (int i = 0; i < 2; ++i) {
+    float* dst = out + (((b * Xo + x + i) * Yo + y) * Zo + z) * s.O + o;
+    if (n == VW) {
+      *reinterpret_cast<vfu*>(dst) = r[i];
+    } else {
+      for (int64_t l = 0; l < n; ++l) dst[l] = r[i][l];
+    }
+  }
+}
+
 // M[a * mstride] for the 64 positions a, VW output channels from o -> the 2x2x2 outputs at
 // (b, x, y, z), channels [o, min(o + VW, O)).
 inline void wino_output_tile(const WinoShape& s, const float* m, int64_t mstride, int64_t b, int64_t x, int64_t y,
@@ -592,18 +607,10 @@ inline void wino_output_tile(const WinoShape& s, const float* m, int64_t mstride
       f[i][0][k] = e[i][0][k] + e[i][1][k] + e[i][2][k];
       f[i][1][k] = e[i][1][k] - e[i][2][k] - e[i][3][k];
     }
-  const int64_t Xo = 2 * s.TX, Yo = 2 * s.TY, Zo = 2 * s.TZ, n = std::min<int64_t>(VW, s.O - o);
   _Pragma("GCC unroll 2") for (int j = 0; j < 2; ++j) {
     _Pragma("GCC unroll 2") for (int k = 0; k < 2; ++k) {
       const vf r[2] = {f[0][j][k] + f[1][j][k] + f[2][j][k], f[1][j][k] - f[2][j][k] - f[3][j][k]};
-      _Pragma("GCC unroll 2") for (int i = 0; i < 2; ++i) {
-        float* dst = out + (((b * Xo + x + i) * Yo + y + j) * Zo + z + k) * s.O + o;
-        if (n == VW) {
-          *reinterpret_cast<vfu*>(dst) = r[i];
-        } else {
-          for (int64_t l = 0; l < n; ++l) dst[l] = r[i][l];
-        }
-      }
+      wino_store_pair(s, r, b, x, y + j, z + k, o, out);
     }
   }
 }
@@ -656,20 +663,12 @@ inline void wino5_output_tile(const WinoShape& s, const float* m, int64_t mstrid
       _Pragma("GCC unroll 6") for (int j = 0; j < 6; ++j) a[j] = e[i][j][k];
       f[i][0][k] = wino_dot(Wino5::AT[0], a), f[i][1][k] = wino_dot(Wino5::AT[1], a);
     }
-  const int64_t Xo = 2 * s.TX, Yo = 2 * s.TY, Zo = 2 * s.TZ, n = std::min<int64_t>(VW, s.O - o);
   _Pragma("GCC unroll 2") for (int j = 0; j < 2; ++j) {
     _Pragma("GCC unroll 2") for (int k = 0; k < 2; ++k) {
       vf a[6];
       _Pragma("GCC unroll 6") for (int i = 0; i < 6; ++i) a[i] = f[i][j][k];
       const vf r[2] = {wino_dot(Wino5::AT[0], a), wino_dot(Wino5::AT[1], a)};
-      _Pragma("GCC unroll 2") for (int i = 0; i < 2; ++i) {
-        float* dst = out + (((b * Xo + x + i) * Yo + y + j) * Zo + z + k) * s.O + o;
-        if (n == VW) {
-          *reinterpret_cast<vfu*>(dst) = r[i];
-        } else {
-          for (int64_t l = 0; l < n; ++l) dst[l] = r[i][l];
-        }
-      }
+      wino_store_pair(s, r, b, x, y + j, z + k, o, out);
     }
   }
 }
@@ -745,12 +744,11 @@ void wino_forward(ffi::ThreadPool* pool, const WinoShape& s, const float* xp, co
 //   xp (B, 2TX + 2, 2TY + 2, 2TZ + 2, CP), g (B, Xo, Yo, Zo, O) with Xo in {2TX - 1, 2TX} (and so
 //   for y, z; the missing row is zero) -> du (64, CP, OP)
 
-// D[a * dstride] for the 64 positions a: the 2x2x2 gradient block at (b, x, y, z), VW channels
-// from o (channels >= O and rows beyond the gradient's extent read as zero).
-inline void wino_grad_tile(const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Zo, const float* g, int64_t b,
-                           int64_t x, int64_t y, int64_t z, int64_t o, float* d, int64_t dstride) {
+// The 2x2x2 gradient block at (b, x, y, z), VW channels from o, into e (channels >= O and rows
+// beyond the gradient's extent read as zero): both kernel-gradient forms' first step.
+inline void wino_grad_block(const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Zo, const float* g, int64_t b,
+                            int64_t x, int64_t y, int64_t z, int64_t o, vf (&e)[2][2][2]) {
   const int64_t n = std::min<int64_t>(VW, s.O - o);
-  vf e[2][2][2];
   _Pragma("GCC unroll 2") for (int i = 0; i < 2; ++i) {
     _Pragma("GCC unroll 2") for (int j = 0; j < 2; ++j) {
       _Pragma("GCC unroll 2") for (int k = 0; k < 2; ++k) {
@@ -765,6 +763,14 @@ inline void wino_grad_tile(const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Z
       }
     }
   }
+}
+
+// D[a * dstride] for the 64 positions a: the 2x2x2 gradient block at (b, x, y, z), VW channels
+// from o (channels >= O and rows beyond the gradient's extent read as zero).
+inline void wino_grad_tile(const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Zo, const float* g, int64_t b,
+                           int64_t x, int64_t y, int64_t z, int64_t o, float* d, int64_t dstride) {
+  vf e[2][2][2];
+  wino_grad_block(s, Xo, Yo, Zo, g, b, x, y, z, o, e);
   vf f[4][2][2];  // along x
   _Pragma("GCC unroll 2") for (int j = 0; j < 2; ++j)
     _Pragma("GCC unroll 2") for (int k = 0; k < 2; ++k) {
@@ -791,22 +797,8 @@ inline void wino_grad_tile(const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Z
 // The F(2, 5) form's: the 2x2x2 gradient block -> D[a * dstride] for the 216 positions (A g per axis).
 inline void wino5_grad_tile(const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Zo, const float* g, int64_t b,
                             int64_t x, int64_t y, int64_t z, int64_t o, float* d, int64_t dstride) {
-  const int64_t n = std::min<int64_t>(VW, s.O - o);
   vf e[2][2][2];
-  _Pragma("GCC unroll 2") for (int i = 0; i < 2; ++i) {
-    _Pragma("GCC unroll 2") for (int j = 0; j < 2; ++j) {
-      _Pragma("GCC unroll 2") for (int k = 0; k < 2; ++k) {
-        e[i][j][k] = vf{};
-        if (x + i >= Xo || y + j >= Yo || z + k >= Zo) continue;
-        const float* p = g + (((b * Xo + x + i) * Yo + y + j) * Zo + z + k) * s.O + o;
-        if (n == VW) {
-          e[i][j][k] = *reinterpret_cast<const vfu*>(p);
-        } else {
-          for (int64_t l = 0; l < n; ++l) e[i][j][k][l] = p[l];
-        }
-      }
-    }
-  }
+  wino_grad_block(s, Xo, Yo, Zo, g, b, x, y, z, o, e);
   constexpr float A[6][2] = {{1, 0}, {1, 1}, {1, -1}, {1, 2}, {1, -2}, {0, 1}};  // Wino5::AT transposed
   vf f[6][2][2];  // along x
   _Pragma("GCC unroll 2") for (int j = 0; j < 2; ++j)
