@@ -68,24 +68,33 @@ def in_process(task, variables, impl: str):
     return lambda inputs: jax.block_until_ready(fn(flat, inputs))
 
 
+def _synth_frames(config, n: int, folder: str):
+    """n val-split synthetic depth frames of the config's size saved as .npy in folder -> intrinsics."""
+    from sgf_jax.data import sources, synth
+
+    src = sources.make_source("synth", "val", synth_config=synth.SynthConfig(
+        height=config.data.image_height, width=config.data.image_width, sphere_level=2, sphere_iters=200))
+    os.makedirs(folder, exist_ok=True)
+    for i in range(n):
+        frame = src[i]
+        np.save(os.path.join(folder, f"{i:04d}.npy"), frame["depth"])
+    K = frame["K"]
+    return f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"
+
+
 def time_cli(art_dir: str, config, reps: int) -> None:
     """`python -m sgf_jax.infer` wall seconds, compilation cache off vs on (see the docstring)."""
     import statistics
     import subprocess
     import sys
 
-    from sgf_jax.data import sources, synth
-
     work = tempfile.mkdtemp(prefix="sgf_infer_cli_")
-    frame = sources.make_source("synth", "val", synth_config=synth.SynthConfig(
-        height=config.data.image_height, width=config.data.image_width, sphere_level=2, sphere_iters=200))[0]
-    np.save(os.path.join(work, "frame.npy"), frame["depth"])
-    K = frame["K"]
+    intrinsics = _synth_frames(config, 1, work)
     forms = {"cache off": ["--compilation-cache="], "cache on": ["--compilation-cache", os.path.join(work, "xla")]}
 
     def run(extra) -> float:
-        cmd = [sys.executable, "-m", "sgf_jax.infer", "--model", art_dir, "--depth", os.path.join(work, "frame.npy"),
-               "--intrinsics", f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}", "--out", os.path.join(work, "out"), *extra]
+        cmd = [sys.executable, "-m", "sgf_jax.infer", "--model", art_dir, "--depth", os.path.join(work, "0000.npy"),
+               "--intrinsics", intrinsics, "--out", os.path.join(work, "out"), *extra]
         t = time.perf_counter()
         subprocess.run(cmd, check=True, capture_output=True)
         return time.perf_counter() - t
@@ -100,20 +109,6 @@ def time_cli(art_dir: str, config, reps: int) -> None:
         print(f"python -m sgf_jax.infer, 1 frame, {name:9s}: median {med[name]:6.2f} s "
               f"({', '.join(f'{t:.2f}' for t in ts)}; warm-up run {warm[name]:.2f} s)")
     print(f"cache on vs off: {med['cache off'] / med['cache on']:.2f}x faster")
-
-
-def _synth_frames(config, n: int, folder: str):
-    """n val-split synthetic depth frames of the config's size saved as .npy in folder -> intrinsics."""
-    from sgf_jax.data import sources, synth
-
-    src = sources.make_source("synth", "val", synth_config=synth.SynthConfig(
-        height=config.data.image_height, width=config.data.image_width, sphere_level=2, sphere_iters=200))
-    os.makedirs(folder, exist_ok=True)
-    for i in range(n):
-        frame = src[i]
-        np.save(os.path.join(folder, f"{i:04d}.npy"), frame["depth"])
-    K = frame["K"]
-    return f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"
 
 
 def time_folder(art_dir: str, config, n: int, batches: list[int], reps: int) -> None:

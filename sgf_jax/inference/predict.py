@@ -129,13 +129,6 @@ def _write(art: artifact_lib.Artifact, frame: _Frame, K: np.ndarray, out: dict, 
     return record
 
 
-def predict_frame(art: artifact_lib.Artifact, path: str, K: np.ndarray, settings: InferSettings,
-                  expected_hw: tuple[int, int] | None, out_dir: str) -> tuple[dict, tuple[int, int]]:
-    """One frame -> files in out_dir; returns (its joints.json record, the depth's (H, W))."""
-    frame = _prepare(art, path, K, settings, expected_hw, out_dir)
-    return _write(art, frame, K, _model_batch(art, [frame])[0], settings), frame.depth.shape
-
-
 def run(model_dir: str, depth: str, intrinsics: str, out_dir: str, settings: InferSettings = InferSettings(),
         progress: bool = True) -> dict:
     """All frames of `depth` (file, folder or glob) -> OUT/<frame name>/{hand.ply, object.ply,
