@@ -82,29 +82,34 @@ def _synth_frames(config, n: int, folder: str):
     return f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"
 
 
-def time_cli(art_dir: str, config, reps: int) -> None:
-    """`python -m sgf_jax.infer` wall seconds, compilation cache off vs on (see the docstring)."""
+def _time_infer(forms: dict, reps: int) -> tuple[dict, dict, dict]:
+    """`python -m sgf_jax.infer` with each form's arguments, one warm-up run each, then `reps` runs
+    of every form in turns, fresh processes -> (warm-up s, times s, medians s) per form."""
     import statistics
     import subprocess
     import sys
 
-    work = tempfile.mkdtemp(prefix="sgf_infer_cli_")
-    intrinsics = _synth_frames(config, 1, work)
-    forms = {"cache off": ["--compilation-cache="], "cache on": ["--compilation-cache", os.path.join(work, "xla")]}
-
-    def run(extra) -> float:
-        cmd = [sys.executable, "-m", "sgf_jax.infer", "--model", art_dir, "--depth", os.path.join(work, "0000.npy"),
-               "--intrinsics", intrinsics, "--out", os.path.join(work, "out"), *extra]
+    def run(args) -> float:
         t = time.perf_counter()
-        subprocess.run(cmd, check=True, capture_output=True)
+        subprocess.run([sys.executable, "-m", "sgf_jax.infer", *args], check=True, capture_output=True)
         return time.perf_counter() - t
 
-    warm = {name: run(extra) for name, extra in forms.items()}
+    warm = {name: run(args) for name, args in forms.items()}
     times = {name: [] for name in forms}
     for _ in range(reps):
-        for name, extra in forms.items():
-            times[name].append(run(extra))
-    med = {name: statistics.median(ts) for name, ts in times.items()}
+        for name, args in forms.items():
+            times[name].append(run(args))
+    return warm, times, {name: statistics.median(ts) for name, ts in times.items()}
+
+
+def time_cli(art_dir: str, config, reps: int) -> None:
+    """`python -m sgf_jax.infer` wall seconds, compilation cache off vs on (see the docstring)."""
+    work = tempfile.mkdtemp(prefix="sgf_infer_cli_")
+    intrinsics = _synth_frames(config, 1, work)
+    common = ["--model", art_dir, "--depth", os.path.join(work, "0000.npy"), "--intrinsics", intrinsics,
+              "--out", os.path.join(work, "out")]
+    warm, times, med = _time_infer({"cache off": [*common, "--compilation-cache="],
+                                    "cache on": [*common, "--compilation-cache", os.path.join(work, "xla")]}, reps)
     for name, ts in times.items():
         print(f"python -m sgf_jax.infer, 1 frame, {name:9s}: median {med[name]:6.2f} s "
               f"({', '.join(f'{t:.2f}' for t in ts)}; warm-up run {warm[name]:.2f} s)")
@@ -113,27 +118,12 @@ def time_cli(art_dir: str, config, reps: int) -> None:
 
 def time_folder(art_dir: str, config, n: int, batches: list[int], reps: int) -> None:
     """`python -m sgf_jax.infer` on a folder of n frames per batch size (see the docstring)."""
-    import statistics
-    import subprocess
-    import sys
-
     work = tempfile.mkdtemp(prefix="sgf_infer_folder_")
     intrinsics = _synth_frames(config, n, os.path.join(work, "frames"))
-
-    def run(b) -> float:
-        cmd = [sys.executable, "-m", "sgf_jax.infer", "--model", art_dir, "--depth", os.path.join(work, "frames"),
-               "--intrinsics", intrinsics, "--out", os.path.join(work, f"out{b}"), "--no-preview",
-               "--batch-size", str(b), "--compilation-cache", os.path.join(work, "xla")]
-        t = time.perf_counter()
-        subprocess.run(cmd, check=True, capture_output=True)
-        return time.perf_counter() - t
-
-    warm = {b: run(b) for b in batches}
-    times = {b: [] for b in batches}
-    for _ in range(reps):
-        for b in batches:
-            times[b].append(run(b))
-    med = {b: statistics.median(ts) for b, ts in times.items()}
+    forms = {b: ["--model", art_dir, "--depth", os.path.join(work, "frames"), "--intrinsics", intrinsics,
+                 "--out", os.path.join(work, f"out{b}"), "--no-preview", "--batch-size", str(b),
+                 "--compilation-cache", os.path.join(work, "xla")] for b in batches}
+    warm, times, med = _time_infer(forms, reps)
     for b, ts in times.items():
         ratio = f"  {med[batches[0]] / med[b]:.2f}x vs batch {batches[0]}" if b != batches[0] else ""
         print(f"python -m sgf_jax.infer, {n} frames, --batch-size {b:2d}: median {med[b]:6.2f} s "
