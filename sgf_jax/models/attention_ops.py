@@ -28,12 +28,22 @@ from sgf_jax.models import cpu_kernels
 
 
 def form(impl: str, q, dropout_threshold: int) -> str:
-    """'cpu_kernel' or 'xla': which form attention over q (B, h, N, c) runs in now, for
-    GraFormerConfig.attention_impl `impl`. 'auto' takes the kernel where it may run; 'cpu_kernel'
-    insists (a ValueError where it can't, saying why), except inside conv3d.portable() (exports),
-    where both trace the XLA form, the same function."""
+    """'cpu_kernel', 'pallas' or 'xla': which form attention over q (B, h, N, c) runs in now, for
+    GraFormerConfig.attention_impl `impl`. 'auto' takes the CPU kernel where it may run, else XLA's
+    form; 'cpu_kernel' and 'pallas' (the GPU flash-attention kernels, attention_pallas) insist (a
+    ValueError where they can't, saying why), except inside conv3d.portable() (exports), where every
+    impl traces the XLA form, the same function."""
     if impl == "xla" or cpu_kernels.in_portable() or q.size == 0:
         return "xla"
+    if impl == "pallas":
+        from sgf_jax.models import attention_pallas
+        why = attention_pallas.supported(q, dropout_threshold)
+        if why is None and jax.device_count() > 1:
+            why = (f"{jax.device_count()} devices (XLA's SPMD partitioner would run the opaque kernel "
+                   "on the whole global batch on every device)")
+        if why:
+            raise ValueError(f"attention impl 'pallas' can't run here: {why}; use 'auto' or 'xla'")
+        return "pallas"
     b, h, n, _ = q.shape
     fits = dropout_threshold == 0 or b * h * n * n < 1 << 32
     if cpu_kernels.usable(q.dtype) and fits:

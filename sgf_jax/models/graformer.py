@@ -22,7 +22,7 @@ from sgf_jax.models.common import compute_dtype, torch_cheb_xavier_normal
 ADJACENCIES = ("identity", "learned")
 
 dense_init = nn.initializers.xavier_uniform()
-ATTENTION_IMPLS = ("auto", "xla", "cpu_kernel")  # GraFormerConfig.attention_impl
+ATTENTION_IMPLS = ("auto", "xla", "cpu_kernel", "pallas")  # GraFormerConfig.attention_impl
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,7 +43,9 @@ class GraFormerConfig:
       O(B h block N) instead of O(B h N^2), for one more attention forward of compute. 0: never.
       (XLA's form only: the fused kernel never holds N^2 values.)
     attention_impl: 'auto' (the fused C++ kernel where it can run: float32 on one CPU device;
-      attention_ops), 'cpu_kernel' (the kernel or an error), or 'xla' (attention_core's XLA form).
+      attention_ops), 'cpu_kernel' (the kernel or an error), 'pallas' (flash-attention kernels for
+      one GPU, attention_pallas; not yet run on a GPU, so not what 'auto' picks there), or 'xla'
+      (attention_core's XLA form).
     """
     in_features: int = 1715
     out_features: int = 3
@@ -292,6 +294,8 @@ def attention_core(q, k, v, *, dropout: float = 0.0, key=None, block: int = 0, i
     attention_ops.form), 'cpu_kernel' there only (an error elsewhere, but XLA's form inside
     conv3d.portable()): the same function, and for one key the same dropout mask as the unblocked
     XLA form below, computed in cache with no N^2 array (`block` does not apply to it).
+    impl 'pallas': the flash-attention kernels for GPUs (attention_pallas; one device, a head size
+    that is a power of two >= 16; interpreted off a GPU), the same function and dropout mask.
     impl 'xla', or 'auto' where the kernel can't run:
 
     The scores are softmaxed in float32 and used in q's dtype. With block > 0 and N > block, the
@@ -310,10 +314,16 @@ def attention_core(q, k, v, *, dropout: float = 0.0, key=None, block: int = 0, i
     if dropout > 0 and key is None:
         raise ValueError("attention_core: dropout > 0 needs a PRNG key")
     threshold, keep_scale = dropout_threshold(dropout) if dropout > 0 else (0, 1.0)
-    if attention_ops.form(impl, q, threshold) == "cpu_kernel":
+    chosen = attention_ops.form(impl, q, threshold)
+    if chosen == "cpu_kernel":
         words = mask_words(key) if threshold else None
         return attention_ops.attention(q, k, v, scale=scale, words=words, threshold=threshold,
                                        keep_scale=keep_scale).astype(q.dtype)
+    if chosen == "pallas":
+        from sgf_jax.models import attention_pallas  # imports Pallas: only when chosen
+        words = mask_words(key) if threshold else None
+        return attention_pallas.attention(q, k, v, scale=scale, words=words, threshold=threshold,
+                                          keep_scale=keep_scale)
 
     def rows(qb, kb=None):
         logits = jnp.einsum("bhqc,bhkc->bhqk", qb, k).astype(jnp.float32) * scale

@@ -1,0 +1,118 @@
+"""The GPU flash-attention kernels (attention_pallas), run in Pallas' interpreter on this CPU,
+against graformer.attention_core's XLA form; and their lowering for CUDA (Triton calls, no N^2 array)."""
+import dataclasses
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sgf_jax.geometry.graph import mesh_graph
+from sgf_jax.geometry.icosphere import icosphere
+from sgf_jax.models import attention_ops, attention_pallas, cpu_kernels
+from sgf_jax.models.graformer import GraFormer, GraFormerConfig, attention_core, dropout_threshold
+
+
+def _qkvg(shape, seed, dtype=jnp.float32):
+    return [(2.0 * jax.random.normal(k, shape)).astype(dtype)
+            for k in jax.random.split(jax.random.PRNGKey(seed), 4)]
+
+
+def _value_and_grads(impl, q, k, v, g, dropout=0.0, key=None):
+    def loss(q, k, v):
+        o = attention_core(q, k, v, dropout=dropout, key=key, impl=impl)
+        return jnp.sum(o.astype(jnp.float32) * g.astype(jnp.float32)), o
+    (_, o), grads = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True))(q, k, v)
+    return o, grads
+
+
+@pytest.mark.parametrize("shape, dropout", [
+    ((2, 2, 100, 16), 0.0),  # N not a multiple of the block: padded keys masked, padded rows dropped
+    ((1, 2, 70, 32), 0.3),   # dropout: the same mask as XLA's form for the same key
+    ((1, 1, 9, 16), 0.5),    # fewer rows than one block
+])
+def test_pallas_equals_xla_values_and_gradients(shape, dropout):
+    q, k, v, g = _qkvg(shape, seed=shape[2])
+    key = jax.random.PRNGKey(11) if dropout else None
+    o_ref, g_ref = _value_and_grads("xla", q, k, v, g, dropout, key)
+    o, grads = _value_and_grads("pallas", q, k, v, g, dropout, key)
+    np.testing.assert_allclose(o, o_ref, rtol=1e-5, atol=1e-5 * float(jnp.abs(o_ref).max()))
+    for a, b in zip(grads, g_ref):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * float(jnp.abs(b).max()))
+    if dropout:  # the mask really is applied: another key gives other outputs
+        other, _ = _value_and_grads("pallas", q, k, v, g, dropout, jax.random.PRNGKey(12))
+        assert float(jnp.abs(other - o).max()) > 0.1 * float(jnp.abs(o).max())
+
+
+def test_pallas_bfloat16_stays_within_bfloat16_rounding_of_xla():
+    q, k, v, g = _qkvg((1, 2, 80, 16), seed=3, dtype=jnp.bfloat16)
+    key = jax.random.PRNGKey(5)
+    o_ref, g_ref = _value_and_grads("xla", q, k, v, g, 0.1, key)
+    o, grads = _value_and_grads("pallas", q, k, v, g, 0.1, key)
+    assert o.dtype == jnp.bfloat16 and all(d.dtype == jnp.bfloat16 for d in grads)
+    f32 = lambda a: np.asarray(a, np.float32)
+    # the XLA form rounds the probabilities to bfloat16 after normalising, the kernels before:
+    # a few bfloat16 steps (2^-8 each) of the largest value apart
+    np.testing.assert_allclose(f32(o), f32(o_ref), atol=0.02 * float(jnp.abs(f32(o_ref)).max()))
+    for a, b in zip(grads, g_ref):
+        np.testing.assert_allclose(f32(a), f32(b), atol=0.03 * float(np.abs(f32(b)).max()))
+
+
+def test_graformer_trains_the_same_on_pallas_and_on_xla():
+    """A whole GraFormer in training mode (attention dropout on, same rng): the kernels and XLA's
+    attention give the same loss and parameter gradients."""
+    _, faces = icosphere(1)
+    graph = mesh_graph(faces, 42)
+    cfg = GraFormerConfig(in_features=6, hidden=32, num_layers=1, num_heads=2, attn_dropout=0.3)
+    x = jax.random.normal(jax.random.PRNGKey(1), (2, 42, 6))
+    models = {impl: GraFormer(dataclasses.replace(cfg, attention_impl=impl), graph) for impl in ("xla", "pallas")}
+    variables = models["xla"].init(jax.random.PRNGKey(0), x)
+
+    def loss(impl):
+        return lambda p: jnp.sum(jnp.sin(models[impl].apply(p, x, train=True, rngs={"dropout": jax.random.PRNGKey(3)})))
+    (l0, g0), (l1, g1) = (jax.jit(jax.value_and_grad(loss(impl)))(variables) for impl in ("xla", "pallas"))
+    np.testing.assert_allclose(l1, l0, rtol=1e-5)
+    scale = max(float(jnp.abs(a).max()) for a in jax.tree.leaves(g0))
+    for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1)):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * scale)
+
+
+def test_pallas_is_refused_where_it_cannot_run_and_never_exported():
+    q = jnp.ones((1, 2, 20, 24))
+    with pytest.raises(ValueError, match="'pallas' can't run here: the head size 24"):
+        attention_core(q, q, q, impl="pallas")
+    big = jax.ShapeDtypeStruct((8, 4, 12000, 16), jnp.float32)  # B h N^2 > 2^32: no dropout counter
+    with pytest.raises(ValueError, match="2\\^32"):
+        attention_ops.form("pallas", big, 6554)
+    assert attention_ops.form("pallas", big, 0) == "pallas"
+    assert attention_ops.form("auto", jax.ShapeDtypeStruct((1, 2, 20, 16), jnp.bfloat16), 0) == "xla"
+    with cpu_kernels.portable():
+        assert attention_ops.form("pallas", q, 0) == "xla"
+
+
+def test_pallas_lowers_for_cuda_to_triton_with_no_n_squared_array():
+    """The paper config's largest attention (batch 32, 4 heads, N = 3342, c = 32, bfloat16, dropout
+    0.1), forward and backward, lowered for CUDA on this CPU: three Triton kernels, and no array
+    larger than the (padded) q, k, v (XLA's form holds (B, h, block, N) ones, 32x larger here).
+    Compiling it needs a GPU."""
+    b, h, n, c = 32, 4, 3342, 32
+    threshold, keep = dropout_threshold(0.1)
+    spec = jax.ShapeDtypeStruct((b, h, n, c), jnp.bfloat16)
+
+    def loss(q, k, v, words):
+        o = attention_pallas.attention(q, k, v, scale=c ** -0.5, words=words, threshold=threshold,
+                                       keep_scale=keep, interpret=False)
+        return jnp.sum(o.astype(jnp.float32))
+    traced = jax.jit(jax.grad(loss, argnums=(0, 1, 2))).trace(spec, spec, spec,
+                                                              jax.ShapeDtypeStruct((2,), jnp.uint32))
+    try:
+        text = traced.lower(lowering_platforms=("cuda",)).as_text()
+    except RuntimeError as e:  # jax >= 0.11 asks for a (concrete or abstract) GPU to lower Triton
+        if "GPU" not in str(e):
+            raise
+        pytest.skip(f"this jax lowers Pallas' Triton kernels only with a GPU: {e}")
+    targets = re.findall(r'call_target_name = "([^"]+)"', text) + re.findall(r"custom_call @([\w$.]+)", text)
+    assert targets.count("__gpu$xla.gpu.triton") == 3, targets
+    sizes = [np.prod([int(d) for d in s.split("x")]) for s in re.findall(r"tensor<([0-9x]+)x(?:bf16|f32|f16)>", text)]
+    assert max(sizes) <= b * h * (n + attention_pallas.BLOCK) * c, max(sizes)  # q, k, v, o and padded
