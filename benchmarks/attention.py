@@ -1,17 +1,23 @@
-"""GraFormer self-attention on CPU: layouts, blocked attention, and the fused C++ kernel.
+"""GraFormer self-attention: layouts, blocked attention, the fused C++ kernel (CPU) and the Pallas
+flash-attention kernels (GPU).
 
     python benchmarks/attention.py [--nodes 3340,2562,778] [--batch 1] [--heads 4] [--channels 32]
-                                   [--dropout 0.0] [--reps 5] [--block 1024] [--forms ...]
+                                   [--dropout 0.0] [--reps 5] [--block 1024] [--forms ...] [--dtype ...]
     python benchmarks/attention.py --nodes 942,780,162 --batch 4 --channels 16 --dropout 0.1   # tiny config
+    python benchmarks/attention.py --nodes 3342,2562 --batch 32 --dtype bfloat16 --dropout 0.1 \
+        --forms xla,blocked,pallas                                      # GPU: the paper's stage 2
 
-softmax(q k^T / sqrt(c)) v per head, float32, jit; fwd and fwd+bwd (gradients w.r.t. q, k, v of
-sum(out * g) for a fixed random g, i.e. one vjp). Forms:
+softmax(q k^T / sqrt(c)) v per head, float32 (or --dtype), jit; fwd and fwd+bwd (gradients w.r.t.
+q, k, v of sum(out * g) for a fixed random g, i.e. one vjp). Forms:
   token-major: contracts the (B, N, h, c) projections in place (sgf_jax before session 2);
   heads-major: transposes them to (B, h, N, c) first (session 2);
   xla:         graformer.attention_core's XLA form, unblocked (with --dropout: its dropout);
   blocked:     the same, query rows in blocks of --block, each block recomputed in the backward;
   kernel:      graformer.attention_core on the fused C++ kernel (attention_ops; what 'auto' runs
                on one CPU device): one block of query rows in cache at a time, no N^2 array.
+  pallas:      graformer.attention_core on the Pallas flash-attention kernels (attention_pallas,
+               attention_impl 'pallas'; GPU only here: left out elsewhere, where they would run
+               in Pallas' interpreter); the same dropout mask as 'xla' for the same key.
 token-major and heads-major have no dropout (left out when --dropout > 0). Ratios are against
 'xla' measured in the same run; forms are timed in turns. Printed too: agreement with 'xla' (the
 kernel drops the same elements for the same key; 'blocked' draws each block's mask from a key of
@@ -62,30 +68,35 @@ def main():
     ap.add_argument("--dropout", type=float, default=0.0, help="on the probabilities (xla, blocked, kernel)")
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--block", type=int, default=1024, help="query rows per block of 'blocked'")
-    ap.add_argument("--forms", default="token-major,heads-major,xla,blocked,kernel")
+    ap.add_argument("--forms", default="token-major,heads-major,xla,blocked,kernel,pallas")
+    ap.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
     args = ap.parse_args()
     import sgf_jax  # noqa: F401  (the XLA:CPU flags, as in every sgf_jax run)
     from sgf_jax.models import cpu_kernels
     print(f"jax {jax.__version__} backend {jax.default_backend()}, {os.cpu_count()} CPUs, "
           f"load average {os.getloadavg()[0]:.2f} at start; batch {args.batch}, {args.heads} heads x "
-          f"{args.channels}, dropout {args.dropout}; median of {args.reps}")
+          f"{args.channels}, {args.dtype}, dropout {args.dropout}; median of {args.reps}")
     key = jax.random.PRNGKey(5)
     all_forms = {"token-major": token_major, "heads-major": heads_major,
                  "xla": core("xla", 0, args.dropout, key), "blocked": core("xla", args.block, args.dropout, key),
-                 "kernel": core("cpu_kernel", 0, args.dropout, key)}
+                 "kernel": core("cpu_kernel", 0, args.dropout, key), "pallas": core("pallas", 0, args.dropout, key)}
     names = [f for f in args.forms.split(",") if not (args.dropout and f in ("token-major", "heads-major"))]
-    if "kernel" in names and not cpu_kernels.usable(jnp.float32):
-        print("  (the C++ kernels are not in use here: 'kernel' left out)")
+    if "kernel" in names and not cpu_kernels.usable(args.dtype):
+        print(f"  (the C++ kernels are not in use here for {args.dtype}: 'kernel' left out)")
         names.remove("kernel")
+    if "pallas" in names and jax.default_backend() != "gpu":
+        print("  (no GPU: 'pallas' would run in Pallas' interpreter, left out)")
+        names.remove("pallas")
     rng = np.random.default_rng(0)
     for n in (int(s) for s in args.nodes.split(",")):
         shape = (args.batch, n, args.heads, args.channels)
-        q, k, v, g = (jnp.asarray(rng.standard_normal(shape, np.float32)) for _ in range(4))
+        q, k, v, g = (jnp.asarray(rng.standard_normal(shape, np.float32), args.dtype) for _ in range(4))
         fns, mem, outs = {}, {}, {}
         for name in names:
             f = all_forms[name]
             fwd = jax.jit(f)
-            bwd = jax.jit(jax.grad(lambda q, k, v, f=f: jnp.sum(f(q, k, v) * g), argnums=(0, 1, 2)))
+            bwd = jax.jit(jax.grad(lambda q, k, v, f=f: jnp.sum((f(q, k, v) * g).astype(jnp.float32)),
+                                   argnums=(0, 1, 2)))
             mem[name] = bwd.lower(q, k, v).compile().memory_analysis().temp_size_in_bytes / 2**20
             outs[name] = (fwd(q, k, v), bwd(q, k, v))  # compiles, warms up
             fns[name, "fwd"], fns[name, "bwd"] = fwd, bwd
@@ -102,7 +113,9 @@ def main():
                     f"fwd+bwd temp memory {mem[name]:8.1f} MiB")
             if "xla" in names and name != "xla":
                 (o0, g0), (o1, g1) = outs["xla"], outs[name]
-                rel = max(float(jnp.abs(a - b).max() / jnp.abs(a).max()) for a, b in zip((o0,) + g0, (o1,) + g1))
+                f32 = lambda a: a.astype(jnp.float32)
+                rel = max(float(jnp.abs(f32(a) - f32(b)).max() / jnp.abs(f32(a)).max())
+                          for a, b in zip((o0,) + g0, (o1,) + g1))
                 other = " (other masks: a key per block)" if name == "blocked" and args.dropout and n > args.block else ""
                 line += (f"   vs xla: {med['xla', 'fwd'] / med[name, 'fwd']:5.2f}x / "
                          f"{med['xla', 'bwd'] / med[name, 'bwd']:5.2f}x faster, max rel diff {rel:.1e}{other}")

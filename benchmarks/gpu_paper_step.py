@@ -47,6 +47,10 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=5)
     p.add_argument("--stages", default="pose,shape")
     p.add_argument("--dtypes", default="bfloat16,float32")
+    p.add_argument("--attention", default="pallas,xla",
+                   help="model.graformer.attention_impl values for the shape stage: every one in the "
+                        "first dtype, the first one in the others ('pallas': the flash-attention "
+                        "kernels; 'xla': XLA's blocked form, what 'auto' runs on a GPU)")
     p.add_argument("--peak-tflops", type=float, default=0.0,
                    help="override the chip's dense peak (TFLOP/s) used for every dtype")
     p.add_argument("--timeout", type=int, default=170, help="seconds per (stage, dtype) process")
@@ -59,26 +63,31 @@ def main(argv=None) -> int:
         os.remove(args.out)
     t_all = time.time()
     # dtype-major: both stages in bfloat16 (the goal's figure) before either in float32
-    for dtype in args.dtypes.split(","):
-        for stage in args.stages.split(","):
-            left = args.budget - (time.time() - t_all)
-            if left < 30:
-                print(f"  {stage} {dtype}: not started, {left:.0f} s of the --budget left", flush=True)
-                continue
-            cmd = [sys.executable, os.path.join(here, "train_step.py"), "--config", args.config,
-                   "--stages", stage, "--impls", "auto", "--dtype", dtype, "--steps", str(args.steps),
-                   "--json", args.out] + (["--batch", str(args.batch)] if args.batch else [])
-            print("$", " ".join(cmd), flush=True)
-            timeout = min(args.timeout, left)
-            try:
-                subprocess.run(cmd, check=False, timeout=timeout, cwd=os.path.dirname(here))
-            except subprocess.TimeoutExpired:
-                print(f"  {stage} {dtype}: over {timeout:.0f} s, stopped", flush=True)
+    attentions = args.attention.split(",")
+    runs = [(dtype, stage, attn) for d, dtype in enumerate(args.dtypes.split(","))
+            for stage in args.stages.split(",")
+            for attn in ((attentions if d == 0 else attentions[:1]) if stage == "shape" else [""])]
+    for dtype, stage, attn in runs:
+        left = args.budget - (time.time() - t_all)
+        what = f"{stage} {dtype}" + (f" attention {attn}" if attn else "")
+        if left < 30:
+            print(f"  {what}: not started, {left:.0f} s of the --budget left", flush=True)
+            continue
+        cmd = [sys.executable, os.path.join(here, "train_step.py"), "--config", args.config,
+               "--stages", stage, "--impls", "auto", "--dtype", dtype, "--steps", str(args.steps),
+               "--json", args.out] + (["--batch", str(args.batch)] if args.batch else [])
+        cmd += [f"model.graformer.attention_impl={attn}"] if attn else []
+        print("$", " ".join(cmd), flush=True)
+        timeout = min(args.timeout, left)
+        try:
+            subprocess.run(cmd, check=False, timeout=timeout, cwd=os.path.dirname(here))
+        except subprocess.TimeoutExpired:
+            print(f"  {what}: over {timeout:.0f} s, stopped", flush=True)
     rows = []
     if os.path.exists(args.out):
         with open(args.out) as f:
             rows = [json.loads(line) for line in f if line.strip()]
-    print(f"\n{'stage':6s} {'dtype':9s} {'batch':>5s} {'step s':>8s} {'ex/s':>8s} {'peak GiB':>9s} "
+    print(f"\n{'stage':6s} {'dtype':9s} {'attn':6s} {'batch':>5s} {'step s':>8s} {'ex/s':>8s} {'peak GiB':>9s} "
           f"{'TFLOP/step':>10s} {'TFLOP/s':>8s} {'MFU':>6s}  (device: {rows[0]['device_kind'] if rows else '?'})")
     for r in rows:
         peaks = peak_for(r["device_kind"])
@@ -89,7 +98,8 @@ def main(argv=None) -> int:
         if peaks and r["dtype"] == "float32" and not args.peak_tflops and r["flops"]:
             extra = f"  ({100 * tflops / peaks[2] / r['num_devices']:.0f}% of plain FP32)"
         mem = r.get("device_peak") or r.get("xla_bytes") or 0
-        print(f"{r['stage']:6s} {r['dtype']:9s} {r['batch']:5d} {r['step_s']:8.3f} "
+        attn = r.get("attention", "") if r["stage"] == "shape" else ""
+        print(f"{r['stage']:6s} {r['dtype']:9s} {attn:6s} {r['batch']:5d} {r['step_s']:8.3f} "
               f"{r['batch'] / r['step_s']:8.1f} {mem / 2**30:9.2f} {(r['flops'] or 0) / 1e12:10.2f} "
               f"{tflops:8.1f} {mfu:>6s}{extra}")
     print(f"total {time.time() - t_all:.0f} s; goal (issue 8): >= 40% MFU in bfloat16 at the paper config")

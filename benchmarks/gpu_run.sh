@@ -8,8 +8,9 @@
 # puts them and the repository on PYTHONPATH (no `pip install -e .`: nothing can be fetched there),
 # points SGF_JAX_CACHE at the carried object registrations (else the first process would register
 # the 15 objects itself), prints the device and the package versions, then runs
-# benchmarks/gpu_paper_step.py with any extra arguments. The table, the JSON lines and the log
-# land in $OUT (or /tmp).
+# benchmarks/attention.py on the Pallas kernels (their first GPU run: agreement and times) and
+# benchmarks/gpu_paper_step.py with any extra arguments, in what is left of 520 s. The tables, the
+# JSON lines and the logs land in $OUT (or /tmp).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT_DIR="${OUT:-/tmp}"
@@ -37,4 +38,10 @@ for name in ("jax", "jaxlib", "flax", "optax", "orbax.checkpoint", "grain", "num
         print(f"  {name}: {type(e).__name__}: {e}")
 import sgf_jax  # noqa: F401  (fails here, early, if a dependency is missing)
 PY
-python3 benchmarks/gpu_paper_step.py --out "$OUT_DIR/gpu_step.jsonl" "$@" 2>&1 | tee "$OUT_DIR/gpu_step.log"
+# The Pallas flash-attention kernels (never compiled on a GPU before): agreement with XLA's form
+# (same dropout mask) and fwd / fwd+bwd times at the paper's stage-2 shapes; at most 100 s.
+start=$SECONDS
+timeout 100 python3 benchmarks/attention.py --nodes 3342,2562 --batch 32 --dtype bfloat16 --dropout 0.1 \
+  --forms xla,blocked,pallas --reps 5 2>&1 | tee "$OUT_DIR/gpu_attention.log" || echo "attention check: failed or cut (above)"
+budget=$(( 520 - (SECONDS - start) ))
+python3 benchmarks/gpu_paper_step.py --out "$OUT_DIR/gpu_step.jsonl" --budget "$budget" "$@" 2>&1 | tee "$OUT_DIR/gpu_step.log"

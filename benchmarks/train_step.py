@@ -96,12 +96,14 @@ def measure(config, stage: str, batch: int, steps: int, compile_only: bool = Fal
     # Model FLOPs: XLA's count of the step as lowered (before optimisation). The blocked attention
     # (model.graformer.attention_block) recomputes each block in the backward and runs in a loop,
     # whose body XLA's count sees once: so count the same step lowered without blocking. XLA counts
-    # nothing inside the C++ CPU kernels (convolutions, ChebConv, attention): on CPU count a fresh
-    # trace in pure XLA (conv3d.portable(), the same function).
+    # nothing inside the C++ CPU kernels (convolutions, ChebConv, attention) or the Pallas attention
+    # kernels (attention_impl 'pallas'): there count a fresh trace in pure XLA (conv3d.portable(),
+    # the same function).
     flops = _flops(lowered)
     blocked = stage == "shape" and int(config.model.graformer.get("attention_block", 0)) > 0
+    pallas = stage == "shape" and config.model.graformer.get("attention_impl") == "pallas"
     cpu_kernels = jax.default_backend() == "cpu"
-    if blocked or cpu_kernels:
+    if blocked or cpu_kernels or pallas:
         flat = config_lib.apply_overrides(copy.deepcopy(config), ["model.graformer.attention_block=0"])
         with conv3d.portable():
             flops = _flops(step_lib.compile_train_step(task.with_model_config(flat) if blocked else task, tx,
@@ -170,6 +172,7 @@ def main(argv=None) -> None:
                 with open(args.json, "a") as f:
                     f.write(json.dumps({"config": args.config, "stage": stage, "impl": impl,
                                         "dtype": config.model.dtype, "batch": batch,
+                                        "attention": config.model.graformer.attention_impl,
                                         "device_kind": jax.devices()[0].device_kind,
                                         "num_devices": jax.device_count(), **r}) + "\n")
 

@@ -31,6 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import pallas as pl
 
+from sgf_jax.models import cpu_kernels
+
 BLOCK = 64  # query and key rows per tile (a power of two; N is padded to a multiple of it)
 _NEG = -0.7 * float(np.finfo(np.float32).max)  # masked-out score: exp() of it is 0, no inf - inf
 
@@ -228,12 +230,13 @@ def attention(q, k, v, *, scale: float, words=None, threshold: int = 0, keep_sca
               interpret: bool | None = None):
     """softmax(q k^T * scale) v, q / k / v (B, h, N, c), with dropout where threshold > 0 (words:
     graformer.mask_words(key), keep where the 16-bit hash >= threshold, kept scaled by keep_scale).
-    interpret: run Pallas' interpreter (default: off a GPU)."""
+    interpret: run Pallas' interpreter (default: off a GPU, i.e. unless
+    cpu_kernels.trace_platform() is 'gpu')."""
     why = supported(q, threshold)
     if why:
         raise ValueError(f"attention_pallas: {why}")
     if interpret is None:
-        interpret = jax.default_backend() != "gpu"
+        interpret = cpu_kernels.trace_platform() != "gpu"
     b, h, n, c = q.shape
     np_ = -(-n // BLOCK) * BLOCK
     pad = ((0, 0), (0, np_ - n), (0, 0))

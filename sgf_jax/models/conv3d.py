@@ -62,12 +62,12 @@ portable = cpu_kernels.portable
 
 
 def resolve_impl(impl: str, platform: str | None = None) -> str:
-    """The lowering ``impl`` names on ``platform`` (default: jax.default_backend()); names are checked.
+    """The lowering ``impl`` names on ``platform`` (default: cpu_kernels.trace_platform()); names are checked.
     On CPU, 'direct' itself runs 'stacked2d' where its kernels don't apply (conv3d_direct)."""
     if impl not in IMPLS:
         raise ValueError(f"conv3d impl must be one of {IMPLS}, got {impl!r}")
     if impl == "auto":
-        return CPU_IMPL if (platform or jax.default_backend()) == "cpu" else "xla"
+        return CPU_IMPL if (platform or cpu_kernels.trace_platform()) == "cpu" else "xla"
     return impl
 
 

@@ -71,6 +71,52 @@ def in_portable() -> bool:
     return _portable.get()
 
 
+_platform = contextvars.ContextVar("sgf_jax_trace_platform", default=None)
+
+
+@contextlib.contextmanager
+def tracing_for(platform: str):
+    """Within this context, functions traced choose their forms as on `platform` ('gpu', 'cpu')
+    whatever this host runs: for 'gpu' no call into these kernels and the Pallas kernels compiled,
+    not interpreted (attention_pallas). For lowering a GPU's program on a CPU host
+    (`.trace(...).lower(lowering_platforms=("cuda",))`: benchmarks/gpu_roofline.py, tests); like
+    portable(), affects tracing only and jax.jit's trace cache does not see it."""
+    token = _platform.set(platform)
+    try:
+        yield
+    finally:
+        _platform.reset(token)
+
+
+def lower_for_gpu(trace, device_kind: str = "NVIDIA H100 80GB HBM3"):
+    """trace() (a function returning a jax.stages.Traced) run under tracing_for('gpu') and lowered
+    for CUDA, on any host: the jax.stages.Lowered. jax >= 0.11's Pallas lowers Triton kernels only
+    for a known GPU: without one the trace and lowering are redone under an abstract device of
+    `device_kind` (an H100 by default, what the lent machines have)."""
+    import jax
+    try:
+        with tracing_for("gpu"):
+            return trace().lower(lowering_platforms=("cuda",))
+    except RuntimeError as e:
+        if "GPU" not in str(e):
+            raise
+        try:
+            from jax._src.mesh import AbstractDevice
+            device = AbstractDevice(device_kind=device_kind, num_cores=None, platform="gpu")
+            mesh = jax.sharding.AbstractMesh((1,), ("gpu",), abstract_device=device)
+        except (ImportError, TypeError, AttributeError) as why:
+            raise RuntimeError(f"this jax lowers Pallas' GPU kernels only for a GPU ({e}) and takes no "
+                               f"abstract one ({why})") from e
+        with tracing_for("gpu"), jax.sharding.use_abstract_mesh(mesh):
+            return trace().lower(lowering_platforms=("cuda",))
+
+
+def trace_platform() -> str:
+    """The platform traced functions choose their forms for: tracing_for's, else jax.default_backend()."""
+    import jax
+    return _platform.get() or jax.default_backend()
+
+
 def usable(dtype) -> bool:
     """Whether a function traced now may call the kernels on `dtype` arrays: float32, JAX on one
     CPU device (XLA's SPMD partitioner would run an opaque call on the whole global batch on every
@@ -79,7 +125,7 @@ def usable(dtype) -> bool:
     import jax.numpy as jnp
 
     return (jnp.dtype(dtype) == jnp.float32 and not _portable.get()
-            and jax.default_backend() == "cpu" and jax.device_count() == 1 and load() is not None)
+            and trace_platform() == "cpu" and jax.device_count() == 1 and load() is not None)
 
 
 # FFI target name -> the library's exported handler symbol

@@ -91,6 +91,15 @@ def test_pallas_is_refused_where_it_cannot_run_and_never_exported():
         assert attention_ops.form("pallas", q, 0) == "xla"
 
 
+def _lower_for_cuda(trace) -> str:
+    try:
+        return cpu_kernels.lower_for_gpu(trace).as_text()
+    except RuntimeError as e:
+        if "takes no abstract one" not in str(e):
+            raise
+        pytest.skip(str(e))
+
+
 def test_pallas_lowers_for_cuda_to_triton_with_no_n_squared_array():
     """The paper config's largest attention (batch 32, 4 heads, N = 3342, c = 32, bfloat16, dropout
     0.1), forward and backward, lowered for CUDA on this CPU: three Triton kernels, and no array
@@ -104,15 +113,52 @@ def test_pallas_lowers_for_cuda_to_triton_with_no_n_squared_array():
         o = attention_pallas.attention(q, k, v, scale=c ** -0.5, words=words, threshold=threshold,
                                        keep_scale=keep, interpret=False)
         return jnp.sum(o.astype(jnp.float32))
-    traced = jax.jit(jax.grad(loss, argnums=(0, 1, 2))).trace(spec, spec, spec,
-                                                              jax.ShapeDtypeStruct((2,), jnp.uint32))
-    try:
-        text = traced.lower(lowering_platforms=("cuda",)).as_text()
-    except RuntimeError as e:  # jax >= 0.11 asks for a (concrete or abstract) GPU to lower Triton
-        if "GPU" not in str(e):
-            raise
-        pytest.skip(f"this jax lowers Pallas' Triton kernels only with a GPU: {e}")
+    text = _lower_for_cuda(lambda: jax.jit(jax.grad(loss, argnums=(0, 1, 2))).trace(
+        spec, spec, spec, jax.ShapeDtypeStruct((2,), jnp.uint32)))
     targets = re.findall(r'call_target_name = "([^"]+)"', text) + re.findall(r"custom_call @([\w$.]+)", text)
     assert targets.count("__gpu$xla.gpu.triton") == 3, targets
     sizes = [np.prod([int(d) for d in s.split("x")]) for s in re.findall(r"tensor<([0-9x]+)x(?:bf16|f32|f16)>", text)]
     assert max(sizes) <= b * h * (n + attention_pallas.BLOCK) * c, max(sizes)  # q, k, v, o and padded
+
+
+def test_the_network_traced_for_a_gpu_lowers_for_cuda_without_cpu_kernels():
+    """cpu_kernels.lower_for_gpu: the whole HandObjectNet (tiny, bfloat16, attention 'pallas',
+    training mode with dropout), its parameter gradient lowered for CUDA on this CPU host, holds
+    no call into the C++ CPU kernels, its convolutions run in bfloat16 (cuDNN's native form), and
+    its attention is Triton kernels. The same trace without the context takes the CPU kernels."""
+    import jax.numpy as jnp
+    from sgf_jax.models.pipeline import HandObjectNet, HandObjectNetConfig, init
+    from sgf_jax.models.posenet import PoseNetConfig
+    from sgf_jax.models.shape_graformer import ShapeGraFormerConfig
+    from sgf_jax.models.voxelnet import VoxelNetConfig
+
+    hv, hf = icosphere(1)
+    gcfg = GraFormerConfig(hidden=32, num_layers=1, num_heads=2, attention_impl="pallas", dtype="bfloat16")
+    cfg = HandObjectNetConfig(
+        PoseNetConfig(grid=8, width=0.25, dtype="bfloat16"), VoxelNetConfig(grid=4, width=0.25, dtype="bfloat16"),
+        ShapeGraFormerConfig(grid=4, graformer=gcfg, fv_features=8, shape_features=8, shape_width=2,
+                             dtype="bfloat16"))
+    reg = np.zeros((21, len(hv)), np.float32)
+    reg[np.arange(21), np.arange(21)] = 1.0
+    model = HandObjectNet(cfg, hv * 80.0, hf, hv, hf, reg)
+    batch = {"vd_pose": jnp.zeros((2, 8, 8, 8, 1)), "vd_shape": jnp.zeros((2, 4, 4, 4, 1))}
+    variables = jax.eval_shape(lambda r: init(model, r, batch), jax.random.key(0))
+
+    def loss(params, rest):
+        out, _ = model.apply({"params": params, **rest}, batch, train=True, stage="shape",
+                             rngs={"dropout": jax.random.key(1)}, mutable=["batch_stats"])
+        return sum(jnp.sum(v.astype(jnp.float32)) for v in jax.tree.leaves(out))
+
+    params = variables["params"]
+    rest = {k: v for k, v in variables.items() if k != "params"}
+    text = _lower_for_cuda(lambda: jax.jit(jax.grad(loss)).trace(params, rest))
+    targets = set(re.findall(r'call_target_name = "([^"]+)"', text) + re.findall(r"custom_call @([\w$.]+)", text))
+    assert not any(t.startswith("sgf_") for t in targets), targets
+    assert "__gpu$xla.gpu.triton" in targets
+    convs = re.findall(r"stablehlo\.convolution.*-> tensor<[0-9x]+x(\w+)>", text)
+    assert convs and set(convs) == {"bf16"}, set(convs)
+    if cpu_kernels.load() is not None:  # outside the context this host's trace takes its kernels
+        f32 = HandObjectNet(dataclasses.replace(cfg, posenet=dataclasses.replace(cfg.posenet, dtype="float32")),
+                            hv * 80.0, hf, hv, hf, reg)
+        cpu_text = jax.jit(lambda v: f32.apply(v, batch, stage="pose")).lower(variables).as_text()
+        assert cpu_kernels.CONV_TARGET in cpu_text or cpu_kernels.WINOGRAD_TARGET in cpu_text

@@ -1,0 +1,191 @@
+"""What bounds the paper config's train steps on a GPU, from their CUDA lowering, on any host.
+
+    python benchmarks/gpu_roofline.py                       # paper config, batch 32, bfloat16, H100
+    python benchmarks/gpu_roofline.py --stages shape --attention xla,pallas --top 8
+    python benchmarks/gpu_roofline.py --peak-tflops 312 --bandwidth 2.0   # A100 SXM
+
+No GPU needed: each step (the training loop's jitted, donated step, benchmarks/train_step.py's
+build, on abstract shapes) is traced as on a GPU (cpu_kernels.lower_for_gpu: no C++ CPU kernel,
+convolutions in XLA's native form, i.e. cuDNN; attention in the form --attention names) and
+lowered for CUDA (for an abstract H100 where jax's Pallas asks for a GPU). From the StableHLO it counts every convolution, dot_general and Pallas
+attention kernel (the matmul-class ops: the FLOPs an MFU figure counts): FLOPs from the shapes,
+and the bytes of their operands and results, the least memory traffic each op can have. A roofline
+time per op, max(FLOPs / peak, bytes / bandwidth), summed over those ops only (everything else -
+BatchNorm, activations, the optimiser - counted as free) gives the least time the step can take,
+so model FLOPs / (that time x peak) is a ceiling on its MFU, not a forecast: cuDNN and cuBLAS run
+below peak, and the elementwise passes between the convolutions cost real time.
+
+XLA's attention form is lowered unblocked (attention_block=0): the blocked form, what the config
+runs, does the same products inside lax.map loops (whose bodies the text holds once) plus a
+recompute of the forward products, so its bound is higher still. Model FLOPs are those of this
+unblocked lowering (the Pallas kernels' own products counted at the real node count), as
+benchmarks/train_step.py counts them for gpu_paper_step.py's MFU.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import copy
+import math
+import re
+import time
+
+import jax
+import numpy as np
+
+from sgf_jax import config as config_lib
+from sgf_jax.models import cpu_kernels
+from sgf_jax.training import optim, sharding as sharding_lib, step as step_lib
+from sgf_jax.training.state import create_state
+from sgf_jax.training.task import build_task
+
+_BYTES = {"bf16": 2, "f16": 2, "f32": 4, "f64": 8, "i32": 4, "ui32": 4, "i8": 1, "ui8": 1, "i1": 1}
+
+
+def _shape(t: str):
+    *dims, dt = t.split("x")
+    return [int(d) for d in dims], dt
+
+
+def _nbytes(types) -> float:
+    total = 0.0
+    for t in types:
+        dims, dt = _shape(t)
+        total += math.prod(dims) * _BYTES.get(dt, 4)
+    return total
+
+
+_CONV = re.compile(r"stablehlo\.convolution\(.*?dim_numbers = \[[^\]]*\]x\[([^\]]*)\]->\[[^\]]*\], "
+                   r"window = \{([^}]*)\}.*?: \(tensor<([^>]*)>, tensor<([^>]*)>\) -> tensor<([^>]*)>")
+_DOT = re.compile(r"stablehlo\.dot_general .*?batching_dims = \[([^\]]*)\] x \[[^\]]*\], contracting_dims = "
+                  r"\[([^\]]*)\] x \[[^\]]*\].*?: \(tensor<([^>]*)>, tensor<([^>]*)>\) -> tensor<([^>]*)>")
+_DOT_NB = re.compile(r"stablehlo\.dot_general .*?contracting_dims = \[([^\]]*)\] x \[[^\]]*\].*?: "
+                     r"\(tensor<([^>]*)>, tensor<([^>]*)>\) -> tensor<([^>]*)>")
+_TRITON = re.compile(r'xla\.gpu\.triton.*?name = "sgf_attention_(fwd|dkdv|dq)".*?\} : \(([^)]*)\) -> (.*)$')
+# products per attention kernel, in units of BH * N^2 * c multiply-adds x 2, as run: QK^T and PV
+# forward; QK^T, dO V^T, P^T dO, dS^T Q for dK / dV; QK^T, dO V^T, dS K for dQ. The model's (XLA's
+# form: 2 forward, dO V^T, P^T dO, dS^T Q, dS K backward) leave out the recomputed ones.
+_ATTN_PRODUCTS = {"fwd": 2, "dkdv": 4, "dq": 3}
+_ATTN_MODEL = {"fwd": 2, "dkdv": 3, "dq": 1}
+
+
+def matmul_ops(text: str, nodes: dict[int, int]):
+    """[(kind, flops, bytes, signature)] of the module's convolutions, dot_generals and Pallas
+    attention kernels. nodes: padded node count -> real node count (for the kernels' model FLOPs)."""
+    ops = []
+    for line in text.splitlines():
+        if "stablehlo.convolution" in line:
+            m = _CONV.search(line)
+            rlabels, window, lhs, rhs, out = m.groups()
+            rlab = [x.strip() for x in rlabels.split(",")]
+            rdims, _ = _shape(rhs)
+            odims, _ = _shape(out)
+            spatial = math.prod(d for d, lab in zip(rdims, rlab) if lab not in ("i", "o"))
+            dil = re.search(r"lhs_dilate = \[([^\]]*)\]", window)
+            zeros = math.prod(int(x) for x in dil.group(1).split(",")) if dil else 1
+            flops = 2.0 * math.prod(odims) * spatial * rdims[rlab.index("i")] / zeros
+            ops.append(("conv", flops, flops, _nbytes((lhs, rhs, out)), f"{lhs} * {rhs} -> {out}"))
+        elif "stablehlo.dot_general" in line:
+            m = _DOT.search(line)
+            if m:
+                _, contract, lhs, rhs, out = m.groups()
+            else:
+                m = _DOT_NB.search(line)
+                contract, lhs, rhs, out = m.groups()
+            ldims, _ = _shape(lhs)
+            k = math.prod(ldims[int(i)] for i in contract.split(",") if i.strip())
+            flops = 2.0 * math.prod(_shape(out)[0]) * k
+            # XLA's attention products: an (N, N) scores / probabilities operand or result
+            square = any(len(d) >= 3 and d[-1] == d[-2] > 64 for d in (ldims, _shape(rhs)[0], _shape(out)[0]))
+            kind = "attention" if square else "dot"
+            ops.append((kind, flops, flops, _nbytes((lhs, rhs, out)), f"{lhs} * {rhs} -> {out}"))
+        elif "xla.gpu.triton" in line:
+            m = _TRITON.search(line)
+            if not m:
+                continue
+            which, operands, results = m.groups()
+            types = re.findall(r"tensor<([^>]*)>", operands) + re.findall(r"tensor<([^>]*)>", results)
+            (bh, npad, c), _ = _shape(types[0])
+            n = nodes.get(npad, npad)
+            unit = 2.0 * bh * c
+            ops.append(("attention", unit * _ATTN_PRODUCTS[which] * npad * npad,
+                        unit * _ATTN_MODEL[which] * n * n, _nbytes(types),
+                        f"pallas {which} {types[0]}"))
+    return ops
+
+
+def lowered_step(config, stage: str, batch: int):
+    """The stage's train step traced as on a GPU on abstract shapes, lowered for CUDA: StableHLO text."""
+    jax.config.update("jax_default_prng_impl", config.prng_impl)
+    task = build_task(config)
+    sharding = sharding_lib.Sharding.create()
+    one = task.example_batch(1)
+    example = {k: jax.ShapeDtypeStruct((batch,) + v.shape[1:], v.dtype) for k, v in one.items()}
+    tx = optim.make_optimizer(config_lib.view(optim.OptimConfig, config.optim), 1000)
+    rng = jax.random.PRNGKey(0)
+    with cpu_kernels.tracing_for("gpu"):
+        variables = jax.eval_shape(task.init, rng, one)
+        state = jax.eval_shape(lambda v, r: create_state(v, tx, task.trained_modules(stage), r), variables, rng)
+    step_fn = step_lib.compile_train_step(task, tx, stage, sharding, state, example)
+    return cpu_kernels.lower_for_gpu(lambda: step_fn.trace(state, example)).as_text()
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="configs/synth.py:paper")
+    p.add_argument("--batch", type=int, default=0, help="global batch (0: the config's, 32)")
+    p.add_argument("--dtype", default="bfloat16")
+    p.add_argument("--stages", default="pose,shape")
+    p.add_argument("--attention", default="xla,pallas", help="attention_impl values for the shape stage")
+    p.add_argument("--peak-tflops", type=float, default=989.0, help="dense peak at --dtype (H100 SXM bf16: 989)")
+    p.add_argument("--bandwidth", type=float, default=3.35, help="device memory TB/s (H100 SXM: 3.35)")
+    p.add_argument("--top", type=int, default=5, help="the costliest op shapes listed per step")
+    p.add_argument("overrides", nargs="*", help="dotted config overrides")
+    args = p.parse_args(argv)
+    peak, bw = args.peak_tflops * 1e12, args.bandwidth * 1e12
+    print(f"jax {jax.__version__}, config {args.config}, {args.dtype}; roofline at {args.peak_tflops:g} TFLOP/s, "
+          f"{args.bandwidth:g} TB/s (ridge {peak / bw:.0f} FLOP/byte)")
+    for stage in args.stages.split(","):
+        for attn in (args.attention.split(",") if stage == "shape" else [""]):
+            ov = [f"model.dtype={args.dtype}", "model.graformer.attention_block=0"] + list(args.overrides)
+            ov += [f"model.graformer.attention_impl={attn}"] if attn else []
+            config = config_lib.apply_overrides(config_lib.load_config(args.config), ov)
+            batch = args.batch or config.data.batch_size
+            config = config_lib.apply_overrides(copy.deepcopy(config), [f"data.batch_size={batch}"])
+            t = time.perf_counter()
+            text = lowered_step(config, stage, batch)
+            ops = matmul_ops(text, _real_nodes(text))
+            lowered_s = time.perf_counter() - t
+            by = collections.defaultdict(lambda: np.zeros(4))
+            for kind, f_exec, f_model, b, _ in ops:
+                by[kind] += (f_exec, f_model, b, max(f_exec / peak, b / bw))
+            total = sum(by.values())
+            name = f"{stage}" + (f" attention {attn}" if attn else "")
+            print(f"\n{name}: batch {batch}, lowered in {lowered_s:.0f} s; model {total[1] / 1e12:.2f} TFLOP "
+                  f"per step in {len(ops)} matmul-class ops")
+            for kind, (f_exec, f_model, b, secs) in sorted(by.items(), key=lambda kv: -kv[1][3]):
+                print(f"  {kind:9s} {f_exec / 1e12:7.2f} TFLOP  {b / 1e9:7.1f} GB  {f_exec / b:6.0f} FLOP/byte  "
+                      f"roofline {secs * 1e3:7.2f} ms")
+            print(f"  {'all':9s} {total[0] / 1e12:7.2f} TFLOP  {total[2] / 1e9:7.1f} GB  roofline "
+                  f"{total[3] * 1e3:7.2f} ms  ->  MFU ceiling {100 * total[1] / peak / total[3]:5.1f}% "
+                  f"(compute alone: {total[0] / peak * 1e3:.2f} ms)")
+            costly = collections.defaultdict(lambda: np.zeros(3))
+            for kind, f_exec, _, b, sig in ops:
+                costly[kind, sig] += (max(f_exec / peak, b / bw), f_exec, 1)
+            for (kind, sig), (secs, f, cnt) in sorted(costly.items(), key=lambda kv: -kv[1][0])[:args.top]:
+                print(f"    {secs * 1e3:6.2f} ms  x{int(cnt):<3d} {kind:9s} {sig}")
+
+
+def _real_nodes(text: str) -> dict[int, int]:
+    """Padded node count -> real one for the Pallas kernels' operands (BH, Np, c): the largest
+    (BH, n, c) array in the module with Np - 64 < n <= Np (the unpadded q, k, v)."""
+    out = {}
+    for bh, npad, c in set(re.findall(r"xla\.gpu\.triton.*?: \(tensor<(\d+)x(\d+)x(\d+)x", text)):
+        npad = int(npad)
+        sizes = [int(n) for n in re.findall(rf"tensor<{bh}x(\d+)x{c}x", text) if npad - 64 < int(n) <= npad]
+        out[npad] = min(sizes) if sizes else npad
+    return out
+
+
+if __name__ == "__main__":
+    main()
