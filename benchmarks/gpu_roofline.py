@@ -169,6 +169,10 @@ def main(argv=None) -> None:
             print(f"  {'all':9s} {total[0] / 1e12:7.2f} TFLOP  {total[2] / 1e9:7.1f} GB  roofline "
                   f"{total[3] * 1e3:7.2f} ms  ->  MFU ceiling {100 * total[1] / peak / total[3]:5.1f}% "
                   f"(compute alone: {total[0] / peak * 1e3:.2f} ms)")
+            gathers = re.findall(r"stablehlo\.\w*gather.*-> tensor<([^>]*)>", text)
+            print(f"  not counted: {len(gathers)} gathers (the graph convolutions' neighbour rows), "
+                  f"{_nbytes(gathers) / 1e9:.1f} GB of outputs if each were written out (XLA fuses a "
+                  f"gather into its consumer where it can)")
             costly = collections.defaultdict(lambda: np.zeros(3))
             for kind, f_exec, _, b, sig in ops:
                 costly[kind, sig] += (max(f_exec / peak, b / bw), f_exec, 1)

@@ -38,9 +38,6 @@ def form(impl: str, q, dropout_threshold: int) -> str:
     if impl == "pallas":
         from sgf_jax.models import attention_pallas
         why = attention_pallas.supported(q, dropout_threshold)
-        if why is None and jax.device_count() > 1:
-            why = (f"{jax.device_count()} devices (XLA's SPMD partitioner would run the opaque kernel "
-                   "on the whole global batch on every device)")
         if why:
             raise ValueError(f"attention impl 'pallas' can't run here: {why}; use 'auto' or 'xla'")
         return "pallas"

@@ -4,8 +4,10 @@ softmax(q k^T * scale) v with dropout on the probabilities, computed one (query 
 tile at a time in on-chip memory: no (B, h, N, N) array ever reaches device memory. XLA's form
 (graformer.attention_core) writes the scores, probabilities and dropout mask of every query block
 out and reads them back, forward, recomputed forward and backward; at the paper config's stage 2
-(batch 32, 4 heads, N = 3342 / 2562 nodes) its products move ~71 GB per step for ~3 TFLOP, about
-30 FLOP per byte, and dominate the step's memory traffic on a GPU (benchmarks/gpu_roofline.py).
+(batch 32, 4 heads, N = 3342 / 2562 nodes, bfloat16) its products' operands and results alone
+are 144 GB per step for 4.5 TFLOP (31 FLOP per byte): 43 ms at an H100's bandwidth, against 17 ms
+for the whole step's FLOPs at its peak, which caps stage 2 at ~28% MFU; with these kernels the
+cap is ~68% (benchmarks/gpu_roofline.py).
 
 The kernels follow FlashAttention-2: the forward keeps a running row maximum and sum (online
 softmax) and stores each row's log-sum-exp; the backward recomputes each tile's probabilities
@@ -14,13 +16,15 @@ for dQ (a query block per program). The dropout mask is graformer.mask_bits' cou
 the element's index in the (B, h, N, N) array under the same two key words, drawn inside the
 kernel: for one key these kernels drop exactly the probabilities the unblocked XLA form and the
 CPU kernel (attention_ops) drop. N is padded to the block size (the padded keys masked out, the
-padded query rows dropped); the head size must be a power of two >= 16 (Triton's dot).
+padded query rows dropped); the head size must be a power of two >= 16 (Triton's dot). On several
+devices the kernels run under shard_map over the batch (attention()).
 
 Selected by graformer.attention_core with attention_impl 'pallas'. Off a GPU the kernels run in
 Pallas' interpreter (slow, for tests; tests/models/test_attention_pallas.py checks values and
 gradients against the XLA form there, and that the step lowers for CUDA to Triton calls with no
 N^2 array). Not yet compiled or timed on a GPU: no device was lent to the sessions that wrote it;
-benchmarks/gpu_run.sh checks it against the XLA form on the device before timing it.
+benchmarks/gpu_run.sh checks it against the XLA form on the device before timing it. jax 0.11
+deprecates Pallas' Triton backend in favour of Mosaic GPU (it still works there).
 """
 from __future__ import annotations
 
@@ -42,6 +46,8 @@ def supported(q, dropout_threshold: int) -> str | None:
     b, h, n, c = q.shape
     if c < 16 or c & (c - 1):
         return f"the head size {c} is not a power of two >= 16"
+    if b % jax.device_count():
+        return f"the batch {b} is not a multiple of the {jax.device_count()} devices it is split over"
     if dropout_threshold and b * h * n * n >= 1 << 32:
         return f"B h N^2 = {b * h * n * n} >= 2^32 (the dropout mask's counter is 32-bit)"
     if jnp.dtype(q.dtype) not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16)):
@@ -63,9 +69,11 @@ def _fmix32(x):
 
 
 def _keep(words_ref, bh, rows, cols, n: int, threshold: int):
-    """Which probabilities of tile (rows, cols) of head bh survive dropout: graformer.mask_bits'
-    hash of the element index ((bh * n + row) * n + col) under the two words."""
-    base = (bh.astype(jnp.uint32) * jnp.uint32(n) + rows.astype(jnp.uint32)) * jnp.uint32(n)
+    """Which probabilities of tile (rows, cols) of local head bh survive dropout: graformer.mask_bits'
+    hash of the element index ((bh' * n + row) * n + col) under the two words (words_ref[0:2]),
+    bh' = bh + words_ref[2], the shard's first head in the whole batch."""
+    head = bh.astype(jnp.uint32) + words_ref[2]
+    base = (head * jnp.uint32(n) + rows.astype(jnp.uint32)) * jnp.uint32(n)
     idx = base[:, None] + cols.astype(jnp.uint32)[None, :]
     x = _fmix32(idx * jnp.uint32(0x9E3779B9) + words_ref[0])
     bits = _fmix32(x ^ words_ref[1]) >> 16
@@ -174,7 +182,7 @@ def _specs(np_: int, c: int):
     whole = pl.BlockSpec((None, np_, c), lambda b, i: (b, 0, 0))
     row_tile = pl.BlockSpec((None, BLOCK), lambda b, i: (b, i))
     row_whole = pl.BlockSpec((None, np_), lambda b, i: (b, 0))
-    words = pl.BlockSpec((2,), lambda b, i: (0,))
+    words = pl.BlockSpec((4,), lambda b, i: (0,))  # the two key words, the first head, 0
     return tile, whole, row_tile, row_whole, words
 
 
@@ -226,24 +234,44 @@ def _flash_bwd(n, scale, threshold, keep_scale, interpret, res, do):
 _flash.defvjp(_flash_fwd, _flash_bwd)
 
 
+def _local(q, k, v, words, *, n, scale, threshold, keep_scale, interpret, first_head):
+    """The kernels on this device's (b, h, n, c) q / k / v; first_head: of the whole batch's B h."""
+    b, h, _, c = q.shape
+    np_ = -(-n // BLOCK) * BLOCK
+    pad = ((0, 0), (0, np_ - n), (0, 0))
+    q3, k3, v3 = (jnp.pad(x.reshape(b * h, n, c), pad) for x in (q, k, v))
+    info = jnp.concatenate([words.astype(jnp.uint32),
+                            jnp.asarray(first_head, jnp.uint32).reshape(1), jnp.zeros((1,), jnp.uint32)])
+    o = _flash(q3, k3, v3, info, n, scale, threshold, keep_scale, interpret)
+    return o[:, :n].reshape(b, h, n, c)
+
+
 def attention(q, k, v, *, scale: float, words=None, threshold: int = 0, keep_scale: float = 1.0,
               interpret: bool | None = None):
     """softmax(q k^T * scale) v, q / k / v (B, h, N, c), with dropout where threshold > 0 (words:
     graformer.mask_words(key), keep where the 16-bit hash >= threshold, kept scaled by keep_scale).
     interpret: run Pallas' interpreter (default: off a GPU, i.e. unless
-    cpu_kernels.trace_platform() is 'gpu')."""
+    cpu_kernels.trace_platform() is 'gpu').
+
+    On several devices the kernels run under shard_map over a ('data',) mesh of all of them, the
+    batch split as the training step shards it (training.sharding), each shard offsetting its
+    heads' mask index, so the mask is the one device's; B must be a multiple of the device count."""
     why = supported(q, threshold)
     if why:
         raise ValueError(f"attention_pallas: {why}")
     if interpret is None:
         interpret = cpu_kernels.trace_platform() != "gpu"
     b, h, n, c = q.shape
-    np_ = -(-n // BLOCK) * BLOCK
-    pad = ((0, 0), (0, np_ - n), (0, 0))
-    q3, k3, v3 = (jnp.pad(x.reshape(b * h, n, c), pad) for x in (q, k, v))
-    if words is None:
-        words = jnp.zeros((2,), jnp.uint32)
-    o = _flash(q3, k3, v3, words.astype(jnp.uint32), n, float(scale), int(threshold),
-               float(keep_scale), bool(interpret))
-    return o[:, :n].reshape(b, h, n, c)
+    words = jnp.zeros((2,), jnp.uint32) if words is None else words
+    attrs = dict(n=n, scale=float(scale), threshold=int(threshold), keep_scale=float(keep_scale),
+                 interpret=bool(interpret))
+    devices = jax.device_count()
+    if devices == 1:
+        return _local(q, k, v, words, first_head=0, **attrs)
+    from jax.sharding import PartitionSpec as P
+    mesh = jax.make_mesh((devices,), ("data",), axis_types=(jax.sharding.AxisType.Auto,))
 
+    def shard(q, k, v, words):
+        return _local(q, k, v, words, first_head=jax.lax.axis_index("data") * (q.shape[0] * h), **attrs)
+    return jax.shard_map(shard, mesh=mesh, in_specs=(P("data"),) * 3 + (P(),), out_specs=P("data"),
+                         check_vma=False)(q, k, v, words)

@@ -44,7 +44,7 @@ class GraFormerConfig:
       (XLA's form only: the fused kernel never holds N^2 values.)
     attention_impl: 'auto' (the fused C++ kernel where it can run: float32 on one CPU device;
       attention_ops), 'cpu_kernel' (the kernel or an error), 'pallas' (flash-attention kernels for
-      one GPU, attention_pallas; not yet run on a GPU, so not what 'auto' picks there), or 'xla'
+      GPUs, attention_pallas; not yet run on a GPU, so not what 'auto' picks there), or 'xla'
       (attention_core's XLA form).
     """
     in_features: int = 1715
@@ -294,8 +294,9 @@ def attention_core(q, k, v, *, dropout: float = 0.0, key=None, block: int = 0, i
     attention_ops.form), 'cpu_kernel' there only (an error elsewhere, but XLA's form inside
     conv3d.portable()): the same function, and for one key the same dropout mask as the unblocked
     XLA form below, computed in cache with no N^2 array (`block` does not apply to it).
-    impl 'pallas': the flash-attention kernels for GPUs (attention_pallas; one device, a head size
-    that is a power of two >= 16; interpreted off a GPU), the same function and dropout mask.
+    impl 'pallas': the flash-attention kernels for GPUs (attention_pallas; a head size that is a
+    power of two >= 16, a batch the devices divide; interpreted off a GPU), the same function and
+    dropout mask.
     impl 'xla', or 'auto' where the kernel can't run:
 
     The scores are softmaxed in float32 and used in q's dtype. With block > 0 and N > block, the

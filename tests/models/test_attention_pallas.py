@@ -162,3 +162,48 @@ def test_the_network_traced_for_a_gpu_lowers_for_cuda_without_cpu_kernels():
                             hv * 80.0, hf, hv, hf, reg)
         cpu_text = jax.jit(lambda v: f32.apply(v, batch, stage="pose")).lower(variables).as_text()
         assert cpu_kernels.CONV_TARGET in cpu_text or cpu_kernels.WINOGRAD_TARGET in cpu_text
+
+
+_TWO_DEVICES = r"""
+import jax, jax.numpy as jnp, numpy as np
+from jax.sharding import NamedSharding, PartitionSpec as P
+from sgf_jax.models.graformer import attention_core
+assert jax.device_count() == 2
+keys = jax.random.split(jax.random.PRNGKey(7), 4)
+q, k, v, g = (2.0 * jax.random.normal(kk, (4, 2, 70, 16)) for kk in keys)
+key = jax.random.PRNGKey(11)
+
+def value_and_grads(impl, *args):
+    def loss(q, k, v):
+        o = attention_core(q, k, v, dropout=0.3, key=key, impl=impl)
+        return jnp.sum(o * g), o
+    return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True))(*args)
+
+(_, o_ref), g_ref = value_and_grads("xla", q, k, v)
+batch = NamedSharding(jax.make_mesh((2,), ("data",), axis_types=(jax.sharding.AxisType.Auto,)), P("data"))
+(_, o), grads = value_and_grads("pallas", *(jax.device_put(t, batch) for t in (q, k, v)))
+assert o.sharding.is_equivalent_to(batch, o.ndim), o.sharding
+errs = [float(jnp.abs(a - b).max() / jnp.abs(b).max()) for a, b in zip((o,) + grads, (o_ref,) + g_ref)]
+assert max(errs) < 1e-5, errs
+try:
+    attention_core(q[:3], k[:3], v[:3], impl="pallas")
+except ValueError as e:
+    assert "not a multiple of the 2 devices" in str(e), e
+else:
+    raise AssertionError("a batch of 3 on 2 devices was not refused")
+print("OK", max(errs))
+"""
+
+
+def test_pallas_on_two_devices_splits_the_batch_and_keeps_the_one_device_mask():
+    """Two CPU devices (a subprocess): the kernels run per shard of the batch under shard_map and
+    give XLA's values and gradients with the same dropout mask; a batch the devices don't divide
+    is refused."""
+    import os
+    import subprocess
+    import sys
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    r = subprocess.run([sys.executable, "-c", _TWO_DEVICES], env=env, cwd=root, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0 and "OK" in r.stdout, r.stdout + r.stderr
