@@ -94,17 +94,18 @@ def main():
         fns, mem, outs = {}, {}, {}
         for name in names:
             f = all_forms[name]
-            fwd = jax.jit(f)
-            bwd = jax.jit(jax.grad(lambda q, k, v, f=f: jnp.sum((f(q, k, v) * g).astype(jnp.float32)),
+            fwd = jax.jit(lambda q, k, v, g, f=f: f(q, k, v))
+            # g an argument, not a closed-over constant (XLA would fold a 27 MB constant at B = 32)
+            bwd = jax.jit(jax.grad(lambda q, k, v, g, f=f: jnp.sum((f(q, k, v) * g).astype(jnp.float32)),
                                    argnums=(0, 1, 2)))
-            mem[name] = bwd.lower(q, k, v).compile().memory_analysis().temp_size_in_bytes / 2**20
-            outs[name] = (fwd(q, k, v), bwd(q, k, v))  # compiles, warms up
+            mem[name] = bwd.lower(q, k, v, g).compile().memory_analysis().temp_size_in_bytes / 2**20
+            outs[name] = (fwd(q, k, v, g), bwd(q, k, v, g))  # compiles, warms up
             fns[name, "fwd"], fns[name, "bwd"] = fwd, bwd
         times = {key_: [] for key_ in fns}
         for _ in range(args.reps):  # in turns: a shared machine's load hits every form alike
             for key_, fn in fns.items():
                 t = time.perf_counter()
-                jax.block_until_ready(fn(q, k, v))
+                jax.block_until_ready(fn(q, k, v, g))
                 times[key_].append(time.perf_counter() - t)
         med = {key_: statistics.median(ts) * 1e3 for key_, ts in times.items()}
         print(f"N {n:5d}")
