@@ -8,23 +8,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sgf_jax.geometry.graph import mesh_graph
 from sgf_jax.geometry.icosphere import icosphere
 from sgf_jax.models import attention_ops, attention_pallas, cpu_kernels
-from sgf_jax.models.graformer import GraFormer, GraFormerConfig, attention_core, dropout_threshold
-
-
-def _qkvg(shape, seed, dtype=jnp.float32):
-    return [(2.0 * jax.random.normal(k, shape)).astype(dtype)
-            for k in jax.random.split(jax.random.PRNGKey(seed), 4)]
-
-
-def _value_and_grads(impl, q, k, v, g, dropout=0.0, key=None):
-    def loss(q, k, v):
-        o = attention_core(q, k, v, dropout=dropout, key=key, impl=impl)
-        return jnp.sum(o.astype(jnp.float32) * g.astype(jnp.float32)), o
-    (_, o), grads = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True))(q, k, v)
-    return o, grads
+from sgf_jax.models.graformer import GraFormerConfig, attention_core, dropout_threshold
+from tests.models.kernels import (assert_attention_equals_xla, assert_graformer_trains_alike,
+                                 attention_value_and_grads, qkvg)
 
 
 @pytest.mark.parametrize("shape, dropout", [
@@ -33,23 +21,14 @@ def _value_and_grads(impl, q, k, v, g, dropout=0.0, key=None):
     ((1, 1, 9, 16), 0.5),    # fewer rows than one block
 ])
 def test_pallas_equals_xla_values_and_gradients(shape, dropout):
-    q, k, v, g = _qkvg(shape, seed=shape[2])
-    key = jax.random.PRNGKey(11) if dropout else None
-    o_ref, g_ref = _value_and_grads("xla", q, k, v, g, dropout, key)
-    o, grads = _value_and_grads("pallas", q, k, v, g, dropout, key)
-    np.testing.assert_allclose(o, o_ref, rtol=1e-5, atol=1e-5 * float(jnp.abs(o_ref).max()))
-    for a, b in zip(grads, g_ref):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * float(jnp.abs(b).max()))
-    if dropout:  # the mask really is applied: another key gives other outputs
-        other, _ = _value_and_grads("pallas", q, k, v, g, dropout, jax.random.PRNGKey(12))
-        assert float(jnp.abs(other - o).max()) > 0.1 * float(jnp.abs(o).max())
+    assert_attention_equals_xla("pallas", shape, dropout)
 
 
 def test_pallas_bfloat16_stays_within_bfloat16_rounding_of_xla():
-    q, k, v, g = _qkvg((1, 2, 80, 16), seed=3, dtype=jnp.bfloat16)
+    q, k, v, g = qkvg((1, 2, 80, 16), seed=3, dtype=jnp.bfloat16)
     key = jax.random.PRNGKey(5)
-    o_ref, g_ref = _value_and_grads("xla", q, k, v, g, 0.1, key)
-    o, grads = _value_and_grads("pallas", q, k, v, g, 0.1, key)
+    o_ref, g_ref = attention_value_and_grads("xla", q, k, v, g, 0.1, key)
+    o, grads = attention_value_and_grads("pallas", q, k, v, g, 0.1, key)
     assert o.dtype == jnp.bfloat16 and all(d.dtype == jnp.bfloat16 for d in grads)
     f32 = lambda a: np.asarray(a, np.float32)
     # the XLA form rounds the probabilities to bfloat16 after normalising, the kernels before:
@@ -60,22 +39,7 @@ def test_pallas_bfloat16_stays_within_bfloat16_rounding_of_xla():
 
 
 def test_graformer_trains_the_same_on_pallas_and_on_xla():
-    """A whole GraFormer in training mode (attention dropout on, same rng): the kernels and XLA's
-    attention give the same loss and parameter gradients."""
-    _, faces = icosphere(1)
-    graph = mesh_graph(faces, 42)
-    cfg = GraFormerConfig(in_features=6, hidden=32, num_layers=1, num_heads=2, attn_dropout=0.3)
-    x = jax.random.normal(jax.random.PRNGKey(1), (2, 42, 6))
-    models = {impl: GraFormer(dataclasses.replace(cfg, attention_impl=impl), graph) for impl in ("xla", "pallas")}
-    variables = models["xla"].init(jax.random.PRNGKey(0), x)
-
-    def loss(impl):
-        return lambda p: jnp.sum(jnp.sin(models[impl].apply(p, x, train=True, rngs={"dropout": jax.random.PRNGKey(3)})))
-    (l0, g0), (l1, g1) = (jax.jit(jax.value_and_grad(loss(impl)))(variables) for impl in ("xla", "pallas"))
-    np.testing.assert_allclose(l1, l0, rtol=1e-5)
-    scale = max(float(jnp.abs(a).max()) for a in jax.tree.leaves(g0))
-    for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1)):
-        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * scale)
+    assert_graformer_trains_alike("pallas", hidden=32)  # head size 16: Triton's smallest dot
 
 
 def test_pallas_is_refused_where_it_cannot_run_and_never_exported():
