@@ -18,6 +18,7 @@ q, k, v of sum(out * g) for a fixed random g, i.e. one vjp). Forms:
   pallas:      graformer.attention_core on the Pallas flash-attention kernels (attention_pallas,
                attention_impl 'pallas'; GPU only here: left out elsewhere, where they would run
                in Pallas' interpreter); the same dropout mask as 'xla' for the same key.
+               --pallas-tiles adds 'pallas@<tiles>' forms: the kernels at other tilings.
 token-major and heads-major have no dropout (left out when --dropout > 0). Ratios are against
 'xla' measured in the same run; forms are timed in turns. Printed too: agreement with 'xla' (the
 kernel drops the same elements for the same key; 'blocked' draws each block's mask from a key of
@@ -59,6 +60,20 @@ def core(impl, block, dropout, key):
     return f
 
 
+def pallas_tiled(tiles, dropout, key):
+    """The Pallas kernels at another tiling (attention_pallas.Tiles), as attention_core calls them."""
+    from sgf_jax.models import attention_pallas
+    from sgf_jax.models.graformer import dropout_threshold, mask_words
+    threshold, keep = dropout_threshold(dropout) if dropout else (0, 1.0)
+
+    def f(q, k, v):
+        q, k, v = (t.transpose(0, 2, 1, 3) for t in (q, k, v))
+        return attention_pallas.attention(q, k, v, scale=q.shape[-1] ** -0.5, words=mask_words(key),
+                                          threshold=threshold, keep_scale=keep,
+                                          tiles=attention_pallas.Tiles.parse(tiles)).transpose(0, 2, 1, 3)
+    return f
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--nodes", default="3340,2562,778")
@@ -70,6 +85,10 @@ def main():
     ap.add_argument("--block", type=int, default=1024, help="query rows per block of 'blocked'")
     ap.add_argument("--forms", default="token-major,heads-major,xla,blocked,kernel,pallas")
     ap.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
+    ap.add_argument("--pallas-tiles", default="",
+                    help="with 'pallas' in --forms, more tilings of the kernels to time, ';'-separated "
+                         "'block_q,block_k[,num_warps[,num_stages]]' (attention_pallas.Tiles), e.g. "
+                         "'128,64;64,128;128,128,8'")
     args = ap.parse_args()
     import sgf_jax  # noqa: F401  (the XLA:CPU flags, as in every sgf_jax run)
     from sgf_jax.models import cpu_kernels
@@ -81,12 +100,16 @@ def main():
                  "xla": core("xla", 0, args.dropout, key), "blocked": core("xla", args.block, args.dropout, key),
                  "kernel": core("cpu_kernel", 0, args.dropout, key), "pallas": core("pallas", 0, args.dropout, key)}
     names = [f for f in args.forms.split(",") if not (args.dropout and f in ("token-major", "heads-major"))]
+    if "pallas" in names and args.pallas_tiles:
+        for t in args.pallas_tiles.split(";"):
+            all_forms[f"pallas@{t}"] = pallas_tiled(t, args.dropout, key)
+            names.insert(names.index("pallas") + 1, f"pallas@{t}")
     if "kernel" in names and not cpu_kernels.usable(args.dtype):
         print(f"  (the C++ kernels are not in use here for {args.dtype}: 'kernel' left out)")
         names.remove("kernel")
     if "pallas" in names and jax.default_backend() != "gpu":
         print("  (no GPU: 'pallas' would run in Pallas' interpreter, left out)")
-        names.remove("pallas")
+        names = [n for n in names if not n.startswith("pallas")]
     rng = np.random.default_rng(0)
     for n in (int(s) for s in args.nodes.split(",")):
         shape = (args.batch, n, args.heads, args.channels)
@@ -110,7 +133,7 @@ def main():
         med = {key_: statistics.median(ts) * 1e3 for key_, ts in times.items()}
         print(f"N {n:5d}")
         for name in names:
-            line = (f"  {name:12s} fwd {med[name, 'fwd']:8.1f} ms   fwd+bwd {med[name, 'bwd']:8.1f} ms   "
+            line = (f"  {name:16s} fwd {med[name, 'fwd']:8.1f} ms   fwd+bwd {med[name, 'bwd']:8.1f} ms   "
                     f"fwd+bwd temp memory {mem[name]:8.1f} MiB")
             if "xla" in names and name != "xla":
                 (o0, g0), (o1, g1) = outs["xla"], outs[name]

@@ -181,12 +181,14 @@ def main(argv=None) -> None:
 
 
 def _real_nodes(text: str) -> dict[int, int]:
-    """Padded node count -> real one for the Pallas kernels' operands (BH, Np, c): the largest
-    (BH, n, c) array in the module with Np - 64 < n <= Np (the unpadded q, k, v)."""
+    """Padded node count -> real one for the Pallas kernels' operands (BH, Np, c): the smallest
+    (BH, n, c) array in the module with Np - tile < n <= Np (the unpadded q, k, v)."""
+    from sgf_jax.models.attention_pallas import DEFAULT_TILES
+    tile = max(DEFAULT_TILES.block_q, DEFAULT_TILES.block_k)
     out = {}
     for bh, npad, c in set(re.findall(r"xla\.gpu\.triton.*?: \(tensor<(\d+)x(\d+)x(\d+)x", text)):
         npad = int(npad)
-        sizes = [int(n) for n in re.findall(rf"tensor<{bh}x(\d+)x{c}x", text) if npad - 64 < int(n) <= npad]
+        sizes = [int(n) for n in re.findall(rf"tensor<{bh}x(\d+)x{c}x", text) if npad - tile < int(n) <= npad]
         out[npad] = min(sizes) if sizes else npad
     return out
 

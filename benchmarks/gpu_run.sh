@@ -39,9 +39,10 @@ for name in ("jax", "jaxlib", "flax", "optax", "orbax.checkpoint", "grain", "num
 import sgf_jax  # noqa: F401  (fails here, early, if a dependency is missing)
 PY
 # The Pallas flash-attention kernels (never compiled on a GPU before): agreement with XLA's form
-# (same dropout mask) and fwd / fwd+bwd times at the paper's stage-2 shapes; at most 100 s.
+# (same dropout mask) and fwd / fwd+bwd times at the paper's stage-2 shapes, at four tilings
+# (attention_pallas.Tiles; the default is 64,64,4,2, untuned); at most 120 s.
 start=$SECONDS
-timeout 100 python3 benchmarks/attention.py --nodes 3342,2562 --batch 32 --dtype bfloat16 --dropout 0.1 \
-  --forms xla,blocked,pallas --reps 5 2>&1 | tee "$OUT_DIR/gpu_attention.log" || echo "attention check: failed or cut (above)"
+timeout 120 python3 benchmarks/attention.py --nodes 3342,2562 --batch 32 --dtype bfloat16 --dropout 0.1 \
+  --forms xla,blocked,pallas --pallas-tiles "128,64;64,128;128,128,8" --reps 5 2>&1 | tee "$OUT_DIR/gpu_attention.log" || echo "attention check: failed or cut (above)"
 budget=$(( 520 - (SECONDS - start) ))
 python3 benchmarks/gpu_paper_step.py --out "$OUT_DIR/gpu_step.jsonl" --budget "$budget" "$@" 2>&1 | tee "$OUT_DIR/gpu_step.log"

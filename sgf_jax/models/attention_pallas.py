@@ -28,6 +28,7 @@ deprecates Pallas' Triton backend in favour of Mosaic GPU (it still works there)
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -37,7 +38,33 @@ from jax.experimental import pallas as pl
 
 from sgf_jax.models import cpu_kernels
 
-BLOCK = 64  # query and key rows per tile (a power of two; N is padded to a multiple of it)
+@dataclasses.dataclass(frozen=True)
+class Tiles:
+    """The kernels' tiling: query rows and key rows per tile (powers of two; N is padded to a
+    multiple of the larger), and Triton's warps per program and software-pipeline stages. Not
+    tuned on a GPU yet (benchmarks/attention.py --pallas-tiles sweeps them there)."""
+    block_q: int = 64
+    block_k: int = 64
+    num_warps: int = 4
+    num_stages: int = 2
+
+    def __post_init__(self):
+        for name in ("block_q", "block_k"):
+            v = getattr(self, name)
+            if v < 16 or v & (v - 1):
+                raise ValueError(f"Tiles.{name} must be a power of two >= 16, got {v}")
+
+    @classmethod
+    def parse(cls, text: str) -> "Tiles":
+        """'block_q,block_k[,num_warps[,num_stages]]', e.g. '128,64,8'."""
+        return cls(*(int(x) for x in text.split(",")))
+
+    def padded(self, n: int) -> int:
+        m = max(self.block_q, self.block_k)
+        return -(-n // m) * m
+
+
+DEFAULT_TILES = Tiles()
 _NEG = -0.7 * float(np.finfo(np.float32).max)  # masked-out score: exp() of it is 0, no inf - inf
 
 
@@ -55,9 +82,9 @@ def supported(q, dropout_threshold: int) -> str | None:
     return None
 
 
-def _params(num_warps: int = 4, num_stages: int = 2):
+def _params(tiles: Tiles):
     from jax.experimental.pallas import triton as plgpu
-    return plgpu.CompilerParams(num_warps=num_warps, num_stages=num_stages)
+    return plgpu.CompilerParams(num_warps=tiles.num_warps, num_stages=tiles.num_stages)
 
 
 def _fmix32(x):
@@ -92,17 +119,17 @@ def _dot(a, b, contract_a: int = 1, contract_b: int = 0):
 
 
 def _forward_kernel(q_ref, k_ref, v_ref, words_ref, o_ref, lse_ref, *, n, scale, threshold,
-                    keep_scale):
+                    keep_scale, bq, bk):
     bh, qi = pl.program_id(0), pl.program_id(1)
-    rows = qi * BLOCK + jnp.arange(BLOCK)
+    rows = qi * bq + jnp.arange(bq)
     q = q_ref[...]
     c = q.shape[-1]
 
     def body(t, carry):
         acc, m, l = carry
-        cols = t * BLOCK + jnp.arange(BLOCK)
-        k = k_ref[pl.ds(t * BLOCK, BLOCK), :]
-        v = v_ref[pl.ds(t * BLOCK, BLOCK), :]
+        cols = t * bk + jnp.arange(bk)
+        k = k_ref[pl.ds(t * bk, bk), :]
+        v = v_ref[pl.ds(t * bk, bk), :]
         s = _scores(q, k, cols, n, scale)
         m_new = jnp.maximum(m, jnp.max(s, axis=1))
         alpha = jnp.exp(m - m_new)
@@ -113,9 +140,9 @@ def _forward_kernel(q_ref, k_ref, v_ref, words_ref, o_ref, lse_ref, *, n, scale,
         acc = alpha[:, None] * acc + _dot(p.astype(v.dtype), v)
         return acc, m_new, l
 
-    init = (jnp.zeros((BLOCK, c), jnp.float32), jnp.full((BLOCK,), _NEG, jnp.float32),
-            jnp.zeros((BLOCK,), jnp.float32))
-    acc, m, l = jax.lax.fori_loop(0, pl.cdiv(n, BLOCK), body, init)
+    init = (jnp.zeros((bq, c), jnp.float32), jnp.full((bq,), _NEG, jnp.float32),
+            jnp.zeros((bq,), jnp.float32))
+    acc, m, l = jax.lax.fori_loop(0, pl.cdiv(n, bk), body, init)
     o_ref[...] = (acc / l[:, None]).astype(o_ref.dtype)
     lse_ref[...] = m + jnp.log(l)
 
@@ -135,17 +162,17 @@ def _tile_grads(q, k, v, do, lse, delta, words_ref, bh, rows, cols, n, scale, th
 
 
 def _dkdv_kernel(q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, words_ref, dk_ref, dv_ref, *,
-                 n, scale, threshold, keep_scale):
+                 n, scale, threshold, keep_scale, bq, bk):
     bh, ki = pl.program_id(0), pl.program_id(1)
-    cols = ki * BLOCK + jnp.arange(BLOCK)
+    cols = ki * bk + jnp.arange(bk)
     k = k_ref[...]
     v = v_ref[...]
     c = k.shape[-1]
 
     def body(t, carry):
         dk, dv = carry
-        rows = t * BLOCK + jnp.arange(BLOCK)
-        sl = pl.ds(t * BLOCK, BLOCK)
+        rows = t * bq + jnp.arange(bq)
+        sl = pl.ds(t * bq, bq)
         q, do = q_ref[sl, :], do_ref[sl, :]
         pd, ds = _tile_grads(q, k, v, do, lse_ref[sl], delta_ref[sl], words_ref, bh, rows, cols,
                              n, scale, threshold, keep_scale)
@@ -153,80 +180,86 @@ def _dkdv_kernel(q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, words_ref, dk_
         dk = dk + _dot(ds.astype(q.dtype), q, 0, 0)    # dS^T Q
         return dk, dv
 
-    zero = jnp.zeros((BLOCK, c), jnp.float32)
-    dk, dv = jax.lax.fori_loop(0, pl.cdiv(n, BLOCK), body, (zero, zero))
+    zero = jnp.zeros((bk, c), jnp.float32)
+    dk, dv = jax.lax.fori_loop(0, pl.cdiv(n, bq), body, (zero, zero))
     dk_ref[...] = (dk * scale).astype(dk_ref.dtype)
     dv_ref[...] = dv.astype(dv_ref.dtype)
 
 
 def _dq_kernel(q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, words_ref, dq_ref, *,
-               n, scale, threshold, keep_scale):
+               n, scale, threshold, keep_scale, bq, bk):
     bh, qi = pl.program_id(0), pl.program_id(1)
-    rows = qi * BLOCK + jnp.arange(BLOCK)
+    rows = qi * bq + jnp.arange(bq)
     q, do, lse, delta = q_ref[...], do_ref[...], lse_ref[...], delta_ref[...]
 
     def body(t, dq):
-        cols = t * BLOCK + jnp.arange(BLOCK)
-        sl = pl.ds(t * BLOCK, BLOCK)
+        cols = t * bk + jnp.arange(bk)
+        sl = pl.ds(t * bk, bk)
         k, v = k_ref[sl, :], v_ref[sl, :]
         _, ds = _tile_grads(q, k, v, do, lse, delta, words_ref, bh, rows, cols, n, scale,
                             threshold, keep_scale)
         return dq + _dot(ds.astype(k.dtype), k)
 
-    dq = jax.lax.fori_loop(0, pl.cdiv(n, BLOCK), body, jnp.zeros(q.shape, jnp.float32))
+    dq = jax.lax.fori_loop(0, pl.cdiv(n, bk), body, jnp.zeros(q.shape, jnp.float32))
     dq_ref[...] = (dq * scale).astype(dq_ref.dtype)
 
 
-def _specs(np_: int, c: int):
-    tile = pl.BlockSpec((None, BLOCK, c), lambda b, i: (b, i, 0))
+def _specs(np_: int, c: int, rows: int):
+    """BlockSpecs over (BH, Np, c) / (BH, Np) arrays for a grid (BH, Np / rows): a tile of `rows`
+    rows, the whole sequence, the same for per-row statistics, and the 4 mask words."""
+    tile = pl.BlockSpec((None, rows, c), lambda b, i: (b, i, 0))
     whole = pl.BlockSpec((None, np_, c), lambda b, i: (b, 0, 0))
-    row_tile = pl.BlockSpec((None, BLOCK), lambda b, i: (b, i))
+    row_tile = pl.BlockSpec((None, rows), lambda b, i: (b, i))
     row_whole = pl.BlockSpec((None, np_), lambda b, i: (b, 0))
     words = pl.BlockSpec((4,), lambda b, i: (0,))  # the two key words, the first head, 0
     return tile, whole, row_tile, row_whole, words
 
 
-def _call(kernel, grid, in_specs, out_specs, out_shape, interpret, name):
-    kw = {} if interpret else {"compiler_params": _params()}
+def _call(kernel, grid, in_specs, out_specs, out_shape, interpret, tiles, name):
+    kw = {} if interpret else {"compiler_params": _params(tiles)}
     return pl.pallas_call(kernel, grid=grid, in_specs=in_specs, out_specs=out_specs,
                           out_shape=out_shape, interpret=interpret, name=name, **kw)
 
 
-def _forward(q, k, v, words, n, scale, threshold, keep_scale, interpret):
+def _kernel(fn, n, scale, threshold, keep_scale, tiles):
+    return functools.partial(fn, n=n, scale=scale, threshold=threshold, keep_scale=keep_scale,
+                             bq=tiles.block_q, bk=tiles.block_k)
+
+
+def _forward(q, k, v, words, n, scale, threshold, keep_scale, interpret, tiles):
     bh, np_, c = q.shape
-    tile, whole, row_tile, _, wspec = _specs(np_, c)
-    kernel = functools.partial(_forward_kernel, n=n, scale=scale, threshold=threshold,
-                               keep_scale=keep_scale)
-    return _call(kernel, (bh, np_ // BLOCK), [tile, whole, whole, wspec], [tile, row_tile],
+    tile, whole, row_tile, _, wspec = _specs(np_, c, tiles.block_q)
+    return _call(_kernel(_forward_kernel, n, scale, threshold, keep_scale, tiles),
+                 (bh, np_ // tiles.block_q), [tile, whole, whole, wspec], [tile, row_tile],
                  [jax.ShapeDtypeStruct(q.shape, q.dtype), jax.ShapeDtypeStruct((bh, np_), jnp.float32)],
-                 interpret, "sgf_attention_fwd")(q, k, v, words)
+                 interpret, tiles, "sgf_attention_fwd")(q, k, v, words)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6, 7, 8))
-def _flash(q, k, v, words, n, scale, threshold, keep_scale, interpret):
-    return _forward(q, k, v, words, n, scale, threshold, keep_scale, interpret)[0]
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6, 7, 8, 9))
+def _flash(q, k, v, words, n, scale, threshold, keep_scale, interpret, tiles):
+    return _forward(q, k, v, words, n, scale, threshold, keep_scale, interpret, tiles)[0]
 
 
-def _flash_fwd(q, k, v, words, n, scale, threshold, keep_scale, interpret):
-    o, lse = _forward(q, k, v, words, n, scale, threshold, keep_scale, interpret)
+def _flash_fwd(q, k, v, words, n, scale, threshold, keep_scale, interpret, tiles):
+    o, lse = _forward(q, k, v, words, n, scale, threshold, keep_scale, interpret, tiles)
     return o, (q, k, v, words, o, lse)
 
 
-def _flash_bwd(n, scale, threshold, keep_scale, interpret, res, do):
+def _flash_bwd(n, scale, threshold, keep_scale, interpret, tiles, res, do):
     q, k, v, words, o, lse = res
     bh, np_, c = q.shape
     do = do.astype(q.dtype)
     delta = jnp.sum(o.astype(jnp.float32) * do.astype(jnp.float32), axis=-1)  # rowsum(dO * O)
-    tile, whole, row_tile, row_whole, wspec = _specs(np_, c)
-    attrs = dict(n=n, scale=scale, threshold=threshold, keep_scale=keep_scale)
-    grid = (bh, np_ // BLOCK)
-    dk, dv = _call(functools.partial(_dkdv_kernel, **attrs), grid,
-                   [whole, tile, tile, whole, row_whole, row_whole, wspec], [tile, tile],
+    k_tile, whole, _, row_whole, wspec = _specs(np_, c, tiles.block_k)  # a key block per program
+    dk, dv = _call(_kernel(_dkdv_kernel, n, scale, threshold, keep_scale, tiles),
+                   (bh, np_ // tiles.block_k),
+                   [whole, k_tile, k_tile, whole, row_whole, row_whole, wspec], [k_tile, k_tile],
                    [jax.ShapeDtypeStruct(k.shape, k.dtype), jax.ShapeDtypeStruct(v.shape, v.dtype)],
-                   interpret, "sgf_attention_dkdv")(q, k, v, do, lse, delta, words)
-    dq = _call(functools.partial(_dq_kernel, **attrs), grid,
-               [tile, whole, whole, tile, row_tile, row_tile, wspec], tile,
-               jax.ShapeDtypeStruct(q.shape, q.dtype), interpret, "sgf_attention_dq")(
+                   interpret, tiles, "sgf_attention_dkdv")(q, k, v, do, lse, delta, words)
+    q_tile, whole, row_tile, _, wspec = _specs(np_, c, tiles.block_q)  # a query block per program
+    dq = _call(_kernel(_dq_kernel, n, scale, threshold, keep_scale, tiles), (bh, np_ // tiles.block_q),
+               [q_tile, whole, whole, q_tile, row_tile, row_tile, wspec], q_tile,
+               jax.ShapeDtypeStruct(q.shape, q.dtype), interpret, tiles, "sgf_attention_dq")(
         q, k, v, do, lse, delta, words)
     return dq, dk, dv, None
 
@@ -234,24 +267,24 @@ def _flash_bwd(n, scale, threshold, keep_scale, interpret, res, do):
 _flash.defvjp(_flash_fwd, _flash_bwd)
 
 
-def _local(q, k, v, words, *, n, scale, threshold, keep_scale, interpret, first_head):
+def _local(q, k, v, words, *, n, scale, threshold, keep_scale, interpret, tiles, first_head):
     """The kernels on this device's (b, h, n, c) q / k / v; first_head: of the whole batch's B h."""
     b, h, _, c = q.shape
-    np_ = -(-n // BLOCK) * BLOCK
+    np_ = tiles.padded(n)
     pad = ((0, 0), (0, np_ - n), (0, 0))
     q3, k3, v3 = (jnp.pad(x.reshape(b * h, n, c), pad) for x in (q, k, v))
     info = jnp.concatenate([words.astype(jnp.uint32),
                             jnp.asarray(first_head, jnp.uint32).reshape(1), jnp.zeros((1,), jnp.uint32)])
-    o = _flash(q3, k3, v3, info, n, scale, threshold, keep_scale, interpret)
+    o = _flash(q3, k3, v3, info, n, scale, threshold, keep_scale, interpret, tiles)
     return o[:, :n].reshape(b, h, n, c)
 
 
 def attention(q, k, v, *, scale: float, words=None, threshold: int = 0, keep_scale: float = 1.0,
-              interpret: bool | None = None):
+              interpret: bool | None = None, tiles: Tiles | None = None):
     """softmax(q k^T * scale) v, q / k / v (B, h, N, c), with dropout where threshold > 0 (words:
     graformer.mask_words(key), keep where the 16-bit hash >= threshold, kept scaled by keep_scale).
     interpret: run Pallas' interpreter (default: off a GPU, i.e. unless
-    cpu_kernels.trace_platform() is 'gpu').
+    cpu_kernels.trace_platform() is 'gpu'). tiles: the kernels' tiling (default DEFAULT_TILES).
 
     On several devices the kernels run under shard_map over a ('data',) mesh of all of them, the
     batch split as the training step shards it (training.sharding), each shard offsetting its
@@ -264,7 +297,7 @@ def attention(q, k, v, *, scale: float, words=None, threshold: int = 0, keep_sca
     b, h, n, c = q.shape
     words = jnp.zeros((2,), jnp.uint32) if words is None else words
     attrs = dict(n=n, scale=float(scale), threshold=int(threshold), keep_scale=float(keep_scale),
-                 interpret=bool(interpret))
+                 interpret=bool(interpret), tiles=tiles or DEFAULT_TILES)
     devices = jax.device_count()
     if devices == 1:
         return _local(q, k, v, words, first_head=0, **attrs)

@@ -10,7 +10,7 @@ import pytest
 
 from sgf_jax.geometry.icosphere import icosphere
 from sgf_jax.models import attention_ops, attention_pallas, cpu_kernels
-from sgf_jax.models.graformer import GraFormerConfig, attention_core, dropout_threshold
+from sgf_jax.models.graformer import GraFormerConfig, attention_core, dropout_threshold, mask_words
 from tests.models.kernels import (assert_attention_equals_xla, assert_graformer_trains_alike,
                                  attention_value_and_grads, qkvg)
 
@@ -22,6 +22,27 @@ from tests.models.kernels import (assert_attention_equals_xla, assert_graformer_
 ])
 def test_pallas_equals_xla_values_and_gradients(shape, dropout):
     assert_attention_equals_xla("pallas", shape, dropout)
+
+
+@pytest.mark.parametrize("tiles", ["16,32", "32,16,8,3"])
+def test_pallas_tilings_agree(tiles):
+    """Other query / key tile sizes (the forward and dQ loop over key tiles, dK / dV over query
+    tiles; N padded to the larger): XLA's values and gradients, the same dropout mask."""
+    q, k, v, g = qkvg((1, 2, 50, 16), seed=4)
+    key = jax.random.PRNGKey(2)
+    threshold, keep = dropout_threshold(0.2)
+    o_ref, g_ref = attention_value_and_grads("xla", q, k, v, g, 0.2, key)
+
+    def loss(q, k, v):
+        o = attention_pallas.attention(q, k, v, scale=16 ** -0.5, words=mask_words(key), threshold=threshold,
+                                       keep_scale=keep, tiles=attention_pallas.Tiles.parse(tiles))
+        return jnp.sum(o * g), o
+    (_, o), grads = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True))(q, k, v)
+    np.testing.assert_allclose(o, o_ref, rtol=1e-5, atol=1e-5 * float(jnp.abs(o_ref).max()))
+    for a, b in zip(grads, g_ref):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * float(jnp.abs(b).max()))
+    with pytest.raises(ValueError, match="block_k must be a power of two"):
+        attention_pallas.Tiles(64, 48)
 
 
 def test_pallas_bfloat16_stays_within_bfloat16_rounding_of_xla():
@@ -82,7 +103,7 @@ def test_pallas_lowers_for_cuda_to_triton_with_no_n_squared_array():
     targets = re.findall(r'call_target_name = "([^"]+)"', text) + re.findall(r"custom_call @([\w$.]+)", text)
     assert targets.count("__gpu$xla.gpu.triton") == 3, targets
     sizes = [np.prod([int(d) for d in s.split("x")]) for s in re.findall(r"tensor<([0-9x]+)x(?:bf16|f32|f16)>", text)]
-    assert max(sizes) <= b * h * (n + attention_pallas.BLOCK) * c, max(sizes)  # q, k, v, o and padded
+    assert max(sizes) <= b * h * attention_pallas.DEFAULT_TILES.padded(n) * c, max(sizes)  # q, k, v, o padded
 
 
 def test_the_network_traced_for_a_gpu_lowers_for_cuda_without_cpu_kernels():
