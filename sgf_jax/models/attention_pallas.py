@@ -79,6 +79,10 @@ def supported(q, dropout_threshold: int) -> str | None:
         return f"B h N^2 = {b * h * n * n} >= 2^32 (the dropout mask's counter is 32-bit)"
     if jnp.dtype(q.dtype) not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16)):
         return f"dtype {q.dtype}"
+    try:
+        from jax.experimental.pallas import triton  # noqa: F401  (deprecated in jax 0.11)
+    except ImportError as e:
+        return f"this jax ({jax.__version__}) has no Pallas Triton backend ({e})"
     return None
 
 

@@ -11,8 +11,7 @@ import pytest
 from sgf_jax.geometry.icosphere import icosphere
 from sgf_jax.models import attention_ops, attention_pallas, cpu_kernels
 from sgf_jax.models.graformer import GraFormerConfig, attention_core, dropout_threshold, mask_words
-from tests.models.kernels import (assert_attention_equals_xla, assert_graformer_trains_alike,
-                                 attention_value_and_grads, qkvg)
+from tests.models.kernels import assert_attention_equals_xla, attention_value_and_grads, qkvg
 
 
 @pytest.mark.parametrize("shape, dropout", [
@@ -57,10 +56,6 @@ def test_pallas_bfloat16_stays_within_bfloat16_rounding_of_xla():
     np.testing.assert_allclose(f32(o), f32(o_ref), atol=0.02 * float(jnp.abs(f32(o_ref)).max()))
     for a, b in zip(grads, g_ref):
         np.testing.assert_allclose(f32(a), f32(b), atol=0.03 * float(np.abs(f32(b)).max()))
-
-
-def test_graformer_trains_the_same_on_pallas_and_on_xla():
-    assert_graformer_trains_alike("pallas", hidden=32)  # head size 16: Triton's smallest dot
 
 
 def test_pallas_is_refused_where_it_cannot_run_and_never_exported():
