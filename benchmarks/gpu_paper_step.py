@@ -39,6 +39,26 @@ def peak_for(kind: str) -> tuple[float, float, float] | None:
     return None
 
 
+def _keep_optimised_hlo(folder: str) -> None:
+    """Of an XLA dump folder keep only the optimised module text(s), gzipped (the rest - before
+    optimisation, buffer assignment, PTX, LLVM IR - is large and of little use off the device)."""
+    import gzip
+    import shutil
+    if not os.path.isdir(folder):
+        return
+    for name in os.listdir(folder):
+        path = os.path.join(folder, name)
+        if name.endswith("after_optimizations.txt"):
+            with open(path, "rb") as src, gzip.open(path + ".gz", "wb") as dst:
+                shutil.copyfileobj(src, dst)
+        if os.path.isdir(path):
+            shutil.rmtree(path)
+        else:
+            os.remove(path)
+    kept = sorted(os.listdir(folder))
+    print(f"  optimised HLO kept: {', '.join(kept) or 'none'} in {folder}", flush=True)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="/tmp/gpu_paper_step.jsonl")
@@ -54,6 +74,9 @@ def main(argv=None) -> int:
     p.add_argument("--peak-tflops", type=float, default=0.0,
                    help="override the chip's dense peak (TFLOP/s) used for every dtype")
     p.add_argument("--timeout", type=int, default=170, help="seconds per (stage, dtype) process")
+    p.add_argument("--dump-hlo", default="",
+                   help="keep each first-dtype step's optimised HLO (XLA's after_optimizations text, "
+                        "gzipped) in this folder, for reading its fusions and kernels off the device")
     p.add_argument("--budget", type=int, default=520,
                    help="seconds for all processes together: a process gets at most what is left, and "
                         "none starts with under 30 s left (a device call may run 600 s)")
@@ -79,10 +102,17 @@ def main(argv=None) -> int:
         cmd += [f"model.graformer.attention_impl={attn}"] if attn else []
         print("$", " ".join(cmd), flush=True)
         timeout = min(args.timeout, left)
+        env, dump = dict(os.environ), ""
+        if args.dump_hlo and dtype == runs[0][0]:
+            dump = os.path.join(args.dump_hlo, f"{stage}_{dtype}" + (f"_{attn}" if attn else ""))
+            env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_dump_to={dump} --xla_dump_hlo_as_text"
+                                " --xla_dump_hlo_module_re=.*train_step.*").strip()
         try:
-            subprocess.run(cmd, check=False, timeout=timeout, cwd=os.path.dirname(here))
+            subprocess.run(cmd, check=False, timeout=timeout, cwd=os.path.dirname(here), env=env)
         except subprocess.TimeoutExpired:
             print(f"  {what}: over {timeout:.0f} s, stopped", flush=True)
+        if dump:
+            _keep_optimised_hlo(dump)
     rows = []
     if os.path.exists(args.out):
         with open(args.out) as f:

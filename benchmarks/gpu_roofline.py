@@ -15,6 +15,13 @@ BatchNorm, activations, the optimiser - counted as free) gives the least time th
 so model FLOPs / (that time x peak) is a ceiling on its MFU, not a forecast: cuDNN and cuBLAS run
 below peak, and the elementwise passes between the convolutions cost real time.
 
+--hlo FILE[.gz] reads an optimised module instead (XLA's after_optimizations text, as
+gpu_paper_step.py --dump-hlo keeps from a device run): every kernel XLA launches per step - each
+instruction of the entry computation and of while bodies (times their known trip counts), but
+no-ops (parameters, tuples, bitcasts, constants) - with the bytes of its operands and results,
+by kind (fusion kind, custom-call target, op): with XLA's own fusion decisions, the least memory
+traffic of the whole step, elementwise passes included, and the number of kernel launches.
+
 XLA's attention form is lowered unblocked (attention_block=0): the blocked form, what the config
 runs, does the same products inside lax.map loops (whose bodies the text holds once) plus a
 recompute of the forward products, so its bound is higher still. Model FLOPs are those of this
@@ -114,6 +121,80 @@ def matmul_ops(text: str, nodes: dict[int, int]):
     return ops
 
 
+_FREE = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "after-all", "partition-id",
+         "replica-id", "opt-barrier", "add-dependency"}
+_SHAPE = re.compile(r"\b(pred|s8|s16|s32|s64|u8|u16|u32|u64|f16|bf16|f32|f64|c64)\[([0-9,]*)\]")
+_ELEM = {"pred": 1, "s8": 1, "u8": 1, "s16": 2, "u16": 2, "f16": 2, "bf16": 2, "s32": 4, "u32": 4,
+         "f32": 4, "s64": 8, "u64": 8, "f64": 8, "c64": 8}
+_INSTR = re.compile(r"^\s*(?:ROOT\s+)?%([\w.\-]+)\s*=\s*(.*?)\s([\w\-]+)\((.*)$")
+
+
+def _shape_bytes(text: str) -> float:
+    return float(sum(_ELEM[dt] * math.prod(int(d) for d in dims.split(",") if d)
+                     for dt, dims in _SHAPE.findall(text)))
+
+
+def hlo_kernels(text: str):
+    """[(kind, bytes, name)] of the kernels an optimised HLO module runs per execution: the entry
+    computation's instructions and, recursively, while bodies' (times known_trip_count), no-ops
+    left out; bytes = operands + results (the least traffic of a kernel that reads its inputs once)."""
+    comps, cur, entry = {}, None, None
+    for line in text.splitlines():
+        head = re.match(r"^(ENTRY\s+)?%([\w.\-]+)\s.*\{\s*$", line)
+        if head:
+            cur = head.group(2)
+            comps[cur] = []
+            entry = cur if head.group(1) else entry
+        elif line.startswith("}"):
+            cur = None
+        elif cur is not None:
+            comps[cur].append(line)
+
+    def walk(name, times):
+        shapes, out = {}, []
+        for line in comps.get(name, ()):
+            m = _INSTR.match(line)
+            if not m:
+                continue
+            iname, shape, op, rest = m.groups()
+            shapes[iname] = _shape_bytes(shape)
+            if op in _FREE:
+                continue
+            args = rest.split(")", 1)[0]
+            operands = re.findall(r"%([\w.\-]+)", args)
+            nbytes = shapes[iname] + sum(shapes.get(o, 0.0) for o in operands)
+            if op == "while":
+                body = re.search(r"body=%([\w.\-]+)", rest).group(1)
+                trips = re.search(r'"known_trip_count":\{"n":"(\d+)"', rest)
+                out += walk(body, times * (int(trips.group(1)) if trips else 1))
+                continue
+            if op == "fusion":
+                kind = "fusion " + (re.search(r"kind=(\w+)", rest) or re.search("()", "")).group(1)
+            elif op == "custom-call":
+                kind = "custom-call " + re.search(r'custom_call_target="([^"]+)"', rest).group(1)
+            else:
+                kind = op
+            out += [(kind, nbytes, iname)] * times
+        return out
+    return walk(entry, 1)
+
+
+def print_hlo(path: str, bw: float, top: int) -> None:
+    import gzip
+    opener = gzip.open if path.endswith(".gz") else open
+    with opener(path, "rt") as f:
+        kernels = hlo_kernels(f.read())
+    by = collections.defaultdict(lambda: [0, 0.0])
+    for kind, b, _ in kernels:
+        by[kind][0] += 1
+        by[kind][1] += b
+    total = sum(b for _, b, _ in kernels)
+    print(f"{path}: {len(kernels)} kernels per step, {total / 1e9:.1f} GB of operands and results: "
+          f"{total / bw * 1e3:.2f} ms at {bw / 1e12:g} TB/s")
+    for kind, (n, b) in sorted(by.items(), key=lambda kv: -kv[1][1])[:top]:
+        print(f"  {b / 1e9:8.2f} GB  {b / bw * 1e3:7.2f} ms  x{n:<5d} {kind}")
+
+
 def lowered_step(config, stage: str, batch: int):
     """The stage's train step traced as on a GPU on abstract shapes, lowered for CUDA: StableHLO text."""
     jax.config.update("jax_default_prng_impl", config.prng_impl)
@@ -140,9 +221,14 @@ def main(argv=None) -> None:
     p.add_argument("--peak-tflops", type=float, default=989.0, help="dense peak at --dtype (H100 SXM bf16: 989)")
     p.add_argument("--bandwidth", type=float, default=3.35, help="device memory TB/s (H100 SXM: 3.35)")
     p.add_argument("--top", type=int, default=5, help="the costliest op shapes listed per step")
+    p.add_argument("--hlo", default="", help="an optimised HLO module's text (.txt or .txt.gz) to read "
+                                             "instead of lowering (module docstring)")
     p.add_argument("overrides", nargs="*", help="dotted config overrides")
     args = p.parse_args(argv)
     peak, bw = args.peak_tflops * 1e12, args.bandwidth * 1e12
+    if args.hlo:
+        print_hlo(args.hlo, bw, max(args.top, 12))
+        return
     print(f"jax {jax.__version__}, config {args.config}, {args.dtype}; roofline at {args.peak_tflops:g} TFLOP/s, "
           f"{args.bandwidth:g} TB/s (ridge {peak / bw:.0f} FLOP/byte)")
     for stage in args.stages.split(","):

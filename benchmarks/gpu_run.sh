@@ -45,4 +45,4 @@ start=$SECONDS
 timeout 120 python3 benchmarks/attention.py --nodes 3342,2562 --batch 32 --dtype bfloat16 --dropout 0.1 \
   --forms xla,blocked,pallas --pallas-tiles "128,64;64,128;128,128,8" --reps 5 2>&1 | tee "$OUT_DIR/gpu_attention.log" || echo "attention check: failed or cut (above)"
 budget=$(( 520 - (SECONDS - start) ))
-python3 benchmarks/gpu_paper_step.py --out "$OUT_DIR/gpu_step.jsonl" --budget "$budget" "$@" 2>&1 | tee "$OUT_DIR/gpu_step.log"
+python3 benchmarks/gpu_paper_step.py --out "$OUT_DIR/gpu_step.jsonl" --budget "$budget" --dump-hlo "$OUT_DIR/hlo" "$@" 2>&1 | tee "$OUT_DIR/gpu_step.log"
