@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import importlib
 
 import jax
 import jax.numpy as jnp
@@ -80,7 +81,7 @@ def supported(q, dropout_threshold: int) -> str | None:
     if jnp.dtype(q.dtype) not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16)):
         return f"dtype {q.dtype}"
     try:
-        from jax.experimental.pallas import triton  # noqa: F401  (deprecated in jax 0.11)
+        importlib.import_module("jax.experimental.pallas.triton")  # deprecated in jax 0.11
     except ImportError as e:
         return f"this jax ({jax.__version__}) has no Pallas Triton backend ({e})"
     return None
