@@ -37,7 +37,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import pallas as pl
 
-from sgf_jax.models import cpu_kernels
+from sgf_jax.models import cpu_kernels, graformer
+
 
 @dataclasses.dataclass(frozen=True)
 class Tiles:
@@ -92,14 +93,6 @@ def _params(tiles: Tiles):
     return plgpu.CompilerParams(num_warps=tiles.num_warps, num_stages=tiles.num_stages)
 
 
-def _fmix32(x):
-    x = x ^ (x >> 16)
-    x = x * jnp.uint32(0x85EBCA6B)
-    x = x ^ (x >> 13)
-    x = x * jnp.uint32(0xC2B2AE35)
-    return x ^ (x >> 16)
-
-
 def _keep(words_ref, bh, rows, cols, n: int, threshold: int):
     """Which probabilities of tile (rows, cols) of local head bh survive dropout: graformer.mask_bits'
     hash of the element index ((bh' * n + row) * n + col) under the two words (words_ref[0:2]),
@@ -107,9 +100,7 @@ def _keep(words_ref, bh, rows, cols, n: int, threshold: int):
     head = bh.astype(jnp.uint32) + words_ref[2]
     base = (head * jnp.uint32(n) + rows.astype(jnp.uint32)) * jnp.uint32(n)
     idx = base[:, None] + cols.astype(jnp.uint32)[None, :]
-    x = _fmix32(idx * jnp.uint32(0x9E3779B9) + words_ref[0])
-    bits = _fmix32(x ^ words_ref[1]) >> 16
-    return bits >= jnp.uint32(threshold)
+    return graformer.hash16(idx, words_ref[0], words_ref[1]) >= jnp.uint32(threshold)
 
 
 def _scores(q, k, cols, n: int, scale: float):

@@ -233,6 +233,14 @@ def _fmix32(x):
     return x ^ (x >> 16)
 
 
+def hash16(index, w0, w1):
+    """mask_bits' 16 random bits (in uint32) for element `index` (uint32) under key words w0, w1:
+    two rounds of _fmix32, keyed before each. The Pallas attention kernels draw their dropout
+    masks with it too (attention_pallas)."""
+    x = _fmix32(index * jnp.uint32(0x9E3779B9) + w0)
+    return _fmix32(x ^ w1) >> 16
+
+
 def mask_words(key) -> jax.Array:
     """The two uint32 words mask_bits keys its hash with (the fused attention kernel takes them)."""
     return jax.random.bits(key, (2,), jnp.uint32)
@@ -257,9 +265,7 @@ def mask_bits(key, shape) -> jax.Array:
     if n >= 1 << 32:
         raise ValueError(f"mask_bits: {n} elements, the counter is 32-bit (split the mask into blocks)")
     words = mask_words(key)
-    x = jax.lax.iota(jnp.uint32, n).reshape(shape)
-    x = _fmix32(x * jnp.uint32(0x9E3779B9) + words[0])
-    return (_fmix32(x ^ words[1]) >> 16).astype(jnp.uint16)
+    return hash16(jax.lax.iota(jnp.uint32, n).reshape(shape), words[0], words[1]).astype(jnp.uint16)
 
 
 def _dropout(x, rate: float, key):
