@@ -5,7 +5,7 @@
     python benchmarks/gpu_roofline.py --peak-tflops 312 --bandwidth 2.0   # A100 SXM
 
 No GPU needed: each step (the training loop's jitted, donated step, benchmarks/train_step.py's
-build, on abstract shapes) is traced as on a GPU (cpu_kernels.lower_for_gpu: no C++ CPU kernel,
+build_step, on abstract shapes) is traced as on a GPU (cpu_kernels.lower_for_gpu: no C++ CPU kernel,
 convolutions in XLA's native form, i.e. cuDNN; attention in the form --attention names) and
 lowered for CUDA (for an abstract H100 where jax's Pallas asks for a GPU). From the StableHLO it counts every convolution, dot_general and Pallas
 attention kernel (the matmul-class ops: the FLOPs an MFU figure counts): FLOPs from the shapes,
@@ -42,9 +42,7 @@ import numpy as np
 
 from sgf_jax import config as config_lib
 from sgf_jax.models import cpu_kernels
-from sgf_jax.training import optim, sharding as sharding_lib, step as step_lib
-from sgf_jax.training.state import create_state
-from sgf_jax.training.task import build_task
+from train_step import build_step
 
 _BYTES = {"bf16": 2, "f16": 2, "f32": 4, "f64": 8, "i32": 4, "ui32": 4, "i8": 1, "ui8": 1, "i1": 1}
 
@@ -197,17 +195,7 @@ def print_hlo(path: str, bw: float, top: int) -> None:
 
 def lowered_step(config, stage: str, batch: int):
     """The stage's train step traced as on a GPU on abstract shapes, lowered for CUDA: StableHLO text."""
-    jax.config.update("jax_default_prng_impl", config.prng_impl)
-    task = build_task(config)
-    sharding = sharding_lib.Sharding.create()
-    one = task.example_batch(1)
-    example = {k: jax.ShapeDtypeStruct((batch,) + v.shape[1:], v.dtype) for k, v in one.items()}
-    tx = optim.make_optimizer(config_lib.view(optim.OptimConfig, config.optim), 1000)
-    rng = jax.random.PRNGKey(0)
-    with cpu_kernels.tracing_for("gpu"):
-        variables = jax.eval_shape(task.init, rng, one)
-        state = jax.eval_shape(lambda v, r: create_state(v, tx, task.trained_modules(stage), r), variables, rng)
-    step_fn = step_lib.compile_train_step(task, tx, stage, sharding, state, example)
+    _, _, _, state, example, step_fn = build_step(config, stage, batch, abstract=True)
     return cpu_kernels.lower_for_gpu(lambda: step_fn.trace(state, example)).as_text()
 
 

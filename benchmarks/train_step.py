@@ -68,17 +68,24 @@ def _flops(staged) -> float | None:
         return None
 
 
-def build_step(config, stage: str, batch: int):
+def build_step(config, stage: str, batch: int, abstract: bool = False):
     """The training loop's jitted step of ``stage`` for ``config`` and what it runs on:
-    (task, tx, sharding, state, example, step_fn), one example batch repeated to ``batch``."""
+    (task, tx, sharding, state, example, step_fn), one example batch repeated to ``batch``.
+    abstract: state and example as jax.ShapeDtypeStructs (nothing initialised or allocated; for
+    lowering only, e.g. benchmarks/gpu_roofline.py)."""
     jax.config.update("jax_default_prng_impl", config.prng_impl)  # as the training loop does
     task = build_task(config)
     sharding = sharding_lib.Sharding.create()
-    example = sharding.global_batch(task.example_batch(batch))
     rng = jax.random.PRNGKey(0)
-    variables = jax.jit(task.init)(rng, example)
     tx = optim.make_optimizer(config_lib.view(optim.OptimConfig, config.optim), 1000)
-    state = jax.jit(lambda v, r: create_state(v, tx, task.trained_modules(stage), r))(variables, rng)
+    make_state = lambda v, r: create_state(v, tx, task.trained_modules(stage), r)  # noqa: E731
+    if abstract:
+        one = task.example_batch(1)  # parameters don't depend on the batch size
+        example = {k: jax.ShapeDtypeStruct((batch,) + v.shape[1:], v.dtype) for k, v in one.items()}
+        state = jax.eval_shape(make_state, jax.eval_shape(task.init, rng, one), rng)
+    else:
+        example = sharding.global_batch(task.example_batch(batch))
+        state = jax.jit(make_state)(jax.jit(task.init)(rng, example), rng)
     step_fn = step_lib.compile_train_step(task, tx, stage, sharding, state, example)
     return task, tx, sharding, state, example, step_fn
 
