@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import copy
 import math
 import re
 import time
@@ -223,9 +222,9 @@ def main(argv=None) -> None:
         for attn in (args.attention.split(",") if stage == "shape" else [""]):
             ov = [f"model.dtype={args.dtype}", "model.graformer.attention_block=0"] + list(args.overrides)
             ov += [f"model.graformer.attention_impl={attn}"] if attn else []
+            ov += [f"data.batch_size={args.batch}"] if args.batch else []
             config = config_lib.apply_overrides(config_lib.load_config(args.config), ov)
-            batch = args.batch or config.data.batch_size
-            config = config_lib.apply_overrides(copy.deepcopy(config), [f"data.batch_size={batch}"])
+            batch = config.data.batch_size
             t = time.perf_counter()
             text = lowered_step(config, stage, batch)
             ops = matmul_ops(text, _real_nodes(text))
@@ -247,10 +246,10 @@ def main(argv=None) -> None:
             print(f"  not counted: {len(gathers)} gathers (the graph convolutions' neighbour rows), "
                   f"{_nbytes(gathers) / 1e9:.1f} GB of outputs if each were written out (XLA fuses a "
                   f"gather into its consumer where it can)")
-            costly = collections.defaultdict(lambda: np.zeros(3))
+            costly = collections.defaultdict(lambda: np.zeros(2))
             for kind, f_exec, _, b, sig in ops:
-                costly[kind, sig] += (max(f_exec / peak, b / bw), f_exec, 1)
-            for (kind, sig), (secs, f, cnt) in sorted(costly.items(), key=lambda kv: -kv[1][0])[:args.top]:
+                costly[kind, sig] += (max(f_exec / peak, b / bw), 1)
+            for (kind, sig), (secs, cnt) in sorted(costly.items(), key=lambda kv: -kv[1][0])[:args.top]:
                 print(f"    {secs * 1e3:6.2f} ms  x{int(cnt):<3d} {kind:9s} {sig}")
 
 
