@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import collections
 import math
+import pathlib
 import re
 import time
 
@@ -167,6 +168,8 @@ def hlo_kernels(text: str):
                 continue
             if op == "fusion":
                 kind = "fusion " + (re.search(r"kind=(\w+)", rest) or re.search("()", "")).group(1)
+                custom = re.search(r'"fusion_backend_config":\{"kind":"([^"]+)"', rest)
+                kind += f" {custom.group(1)}" if custom else ""
             elif op == "custom-call":
                 kind = "custom-call " + re.search(r'custom_call_target="([^"]+)"', rest).group(1)
             else:
@@ -176,26 +179,94 @@ def hlo_kernels(text: str):
     return walk(entry, 1)
 
 
-def print_hlo(path: str, bw: float, top: int) -> None:
-    import gzip
-    opener = gzip.open if path.endswith(".gz") else open
-    with opener(path, "rt") as f:
-        kernels = hlo_kernels(f.read())
+_MATMUL_KINDS = ("cudnn$conv", "cudnn$fusion", "gemm", "cublas", "xla.gpu.triton")
+
+
+def is_matmul_kernel(kind: str) -> bool:
+    """Whether an optimised module's kernel kind (hlo_kernels) is a matmul-class one: a cuDNN
+    convolution or fusion, a cuBLAS / Triton GEMM, a Pallas (Triton) kernel."""
+    return any(k in kind for k in _MATMUL_KINDS)
+
+
+def print_kernels(kernels, bw: float, top: int, head: str) -> None:
     by = collections.defaultdict(lambda: [0, 0.0])
     for kind, b, _ in kernels:
         by[kind][0] += 1
         by[kind][1] += b
     total = sum(b for _, b, _ in kernels)
-    print(f"{path}: {len(kernels)} kernels per step, {total / 1e9:.1f} GB of operands and results: "
+    print(f"{head}{len(kernels)} kernels per step, {total / 1e9:.1f} GB of operands and results: "
           f"{total / bw * 1e3:.2f} ms at {bw / 1e12:g} TB/s")
     for kind, (n, b) in sorted(by.items(), key=lambda kv: -kv[1][1])[:top]:
         print(f"  {b / 1e9:8.2f} GB  {b / bw * 1e3:7.2f} ms  x{n:<5d} {kind}")
+
+
+def print_hlo(path: str, bw: float, top: int) -> None:
+    import gzip
+    opener = gzip.open if path.endswith(".gz") else open
+    with opener(path, "rt") as f:
+        print_kernels(hlo_kernels(f.read()), bw, top, f"{path}: ")
 
 
 def lowered_step(config, stage: str, batch: int):
     """The stage's train step traced as on a GPU on abstract shapes, lowered for CUDA: StableHLO text."""
     _, _, _, state, example, step_fn = build_step(config, stage, batch, abstract=True)
     return cpu_kernels.lower_for_gpu(lambda: step_fn.trace(state, example)).as_text()
+
+
+def compile_only_target(path: str):
+    """(a training.sharding.Sharding over one compile-only CUDA device, its device kind) for the
+    GpuTargetConfigProto text at `path`: jit for it runs XLA's GPU compiler on this host, no GPU
+    (jax's CUDA plugin installed, its backend not started)."""
+    from jax.experimental import topologies
+    from sgf_jax.training import sharding as sharding_lib
+    jax.config.update("jax_platforms", "cpu")  # no CUDA backend to start (no GPU or driver here)
+    with open(path) as f:
+        target = f.read()
+    try:
+        topo = topologies.get_topology_desc(platform="cuda", target_config=target, topology="1x1x1")
+    except Exception as e:  # noqa: BLE001 - the plugin missing or the config unreadable: say which
+        raise SystemExit(f"--compile: no compile-only CUDA device for --target-config {path} ({e}); it "
+                         f"needs jax's CUDA plugin, no GPU: pip install 'jax[cuda13]=={jax.__version__}'")
+    kind = re.search(r'device_description_str:\s*"([^"]+)"', target)
+    mesh = jax.sharding.Mesh(np.array(topo.devices), ("data",), axis_types=(jax.sharding.AxisType.Auto,))
+    return sharding_lib.Sharding(mesh), (kind.group(1) if kind else "NVIDIA H100 80GB HBM3")
+
+
+def compiled_step(config, stage: str, batch: int, sharding, device_kind: str):
+    """The stage's train step (as the config runs it) compiled by XLA's GPU compiler for the
+    compile-only device of `sharding`: the jax.stages.Compiled."""
+    _, _, _, state, example, step_fn = build_step(config, stage, batch, abstract=True, sharding=sharding)
+    with cpu_kernels.tracing_for("gpu"), cpu_kernels.abstract_gpu(device_kind, axis="data"):
+        lowered = step_fn.trace(state, example).lower(lowering_platforms=("cuda",))
+    return lowered.compile()
+
+
+def report_compiled(config, stage: str, name: str, batch: int, target, args, matmul_s: float,
+                    model_flops: float, peak: float, bw: float) -> None:
+    from train_step import compiled_memory
+    t = time.perf_counter()
+    compiled = compiled_step(config, stage, batch, *target)
+    secs = time.perf_counter() - t
+    text = compiled.as_text()
+    kernels = hlo_kernels(text)
+    memory = compiled_memory(compiled)
+    mem = f"{memory / 2**30:.2f} GiB" if memory is not None else "n/a"
+    print_kernels(kernels, bw, args.top + 4,
+                  f"  compiled for {target[1]} (compile-only: XLA's own fusions and layouts, default "
+                  f"cuDNN / GEMM algorithms) in {secs:.0f} s; memory analysis {mem}; ")
+    other = sum(b for kind, b, _ in kernels if not is_matmul_kernel(kind))
+    total_s = matmul_s + other / bw
+    print(f"  the other kernels (elementwise, reductions, copies): {other / 1e9:.1f} GB, {other / bw * 1e3:.2f} ms "
+          f"at {bw / 1e12:g} TB/s; with the matmul-class roofline {total_s * 1e3:.2f} ms -> MFU ceiling "
+          f"{100 * model_flops / peak / total_s:5.1f}%")
+    if args.dump:
+        import gzip
+        import os
+        os.makedirs(args.dump, exist_ok=True)
+        path = os.path.join(args.dump, name.replace(" ", "_") + ".after_optimizations.txt.gz")
+        with gzip.open(path, "wt") as f:
+            f.write(text)
+        print(f"  kept {path}")
 
 
 def main(argv=None) -> None:
@@ -210,12 +281,19 @@ def main(argv=None) -> None:
     p.add_argument("--top", type=int, default=5, help="the costliest op shapes listed per step")
     p.add_argument("--hlo", default="", help="an optimised HLO module's text (.txt or .txt.gz) to read "
                                              "instead of lowering (module docstring)")
+    p.add_argument("--compile", action="store_true",
+                   help="also compile each step with XLA's GPU compiler for --target-config, no GPU "
+                        "needed (jax's CUDA plugin installed; module docstring)")
+    p.add_argument("--target-config", default=str(pathlib.Path(__file__).parent / "gpu_targets" / "h100_sxm.txtpb"),
+                   help="XLA GpuTargetConfigProto text for --compile")
+    p.add_argument("--dump", default="", help="with --compile: keep each optimised module here (gzipped)")
     p.add_argument("overrides", nargs="*", help="dotted config overrides")
     args = p.parse_args(argv)
     peak, bw = args.peak_tflops * 1e12, args.bandwidth * 1e12
     if args.hlo:
         print_hlo(args.hlo, bw, max(args.top, 12))
         return
+    target = compile_only_target(args.target_config) if args.compile else None
     print(f"jax {jax.__version__}, config {args.config}, {args.dtype}; roofline at {args.peak_tflops:g} TFLOP/s, "
           f"{args.bandwidth:g} TB/s (ridge {peak / bw:.0f} FLOP/byte)")
     for stage in args.stages.split(","):
@@ -251,6 +329,11 @@ def main(argv=None) -> None:
                 costly[kind, sig] += (max(f_exec / peak, b / bw), 1)
             for (kind, sig), (secs, cnt) in sorted(costly.items(), key=lambda kv: -kv[1][0])[:args.top]:
                 print(f"    {secs * 1e3:6.2f} ms  x{int(cnt):<3d} {kind:9s} {sig}")
+            if target is not None:  # the step as the config runs it (XLA's attention blocked, if so)
+                as_run = [o for o in ov if not o.startswith("model.graformer.attention_block=")]
+                run = config_lib.apply_overrides(config_lib.load_config(args.config), as_run)
+                report_compiled(run, stage, f"{stage}_{attn or 'pose'}_{args.dtype}_b{batch}", batch, target,
+                                args, total[3], total[1], peak, bw)
 
 
 def _real_nodes(text: str) -> dict[int, int]:

@@ -68,14 +68,15 @@ def _flops(staged) -> float | None:
         return None
 
 
-def build_step(config, stage: str, batch: int, abstract: bool = False):
+def build_step(config, stage: str, batch: int, abstract: bool = False, sharding=None):
     """The training loop's jitted step of ``stage`` for ``config`` and what it runs on:
     (task, tx, sharding, state, example, step_fn), one example batch repeated to ``batch``.
     abstract: state and example as jax.ShapeDtypeStructs (nothing initialised or allocated; for
-    lowering only, e.g. benchmarks/gpu_roofline.py)."""
+    lowering only, e.g. benchmarks/gpu_roofline.py). sharding: the training.sharding.Sharding to
+    jit for (default: over this process's devices; gpu_roofline passes one over compile-only GPUs)."""
     jax.config.update("jax_default_prng_impl", config.prng_impl)  # as the training loop does
     task = build_task(config)
-    sharding = sharding_lib.Sharding.create()
+    sharding = sharding or sharding_lib.Sharding.create()
     rng = jax.random.PRNGKey(0)
     tx = optim.make_optimizer(config_lib.view(optim.OptimConfig, config.optim), 1000)
     make_state = lambda v, r: create_state(v, tx, task.trained_modules(stage), r)  # noqa: E731

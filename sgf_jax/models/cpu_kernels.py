@@ -91,24 +91,33 @@ def tracing_for(platform: str):
 def lower_for_gpu(trace, device_kind: str = "NVIDIA H100 80GB HBM3"):
     """trace() (a function returning a jax.stages.Traced) run under tracing_for('gpu') and lowered
     for CUDA, on any host: the jax.stages.Lowered. jax >= 0.11's Pallas lowers Triton kernels only
-    for a known GPU: without one the trace and lowering are redone under an abstract device of
-    `device_kind` (an H100 by default, what the lent machines have)."""
-    import jax
+    for a known GPU: without one the trace and lowering are redone under abstract_gpu(device_kind)."""
     try:
         with tracing_for("gpu"):
             return trace().lower(lowering_platforms=("cuda",))
     except RuntimeError as e:
         if "GPU" not in str(e):
             raise
-        try:
-            from jax._src.mesh import AbstractDevice
-            device = AbstractDevice(device_kind=device_kind, num_cores=None, platform="gpu")
-            mesh = jax.sharding.AbstractMesh((1,), ("gpu",), abstract_device=device)
-        except (ImportError, TypeError, AttributeError) as why:
-            raise RuntimeError(f"this jax lowers Pallas' GPU kernels only for a GPU ({e}) and takes no "
-                               f"abstract one ({why})") from e
-        with tracing_for("gpu"), jax.sharding.use_abstract_mesh(mesh):
+        with tracing_for("gpu"), abstract_gpu(device_kind, why=e):
             return trace().lower(lowering_platforms=("cuda",))
+
+
+@contextlib.contextmanager
+def abstract_gpu(device_kind: str = "NVIDIA H100 80GB HBM3", axis: str = "gpu", why: Exception | None = None):
+    """Within this context jax's Pallas lowers its Triton kernels for an abstract GPU of
+    `device_kind` (an H100 by default, what the lent machines have): jax >= 0.11 asks the default
+    device otherwise, and a host without a GPU (or a compile-only one: gpu_roofline --compile) has
+    none. A one-device abstract mesh over `axis` (the jitted function's own mesh axis, if any)."""
+    import jax
+    try:
+        from jax._src.mesh import AbstractDevice
+        device = AbstractDevice(device_kind=device_kind, num_cores=None, platform="gpu")
+        mesh = jax.sharding.AbstractMesh((1,), (axis,), abstract_device=device)
+    except (ImportError, TypeError, AttributeError) as e:
+        raise RuntimeError(f"this jax lowers Pallas' GPU kernels only for a GPU ({why}) and takes no "
+                           f"abstract one ({e})") from (why or e)
+    with jax.sharding.use_abstract_mesh(mesh):
+        yield
 
 
 def trace_platform() -> str:
