@@ -9,7 +9,11 @@ writes them in the slow form; here each layer is a `jax.custom_vjp` whose backwa
 `channel_sum` (benchmarks/batch_norm.py: figures in benchmarks/README.md). The values are the same
 arithmetic as flax's (E[x^2] - E[x]^2 variance clipped at 0, float32 statistics for bfloat16 inputs)
 summed in another order, in x's dtype promoted to at least float32; the gradients are the textbook BatchNorm backward (tests compare both with
-flax's). Not measured on a GPU, where XLA's plain reductions are fast already.
+flax's). Traced for a GPU, `channel_sum` is one plain reduction: the (N / R, R * C) reshape pins
+the array to a channel-last physical layout, while XLA runs 3D convolutions channel-first on
+Hopper, so that form cost a transpose on each side of every cuDNN convolution; PoseNet's paper-config
+bfloat16 step compiled for an H100 moved 112.8 GB per step with it and 57.8 GB without
+(benchmarks/gpu_roofline.py --compile, benchmarks/README.md).
 
 On one CPU device, in float32, the sums run on the project's C++ kernels instead
 (cpu_kernels.py, built on first use): XLA:CPU still makes a reduction with a fused elementwise
@@ -72,10 +76,13 @@ def _summed(x):
 
 def channel_sum(x):
     """(B, ..., C) -> (C,) sum over every axis but the last, accumulated in at least float32,
-    through a row-major (rows, R * C) layout (or the C++ kernel: module docstring). R divides the
-    positions per example, so a batch sharded on its first axis stays sharded along the rows."""
+    through a row-major (rows, R * C) layout on a CPU (or the C++ kernel), one reduction when
+    traced for a GPU (module docstring). R divides the positions per example, so a batch sharded on
+    its first axis stays sharded along the rows."""
     if _kernels(x):
         return _summed(x)
+    if cpu_kernels.trace_platform() != "cpu":
+        return x.sum(tuple(range(x.ndim - 1)), dtype=_stat_dtype(x))
     c = x.shape[-1]
     per_example = x.size // (c * x.shape[0]) if x.ndim > 1 and x.shape[0] else 1
     r = max(1, 256 // c)

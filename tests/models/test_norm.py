@@ -20,6 +20,22 @@ def test_channel_sum_is_the_sum_over_every_axis_but_the_last(shape):
     assert bf.dtype == jnp.float32
 
 
+def test_channel_sum_traced_for_a_gpu_is_one_plain_reduction():
+    """Traced for a GPU the sum is one reduction over the leading axes, with no reshape: the CPU
+    form's (rows, R * C) reshape pins the array to a channel-last layout, while XLA runs 3D
+    convolutions channel-first on Hopper, so it cost a transpose around every cuDNN convolution
+    (benchmarks/gpu_roofline.py --compile). Same values as the CPU form."""
+    from sgf_jax.models import cpu_kernels
+    x = jnp.asarray(np.random.default_rng(0).standard_normal((2, 4, 6, 4, 8)), jnp.float32)
+    with cpu_kernels.tracing_for("gpu"):
+        jaxpr = str(jax.make_jaxpr(norm.channel_sum)(x))
+        gpu = jax.jit(lambda v: norm.channel_sum(v))(x)  # a jit of its own: tracing_for is not in the cache key
+    assert "reshape" not in jaxpr and jaxpr.count("reduce_sum") == 1
+    with cpu_kernels.tracing_for("cpu"):  # bfloat16: XLA's form (the C++ kernels are float32 only)
+        assert "reshape" in str(jax.make_jaxpr(norm.channel_sum)(jnp.asarray(x, jnp.bfloat16)))
+    np.testing.assert_allclose(np.asarray(gpu), np.asarray(jax.jit(norm.channel_sum)(x)), rtol=1e-5, atol=1e-5)
+
+
 def test_add_bias_gradient():
     rng = np.random.default_rng(1)
     y, b, p = (jnp.asarray(rng.standard_normal(s), jnp.float32) for s in ((2, 3, 4, 5, 6), (6,), (2, 3, 4, 5, 6)))
