@@ -3,6 +3,8 @@
     python benchmarks/gpu_roofline.py                       # paper config, batch 32, bfloat16, H100
     python benchmarks/gpu_roofline.py --stages shape --attention xla,pallas --top 8
     python benchmarks/gpu_roofline.py --peak-tflops 312 --bandwidth 2.0   # A100 SXM
+    python benchmarks/gpu_roofline.py --compile --dump /tmp/hlo          # + XLA's GPU compiler, no GPU
+    python benchmarks/gpu_roofline.py --compile --tiles "128,64;64,128,8" # Pallas tilings vs shared memory
 
 No GPU needed: each step (the training loop's jitted, donated step, benchmarks/train_step.py's
 build_step, on abstract shapes) is traced as on a GPU (cpu_kernels.lower_for_gpu: no C++ CPU kernel,
@@ -21,6 +23,16 @@ instruction of the entry computation and of while bodies (times their known trip
 no-ops (parameters, tuples, bitcasts, constants) - with the bytes of its operands and results,
 by kind (fusion kind, custom-call target, op): with XLA's own fusion decisions, the least memory
 traffic of the whole step, elementwise passes included, and the number of kernel launches.
+
+--compile also compiles each step, as the config runs it, with XLA's GPU compiler for the GPU
+of --target-config (default gpu_targets/h100_sxm.txtpb) on this host, without a GPU: a
+compile-only CUDA device (jax.experimental.topologies; needs jax's CUDA plugin,
+`pip install 'jax[cuda13]==<jax's version>'`, whose backend is never started). Its optimised
+module is the one the device would run but for autotuning (cuDNN / GEMM algorithms at their
+defaults): XLA's own layouts and fusions, so every kernel and its traffic, as with --hlo, plus
+XLA's memory analysis; the ceiling then adds the non-matmul kernels' bytes / bandwidth to the
+matmul-class roofline. Triton compiles the Pallas kernels there too: --tiles checks tilings
+against the GPU's shared memory.
 
 XLA's attention form is lowered unblocked (attention_block=0): the blocked form, what the config
 runs, does the same products inside lax.map loops (whose bodies the text holds once) plus a
@@ -241,6 +253,38 @@ def compiled_step(config, stage: str, batch: int, sharding, device_kind: str):
     return lowered.compile()
 
 
+def compile_tilings(specs: str, target, batch: int = 32, heads: int = 4, head_size: int = 32,
+                    nodes=(3342, 2562)) -> None:
+    """Compile the Pallas attention's forward + backward (bfloat16, with dropout) at the paper's
+    stage-2 shapes for each tiling of `specs` ('block_q,block_k[,warps[,stages]];...') on the
+    compile-only device: Triton compiles each kernel for it, so a tiling over the GPU's shared
+    memory fails here, as it would there."""
+    import jax.numpy as jnp
+    from sgf_jax.models import attention_pallas
+    sharding, kind = target
+    rep = jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec())
+    for spec in specs.split(";"):
+        tiles = attention_pallas.Tiles.parse(spec)
+        for n in nodes:
+            q = jax.ShapeDtypeStruct((batch, heads, n, head_size), jnp.bfloat16, sharding=rep)
+            words = jax.ShapeDtypeStruct((4,), jnp.uint32, sharding=rep)
+
+            def loss(q, k, v, words, tiles=tiles):
+                o = attention_pallas.attention(q, k, v, scale=head_size ** -0.5, words=words,
+                                               threshold=6554, keep_scale=1 / 0.9, tiles=tiles)
+                return jnp.sum(o.astype(jnp.float32))
+            t = time.perf_counter()
+            try:
+                with cpu_kernels.tracing_for("gpu"), cpu_kernels.abstract_gpu(kind, axis="data"):
+                    lowered = jax.jit(jax.grad(loss, argnums=(0, 1, 2))).trace(q, q, q, words).lower(
+                        lowering_platforms=("cuda",))
+                kernels = lowered.compile().as_text().count("xla.gpu.triton")
+                print(f"  tiles {spec:12s} N {n}: compiled for {kind} in {time.perf_counter() - t:.0f} s "
+                      f"({kernels} Triton kernels)")
+            except Exception as e:  # noqa: BLE001 - report each tiling, go on
+                print(f"  tiles {spec:12s} N {n}: does not compile: {type(e).__name__}: {str(e)[:300]}")
+
+
 def report_compiled(config, stage: str, name: str, batch: int, target, args, matmul_s: float,
                     model_flops: float, peak: float, bw: float) -> None:
     from train_step import compiled_memory
@@ -287,6 +331,8 @@ def main(argv=None) -> None:
     p.add_argument("--target-config", default=str(pathlib.Path(__file__).parent / "gpu_targets" / "h100_sxm.txtpb"),
                    help="XLA GpuTargetConfigProto text for --compile")
     p.add_argument("--dump", default="", help="with --compile: keep each optimised module here (gzipped)")
+    p.add_argument("--tiles", default="", help="with --compile: only compile the Pallas attention at the "
+                                               "paper's shapes for these tilings ('128,64;64,128,8')")
     p.add_argument("overrides", nargs="*", help="dotted config overrides")
     args = p.parse_args(argv)
     peak, bw = args.peak_tflops * 1e12, args.bandwidth * 1e12
@@ -294,6 +340,11 @@ def main(argv=None) -> None:
         print_hlo(args.hlo, bw, max(args.top, 12))
         return
     target = compile_only_target(args.target_config) if args.compile else None
+    if args.tiles:
+        if target is None:
+            raise SystemExit("--tiles needs --compile")
+        compile_tilings(args.tiles, target)
+        return
     print(f"jax {jax.__version__}, config {args.config}, {args.dtype}; roofline at {args.peak_tflops:g} TFLOP/s, "
           f"{args.bandwidth:g} TB/s (ridge {peak / bw:.0f} FLOP/byte)")
     for stage in args.stages.split(","):

@@ -37,6 +37,13 @@ for name in ("jax", "jaxlib", "flax", "optax", "orbax.checkpoint", "grain", "num
     except Exception as e:  # report, the benchmark below says what fails
         print(f"  {name}: {type(e).__name__}: {e}")
 import sgf_jax  # noqa: F401  (fails here, early, if a dependency is missing)
+try:  # the device's own XLA target description, for gpu_roofline.py --target-config on a CPU host
+    import os
+    from jax._src.lib import _jax
+    with open(os.path.join(os.environ.get("OUT", "/tmp"), "gpu_target_config.txtpb"), "w") as f:
+        f.write(str(_jax.get_topology_for_devices(jax.devices()).target_config))
+except Exception as e:  # noqa: BLE001 - a record only
+    print(f"  target config not kept: {type(e).__name__}: {e}")
 PY
 # The Pallas flash-attention kernels (never compiled on a GPU before): agreement with XLA's form
 # (same dropout mask) and fwd / fwd+bwd times at the paper's stage-2 shapes, at four tilings

@@ -112,7 +112,8 @@ def abstract_gpu(device_kind: str = "NVIDIA H100 80GB HBM3", axis: str = "gpu", 
     try:
         from jax._src.mesh import AbstractDevice
         device = AbstractDevice(device_kind=device_kind, num_cores=None, platform="gpu")
-        mesh = jax.sharding.AbstractMesh((1,), (axis,), abstract_device=device)
+        mesh = jax.sharding.AbstractMesh((1,), (axis,), axis_types=(jax.sharding.AxisType.Auto,),
+                                         abstract_device=device)  # Auto: as training.sharding's mesh
     except (ImportError, TypeError, AttributeError) as e:
         raise RuntimeError(f"this jax lowers Pallas' GPU kernels only for a GPU ({why}) and takes no "
                            f"abstract one ({e})") from (why or e)
