@@ -40,8 +40,9 @@ import sgf_jax  # noqa: F401  (fails here, early, if a dependency is missing)
 try:  # the device's own XLA target description, for gpu_roofline.py --target-config on a CPU host
     import os
     from jax._src.lib import _jax
+    target = str(_jax.get_topology_for_devices(jax.devices()).target_config)
     with open(os.path.join(os.environ.get("OUT", "/tmp"), "gpu_target_config.txtpb"), "w") as f:
-        f.write(str(_jax.get_topology_for_devices(jax.devices()).target_config))
+        f.write(target)
 except Exception as e:  # noqa: BLE001 - a record only
     print(f"  target config not kept: {type(e).__name__}: {e}")
 PY
