@@ -19,8 +19,10 @@ probabilities several times per step.
 written to a temporary name and renamed, so concurrent first uses are safe) and registers the FFI
 targets. Without a compiler, or if the build fails, it warns once, naming the reason, and returns
 None: conv3d.py then runs 'stacked2d', which computes the same function. SGF_JAX_CPU_KERNELS=0
-turns the kernels off. The build itself is ffi_build.py's, which an exported artifact carries with
-this source so its loader can build the kernels too (exporter.py, artifact.py).
+turns the kernels off; SGF_JAX_VECTOR_WIDTH=4|8|16 builds them for that SIMD width instead of the
+CPU's widest (vector_width_override). The build itself is ffi_build.py's, which an exported
+artifact carries with this source so its loader can build the kernels too (exporter.py,
+artifact.py).
 """
 from __future__ import annotations
 
@@ -36,6 +38,7 @@ from sgf_jax.models import ffi_build
 
 SOURCE = pathlib.Path(__file__).with_name("cpu_conv3d.cc")
 ENV = "SGF_JAX_CPU_KERNELS"
+WIDTH_ENV = "SGF_JAX_VECTOR_WIDTH"
 CONV_TARGET = "sgf_conv3d"
 WGRAD_TARGET = "sgf_conv3d_wgrad"
 WINOGRAD_TARGET = "sgf_conv3d_winograd"
@@ -160,9 +163,24 @@ def _cache_dir() -> pathlib.Path:
     return runtime.cache_root() / "kernels"
 
 
+def vector_width_override() -> int | None:
+    """$SGF_JAX_VECTOR_WIDTH (4, 8 or 16 floats), the SIMD width to build the kernels for, or None:
+    the widest the CPU has (16 with AVX-512, 8 with AVX2). An AVX-512 CPU that runs 512-bit
+    instructions as two 256-bit halves may do better at 8 (benchmarks/README, "Session 20")."""
+    value = os.environ.get(WIDTH_ENV, "").strip()
+    if not value:
+        return None
+    if value not in ("4", "8", "16"):
+        raise ValueError(f"${WIDTH_ENV}={value!r}: expected 4, 8 or 16 (floats per SIMD vector), "
+                         f"or unset for the CPU's widest")
+    return int(value)
+
+
 def build(cache_dir: pathlib.Path | None = None) -> pathlib.Path:
     """Compile cpu_conv3d.cc for this machine (or reuse the cached build) -> the library's path."""
-    return ffi_build.build(SOURCE, cache_dir or _cache_dir())
+    width = vector_width_override()
+    defines = {"SGF_JAX_VECTOR_WIDTH": width} if width else None
+    return ffi_build.build(SOURCE, cache_dir or _cache_dir(), defines)
 
 
 _UNSET = object()

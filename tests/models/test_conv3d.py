@@ -372,6 +372,21 @@ def test_kernels_built_for_another_vector_width_compute_the_same(tmp_path):
     assert worst < RTOL, worst
 
 
+def test_vector_width_override_is_passed_to_the_build_and_checked(tmp_path, monkeypatch):
+    """$SGF_JAX_VECTOR_WIDTH picks the width the kernels are built for (a define of the build, so
+    its own cache entry); a value the source can't build is refused, naming the variable."""
+    seen = []
+    monkeypatch.setattr(ffi_build, "build", lambda source, cache, defines=None: seen.append(defines) or tmp_path)
+    monkeypatch.delenv(cpu_kernels.WIDTH_ENV, raising=False)
+    cpu_kernels.build(tmp_path)
+    monkeypatch.setenv(cpu_kernels.WIDTH_ENV, "8")
+    cpu_kernels.build(tmp_path)
+    assert seen == [None, {"SGF_JAX_VECTOR_WIDTH": 8}]
+    monkeypatch.setenv(cpu_kernels.WIDTH_ENV, "32")
+    with pytest.raises(ValueError, match="SGF_JAX_VECTOR_WIDTH='32'"):
+        cpu_kernels.build(tmp_path)
+
+
 def test_bad_input_is_named():
     with pytest.raises(ValueError, match="impl"):
         c3.resolve_impl("cudnn")
