@@ -737,9 +737,11 @@ void wino_forward(ffi::ThreadPool* pool, const WinoShape& s, const float* xp, co
 // The adjoint of the forward form: with V the transformed input tiles (as in the forward pass)
 // and D = A g A^T the output gradient's tiles taken back through the output transform,
 //   dU_a = sum_tiles V_a^T D_a   (64 GEMMs, reductions over the tiles),   dw = G^T dU G
-// (the last in JAX, conv3d.py). Per axis, A g = (g0, g0 + g1, g0 - g1, -g1). As the direct
-// kernel gradient: the tiles in fixed shares, each with its own partial sum, added in share order
-// (the same bits in every run).
+// (the last in JAX, conv3d.py). Per axis, A g = (g0, g0 + g1, g0 - g1, -g1). Two schedules, both
+// giving the same bits in every run: a small dU as the direct kernel gradient does, the tiles in
+// fixed shares, each with its own partial sum, added in share order; a large one with the tiles in
+// passes (wino_wgrad_chunk), each pass's transforms shared out by tiles, then its 64 (216)
+// products by positions, each position's dU summed by one thread in pass order.
 //
 //   xp (B, 2TX + 2, 2TY + 2, 2TZ + 2, CP), g (B, Xo, Yo, Zo, O) with Xo in {2TX - 1, 2TX} (and so
 //   for y, z; the missing row is zero) -> du (64, CP, OP)
@@ -819,7 +821,19 @@ inline void wino5_grad_tile(const WinoShape& s, int64_t Xo, int64_t Yo, int64_t 
   }
 }
 
-void wino_wgrad(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Zo, const float* xp,
+// Tiles per pass of the kernel gradient: the pass's V and D (shared by the workers) within about
+// 8 MB, so that each position's dU (CP x OP floats) is read and written once per pass while a
+// pass's V_a^T D_a is a long product (at CP = OP = 128 per-worker chunks of 16 tiles, each adding
+// into its own 4 MB partial dU, moved ~8 MB of partials per 16 tiles: the 11^3 layers' kernel
+// gradients ran at a tenth of the forward's speed; benchmarks/README, "Session 21").
+int64_t wino_wgrad_chunk(const WinoShape& s) {
+  const int64_t fit = (int64_t{8} << 20) / (s.positions() * (s.CP + s.OP) * 4);
+  return std::max<int64_t>(1, std::min<int64_t>(s.tiles(), std::max<int64_t>(16, fit)));
+}
+
+// A small dU (at most kWgradPartialBytes): each worker's chunks of the tiles (wino_chunk, within
+// its L2 cache) add into the partial dU of their share, the shares are added in share order.
+void wino_wgrad_partials(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Zo, const float* xp,
                 const float* g, float* du) {
   const int64_t n = s.tiles(), nt = wino_chunk(s), chunks = (n + nt - 1) / nt;
   const int64_t vs = nt * s.CP + 16, ds = nt * s.OP + 16;  // planes a cache line apart (wino_forward)
@@ -868,6 +882,61 @@ void wino_wgrad(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, int64_t Y
     float sum = 0.f;
     for (int64_t p = 0; p < shares; ++p) sum += part[p][i];
     du[i] = sum;
+  }
+}
+
+// A large dU: the tiles in passes (wino_wgrad_chunk), as above.
+void wino_wgrad_passes(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Zo, const float* xp,
+                const float* g, float* du) {
+  const int64_t n = s.tiles(), P = s.positions(), plane = s.CP * s.OP;
+  if (n == 0) {
+    std::memset(du, 0, P * plane * 4);
+    return;
+  }
+  const int64_t nt = wino_wgrad_chunk(s), passes = (n + nt - 1) / nt;
+  const int64_t vs = nt * s.CP + 16, ds = nt * s.OP + 16;  // planes a cache line apart (wino_forward)
+  const int workers = max_workers();
+  Floats V = aligned_floats(P * vs), D = aligned_floats(P * ds);
+  for (int64_t pass = 0; pass < passes; ++pass) {
+    const int64_t t0 = pass * nt, m = std::min(nt, n - t0);
+    // the pass's tiles through the input and gradient transforms, shared out by tiles
+    parallel_for(pool, m, std::max<int64_t>(1, m / (8 * workers)), workers, [&](int64_t i0, int64_t i1, int) {
+      wino_input_chunk(s, xp, t0 + i0, i1 - i0, V.get() + i0 * s.CP, vs);
+      for (int64_t t = i0; t < i1; ++t) {
+        int64_t b, x, yy, z;
+        tile_origin(s, t0 + t, &b, &x, &yy, &z);
+        for (int64_t o = 0; o < s.OP; o += VW) {
+          if (s.P == 6) {
+            wino5_grad_tile(s, Xo, Yo, Zo, g, b, x, yy, z, o, D.get() + t * s.OP + o, ds);
+          } else {
+            wino_grad_tile(s, Xo, Yo, Zo, g, b, x, yy, z, o, D.get() + t * s.OP + o, ds);
+          }
+        }
+      }
+    });
+    // dU_a += V_a^T D_a, shared out by positions: each position's sum is one thread's, over the
+    // passes in order (the same bits in every run, whatever the number of threads)
+    parallel_for(pool, P, std::max<int64_t>(1, P / (4 * workers)), workers, [&](int64_t a0, int64_t a1, int) {
+      for (int64_t a = a0; a < a1; ++a) {
+        float* ua = du + a * plane;
+        if (pass == 0) std::memset(ua, 0, plane * 4);
+        tn_rows(V.get() + a * vs, s.CP, s.CP, D.get() + a * ds, m, ua, s.OP);
+      }
+    });
+  }
+}
+
+// dU bytes up to which the partial sums per share beat the passes (benchmarks/README, "Session 21":
+// 44^3 x 32 channels, 0.25 / 0.9 MB dU, ran 1.2-1.3x slower in passes; 11^3 x 128 and 22^3 x 64
+// channels of 5^3, 4 / 3.5 MB, 1.1-1.3x faster)
+constexpr int64_t kWgradPartialBytes = int64_t{1} << 20;
+
+void wino_wgrad(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Zo, const float* xp,
+                const float* g, float* du) {
+  if (s.positions() * s.CP * s.OP * 4 <= kWgradPartialBytes) {
+    wino_wgrad_partials(pool, s, Xo, Yo, Zo, xp, g, du);
+  } else {
+    wino_wgrad_passes(pool, s, Xo, Yo, Zo, xp, g, du);
   }
 }
 

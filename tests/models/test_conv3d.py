@@ -175,13 +175,15 @@ def test_direct_kernels_match_xla(b, shape, cin, cout, k):
 
 # (batch, spatial, Cin, Cout, padding): even and odd extents (a row of zeros added and cropped),
 # channel counts with vector tails, several tile chunks, padding wider than 1 and negative (the
-# input gradient's crop), a 1-wide axis
+# input gradient's crop), a 1-wide axis; and channels enough for a dU > 1 MB, whose kernel gradient
+# runs in passes of the tiles (several here) instead of partial sums per share (cpu_conv3d.cc)
 WINOGRAD_CASES = [
     (2, (6, 8, 10), 16, 16, "SAME"),
     (1, (5, 7, 9), 20, 37, "SAME"),
     (3, (4, 3, 6), 33, 17, ((0, 2), (1, 1), (2, 0))),
     (1, (9, 1, 8), 16, 24, ((1, 1), (2, 2), (0, 0))),
     (2, (12, 12, 12), 16, 16, "VALID"),
+    (8, (6, 5, 6), 80, 72, "SAME"),
 ]
 
 
@@ -214,13 +216,14 @@ def test_winograd_under_vmap_and_switched_off():
     assert c3.winograd_applies(w.shape)  # restored on leaving
 
 
-@pytest.mark.parametrize("size", [3, 5])
-def test_winograd_kernel_gradient_is_bitwise_reproducible(size):
-    """Like the direct kernel gradient: fixed shares of the tile chunks, added in share order."""
+@pytest.mark.parametrize("size,c", [(3, 16), (5, 16), (3, 96)])
+def test_winograd_kernel_gradient_is_bitwise_reproducible(size, c):
+    """Like the direct kernel gradient: fixed shares of the tile chunks, added in share order; or
+    (96 channels: a 2.4 MB dU) in passes, each position summed by one thread in pass order."""
     _kernels_or_skip()
     rng = np.random.default_rng(7)
-    x = jnp.asarray(rng.normal(size=(2, 12, 12, 12, 16)).astype(np.float32))  # 432 tiles: 4 chunks (3^3)
-    k = jnp.asarray(rng.normal(size=(size, size, size, 16, 16)).astype(np.float32))
+    x = jnp.asarray(rng.normal(size=(2, 12, 12, 12, c)).astype(np.float32))  # 432 tiles: 4 chunks / 3 passes (3^3)
+    k = jnp.asarray(rng.normal(size=(size, size, size, c, c)).astype(np.float32))
     grad = jax.jit(jax.grad(lambda k: jnp.sum(jnp.sin(c3.conv3d(x, k, 1, "SAME", "direct")))))
     assert cpu_kernels.WINOGRAD_WGRAD_TARGET in grad.lower(k).compile().as_text()
     first = np.asarray(grad(k))
