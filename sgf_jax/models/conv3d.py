@@ -336,10 +336,17 @@ def conv_transpose3d_xla(x: Array, kernel: Array, strides) -> Array:
 
 
 def conv_transpose3d_matmul(x: Array, kernel: Array) -> Array:
-    """kernel == stride: one matmul to the k^3 sub-grids, interleaved by a reshape."""
-    b, nx, ny, nz, _ = x.shape
+    """kernel == stride: one matmul to the k^3 sub-grids, interleaved by a transpose.
+
+    Written as a plain (B X Y Z, Cin) @ (Cin, k^3 Cout) product and one transpose, so that the
+    backward takes the output gradient back through that transpose once and both gradient
+    products read the same copy (as an einsum to the interleaved layout, XLA:CPU transposed the
+    gradient for each of them; benchmarks/README, "Session 21")."""
+    b, nx, ny, nz, cin = x.shape
     kx, ky, kz, _, cout = kernel.shape
-    y = jnp.einsum("nxyzc,aefco->nxayezfo", x, kernel[::-1, ::-1, ::-1])  # (B,X,kx,Y,ky,Z,kz,Cout)
+    w = jnp.moveaxis(kernel[::-1, ::-1, ::-1], 3, 0).reshape(cin, kx * ky * kz * cout)  # (c, aefo)
+    y = jnp.dot(x.reshape(b * nx * ny * nz, cin), w).reshape(b, nx, ny, nz, kx, ky, kz, cout)
+    y = y.transpose(0, 1, 4, 2, 5, 3, 6, 7)  # (B,X,kx,Y,ky,Z,kz,Cout)
     return y.reshape(b, nx * kx, ny * ky, nz * kz, cout)
 
 
