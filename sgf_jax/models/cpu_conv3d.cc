@@ -834,7 +834,7 @@ int64_t wino_wgrad_chunk(const WinoShape& s) {
 // A small dU (at most kWgradPartialBytes): each worker's chunks of the tiles (wino_chunk, within
 // its L2 cache) add into the partial dU of their share, the shares are added in share order.
 void wino_wgrad_partials(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Zo, const float* xp,
-                const float* g, float* du) {
+                         const float* g, float* du) {
   const int64_t n = s.tiles(), nt = wino_chunk(s), chunks = (n + nt - 1) / nt;
   const int64_t vs = nt * s.CP + 16, ds = nt * s.OP + 16;  // planes a cache line apart (wino_forward)
   const int64_t usize = s.positions() * s.CP * s.OP;
@@ -887,7 +887,7 @@ void wino_wgrad_partials(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, 
 
 // A large dU: the tiles in passes (wino_wgrad_chunk), as above.
 void wino_wgrad_passes(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Zo, const float* xp,
-                const float* g, float* du) {
+                       const float* g, float* du) {
   const int64_t n = s.tiles(), P = s.positions(), plane = s.CP * s.OP;
   if (n == 0) {
     std::memset(du, 0, P * plane * 4);
@@ -927,8 +927,8 @@ void wino_wgrad_passes(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, in
 }
 
 // dU bytes up to which the partial sums per share beat the passes (benchmarks/README, "Session 21":
-// 44^3 x 32 channels, 0.25 / 0.9 MB dU, ran 1.2-1.3x slower in passes; 11^3 x 128 and 22^3 x 64
-// channels of 5^3, 4 / 3.5 MB, 1.1-1.3x faster)
+// at 44^3 x 32 channels, dU 0.25 MB (3^3) / 0.9 MB (5^3), the passes ran 1.2-1.5x slower; at 11^3 x
+// 128 channels, 4 MB, 1.3-1.4x faster; at 22^3 x 64 channels of 5^3, 3.5 MB, 1.02-1.04x)
 constexpr int64_t kWgradPartialBytes = int64_t{1} << 20;
 
 void wino_wgrad(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Zo, const float* xp,
