@@ -821,6 +821,23 @@ inline void wino5_grad_tile(const WinoShape& s, int64_t Xo, int64_t Yo, int64_t 
   }
 }
 
+// The gradient tiles [t0, t0 + m) of a chunk into D: tile t's 64 (216) positions at D + t * OP,
+// planes ds apart (both kernel-gradient schedules).
+inline void wino_grad_chunk(const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Zo, const float* g, int64_t t0,
+                            int64_t m, float* D, int64_t ds) {
+  for (int64_t t = 0; t < m; ++t) {
+    int64_t b, x, y, z;
+    tile_origin(s, t0 + t, &b, &x, &y, &z);
+    for (int64_t o = 0; o < s.OP; o += VW) {
+      if (s.P == 6) {
+        wino5_grad_tile(s, Xo, Yo, Zo, g, b, x, y, z, o, D + t * s.OP + o, ds);
+      } else {
+        wino_grad_tile(s, Xo, Yo, Zo, g, b, x, y, z, o, D + t * s.OP + o, ds);
+      }
+    }
+  }
+}
+
 // Tiles per pass of the kernel gradient: the pass's V and D (shared by the workers) within about
 // 8 MB, so that each position's dU (CP x OP floats) is read and written once per pass while a
 // pass's V_a^T D_a is a long product (at CP = OP = 128 per-worker chunks of 16 tiles, each adding
@@ -859,17 +876,7 @@ void wino_wgrad_partials(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, 
     for (int64_t chunk = c0; chunk < c1; ++chunk) {
       const int64_t t0 = chunk * nt, m = std::min(nt, n - t0);
       wino_input_chunk(s, xp, t0, m, V, vs);
-      for (int64_t t = 0; t < m; ++t) {
-        int64_t b, x, yy, z;
-        tile_origin(s, t0 + t, &b, &x, &yy, &z);
-        for (int64_t o = 0; o < s.OP; o += VW) {
-          if (s.P == 6) {
-            wino5_grad_tile(s, Xo, Yo, Zo, g, b, x, yy, z, o, D + t * s.OP + o, ds);
-          } else {
-            wino_grad_tile(s, Xo, Yo, Zo, g, b, x, yy, z, o, D + t * s.OP + o, ds);
-          }
-        }
-      }
+      wino_grad_chunk(s, Xo, Yo, Zo, g, t0, m, D, ds);
       for (int64_t a = 0; a < s.positions(); ++a) {
         const float* va = V + a * vs;
         const float* da = D + a * ds;
@@ -902,17 +909,7 @@ void wino_wgrad_passes(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, in
     // the pass's tiles through the input and gradient transforms, shared out by tiles
     parallel_for(pool, m, std::max<int64_t>(1, m / (8 * workers)), workers, [&](int64_t i0, int64_t i1, int) {
       wino_input_chunk(s, xp, t0 + i0, i1 - i0, V.get() + i0 * s.CP, vs);
-      for (int64_t t = i0; t < i1; ++t) {
-        int64_t b, x, yy, z;
-        tile_origin(s, t0 + t, &b, &x, &yy, &z);
-        for (int64_t o = 0; o < s.OP; o += VW) {
-          if (s.P == 6) {
-            wino5_grad_tile(s, Xo, Yo, Zo, g, b, x, yy, z, o, D.get() + t * s.OP + o, ds);
-          } else {
-            wino_grad_tile(s, Xo, Yo, Zo, g, b, x, yy, z, o, D.get() + t * s.OP + o, ds);
-          }
-        }
-      }
+      wino_grad_chunk(s, Xo, Yo, Zo, g, t0 + i0, i1 - i0, D.get() + i0 * s.OP, ds);
     });
     // dU_a += V_a^T D_a, shared out by positions: each position's sum is one thread's, over the
     // passes in order (the same bits in every run, whatever the number of threads)
