@@ -375,6 +375,10 @@ constexpr int64_t kWgradRows = 8;
 void conv_wgrad(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, const float* g, float* dw) {
   const int64_t rows = s.B * s.Xo * s.Yo, T = s.kz * s.C;
   const int64_t wsize = s.kx * s.ky * T * s.OP;
+  if (rows == 0) {  // an empty batch or output: no shares to divide the rows into
+    std::memset(dw, 0, s.kx * s.ky * T * s.O * 4);
+    return;
+  }
   const int workers = static_cast<int>(
       std::max<int64_t>(1, std::min<int64_t>(max_workers(), (rows + kWgradRows - 1) / kWgradRows)));
   // The rows in fixed shares (a multiple of kWgradRows rows each; several per worker, claimed as
@@ -896,10 +900,6 @@ void wino_wgrad_partials(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, 
 void wino_wgrad_passes(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Zo, const float* xp,
                        const float* g, float* du) {
   const int64_t n = s.tiles(), P = s.positions(), plane = s.CP * s.OP;
-  if (n == 0) {
-    std::memset(du, 0, P * plane * 4);
-    return;
-  }
   const int64_t nt = wino_wgrad_chunk(s), passes = (n + nt - 1) / nt;
   const int64_t vs = nt * s.CP + 16, ds = nt * s.OP + 16;  // planes a cache line apart (wino_forward)
   const int workers = max_workers();
@@ -930,7 +930,9 @@ constexpr int64_t kWgradPartialBytes = int64_t{1} << 20;
 
 void wino_wgrad(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, int64_t Yo, int64_t Zo, const float* xp,
                 const float* g, float* du) {
-  if (s.positions() * s.CP * s.OP * 4 <= kWgradPartialBytes) {
+  if (s.tiles() == 0) {  // an empty batch or output (neither schedule divides zero tiles)
+    std::memset(du, 0, s.positions() * s.CP * s.OP * 4);
+  } else if (s.positions() * s.CP * s.OP * 4 <= kWgradPartialBytes) {
     wino_wgrad_partials(pool, s, Xo, Yo, Zo, xp, g, du);
   } else {
     wino_wgrad_passes(pool, s, Xo, Yo, Zo, xp, g, du);

@@ -115,6 +115,9 @@ def _stat_dtype(x):
 
 def _stats(x, shift):
     """(mean, biased variance, 1 / count) of x + shift over every axis but the channels, >= float32."""
+    if x.size == 0:
+        raise ValueError(f"BatchNorm in training mode needs at least one value per channel to take "
+                         f"batch statistics from; got an input of shape {tuple(x.shape)}")
     inv_n = 1.0 / (x.size // x.shape[-1])
     if _kernels(x) and shift.dtype == x.dtype:
         total, centred = _moments(x, shift)

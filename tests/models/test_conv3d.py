@@ -4,6 +4,7 @@ Tolerance: float32, unit-normal inputs; outputs and gradients agree to 2e-5 of t
 largest magnitude (observed ~2e-6: only summation order differs).
 """
 
+import contextlib
 import os
 
 import flax.linen as nn
@@ -414,3 +415,21 @@ def test_direct_kernel_gradient_is_bitwise_reproducible():
         first = np.asarray(grad(k))
         for _ in range(3):
             np.testing.assert_array_equal(np.asarray(grad(k)), first)
+
+
+@pytest.mark.parametrize("winograd", [True, False])
+@pytest.mark.parametrize("shape", [(0, 6, 6, 6), (2, 0, 6, 6)])
+def test_direct_kernels_take_an_empty_batch_or_grid(shape, winograd):
+    """No rows or tiles to divide among the workers: the kernel gradient is zeros (both Winograd
+    schedules and the direct kernel; they divided by zero, a SIGFPE that killed the process)."""
+    _kernels_or_skip()
+    cases = [(3, 16, 16), (5, 16, 16), (3, 80, 72)] if winograd else [(3, 4, 4), (1, 4, 9)]
+    for k, cin, cout in cases:
+        x, w = jnp.zeros(shape + (cin,)), _randn(k, (k, k, k, cin, cout))
+        fn = jax.jit(lambda x, w: _grads(lambda a, b: c3.conv3d(a, b, 1, "SAME", "direct"), x, w))
+        with contextlib.nullcontext() if winograd else c3.without_winograd():
+            text = fn.lower(x, w).compile().as_text()
+            y, gx, gw = fn(x, w)
+        assert (cpu_kernels.WINOGRAD_WGRAD_TARGET if winograd else cpu_kernels.WGRAD_TARGET) in text
+        assert y.shape == shape + (cout,) and gx.shape == x.shape
+        np.testing.assert_array_equal(gw, np.zeros(w.shape, np.float32))

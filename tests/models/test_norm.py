@@ -248,3 +248,13 @@ def test_statistics_kernels_are_bitwise_reproducible():
     for _ in range(3):
         for a, b in zip(jax.tree.leaves(stats(x, g, shift)), jax.tree.leaves(first)):
             np.testing.assert_array_equal(np.asarray(a), b)
+
+
+def test_training_on_an_empty_batch_is_refused_by_name():
+    """Batch statistics of no values: a ValueError naming BatchNorm and the shape (it was a bare
+    ZeroDivisionError); in evaluation mode an empty batch passes through."""
+    bn = norm.BatchNorm(use_running_average=False)
+    v = bn.init(jax.random.PRNGKey(0), jnp.ones((2, 3, 4)))
+    with pytest.raises(ValueError, match=r"BatchNorm in training mode .* shape \(0, 3, 4\)"):
+        bn.apply(v, jnp.ones((0, 3, 4)), mutable=["batch_stats"])
+    assert norm.BatchNorm(use_running_average=True).apply(v, jnp.ones((0, 3, 4))).shape == (0, 3, 4)
