@@ -3,12 +3,18 @@
     python benchmarks/networks.py                       # paper (88^3 / 44^3, batch 1) and tiny (32 / 16, batch 8)
     python benchmarks/networks.py --configs tiny --impls stacked2d,direct,torch --reps 5
     python benchmarks/networks.py --nets posenet --configs paper --impls direct27,direct   # Winograd's gain
+    python benchmarks/networks.py --impls direct,torch,torch_process --thp    # PyTorch in and out of this process
 
 One training-mode step per repetition: BatchNorm on batch statistics, loss = mean of squared
 outputs, gradients of all parameters (not of the input). Compilation is done ahead of time and not
 timed, so the slow XLA-native baseline runs only --xla-reps times (1 by default at the paper size).
 The entries are timed in turns (one step of each per round) and each prints its median seconds
 per step, examples/s, and ratios against 'xla', 'stacked2d' and 'torch' measured in this same run.
+'torch_process' is the same PyTorch peer in a child process of its own, driven in the same turns
+through a pipe (each turn one step there, timed here: the pipe adds well under a millisecond): in
+this process PyTorch's turns slowed the sgf_jax steps on the AMX Xeon of session 21 (0.66 s alone,
+0.85 s in turns at 88^3), so there the in-process ratio understates what a process running only
+sgf_jax gets.
 """
 from __future__ import annotations
 
@@ -92,12 +98,44 @@ def torch_step(net: str, grid: int, batch: int):
     return time.perf_counter() - t, step
 
 
+def _torch_server(conn, net: str, grid: int, batch: int) -> None:
+    """The child of 'torch_process': sends the warm-up seconds, then runs one step per message
+    until it gets None."""
+    setup, step = torch_step(net, grid, batch)
+    conn.send(setup)
+    while conn.recv() is not None:
+        step()
+        conn.send(True)
+
+
+def torch_process_step(net: str, grid: int, batch: int):
+    """(warm-up seconds, step(), close()) of the PyTorch peer in a spawned child process (the
+    environment, GLIBC_TUNABLES included, inherited)."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    here, there = ctx.Pipe()
+    proc = ctx.Process(target=_torch_server, args=(there, net, grid, batch), daemon=True)
+    proc.start()
+    setup = here.recv()
+
+    def step():
+        here.send(True)
+        here.recv()
+
+    def close():
+        here.send(None)
+        proc.join(timeout=60)
+    return setup, step, close
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--nets", default="posenet,voxelnet")
     p.add_argument("--configs", default="paper,tiny")
     p.add_argument("--impls", default="xla,stacked2d,direct27,direct,torch",
-                   help="Conv3D impls (xla = native baseline; direct27 = direct without Winograd) and/or 'torch'")
+                   help="Conv3D impls (xla = native baseline; direct27 = direct without Winograd) and/or 'torch' "
+                        "(in this process) / 'torch_process' (in a child process, in the same turns)")
     p.add_argument("--reps", type=int, default=3, help="timed steps per fast entry")
     p.add_argument("--xla-reps", type=int, default=1, help="timed steps of the native-XLA baseline")
     p.add_argument("--thp", action="store_true",
@@ -108,22 +146,26 @@ def main(argv=None) -> None:
         from sgf_jax import runtime
         runtime.reexec_with_thp()
     impls = args.impls.split(",")
-    if "torch" in impls:
+    if {"torch", "torch_process"} & set(impls):
         try:
             import torch  # noqa: F401
         except ImportError:
             print("torch not importable: skipping the PyTorch peer (pip install -e '.[bench]')")
-            impls.remove("torch")
+            impls = [i for i in impls if i not in ("torch", "torch_process")]
     print(f"jax {jax.__version__} backend {jax.default_backend()}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}, {os.cpu_count()} CPUs, "
           f"load average {os.getloadavg()[0]:.2f} at start")
     rows = []
     for cfg in args.configs.split(","):
         for net in args.nets.split(","):
             grid, batch = CONFIGS[cfg][net]
-            steps, setup = {}, {}
+            steps, setup, closers = {}, {}, []
             for impl in impls:
-                setup[impl], steps[impl] = (torch_step(net, grid, batch) if impl == "torch"
-                                            else jax_step(net, grid, batch, impl))
+                if impl == "torch_process":
+                    setup[impl], steps[impl], close = torch_process_step(net, grid, batch)
+                    closers.append(close)
+                else:
+                    setup[impl], steps[impl] = (torch_step(net, grid, batch) if impl == "torch"
+                                                else jax_step(net, grid, batch, impl))
             # timed in turns (one step of each per round), so a drift in this machine's speed
             # reaches every entry alike; the slow native baseline only in the first --xla-reps rounds
             times: dict[str, list[float]] = {impl: [] for impl in impls}
@@ -132,12 +174,14 @@ def main(argv=None) -> None:
                     if impl != "xla" or r < args.xla_reps:
                         times[impl] += times_s(steps[impl], 1)
             del steps
+            for close in closers:
+                close()
             med = {impl: statistics.median(ts) for impl, ts in times.items()}
             for impl in impls:
                 ts = times[impl]
-                line = (f"{net:8s} {cfg:5s} {grid:3d}^3 b{batch}  {impl:10s} setup {setup[impl]:6.1f} s  "
+                line = (f"{net:8s} {cfg:5s} {grid:3d}^3 b{batch}  {impl:13s} setup {setup[impl]:6.1f} s  "
                         f"fwd+bwd median {med[impl]:7.3f} s ({len(ts)} reps)  {batch / med[impl]:6.2f} ex/s")
-                for base in ("xla", "stacked2d", "direct27", "torch"):
+                for base in ("xla", "stacked2d", "direct27", "torch", "torch_process"):
                     if base in med and base != impl:
                         line += f"  {med[base] / med[impl]:5.2f}x vs {base}"
                 print(line, f" [load {os.getloadavg()[0]:.1f}]", flush=True)
