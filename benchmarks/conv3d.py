@@ -8,6 +8,9 @@ The layers are the representative convolutions of PoseNet (k7 front at 88^3, k3 
 fwd = y = conv(x, w); fwd+bwd = gradients of sum(y^2 * probe) w.r.t. x and w (w only for the first
 layer, whose input is data, as in the network); the square makes the forward part of the gradient
 program (a linear loss would let XLA skip it, PyTorch would not). Compilation is ahead of time and not timed.
+The inputs are unit normals, except the front layer's: the network's, a binary occupancy grid with
+3% of the voxels set (the voxelised depth; networks.py's input), which the C++ kernel's sparse path
+for one input channel runs over (cpu_conv3d.cc); `--dense-front` gives it unit normals too.
 Prints the median milliseconds and each impl's speed-up over 'xla' and over 'torch', all measured
 in this run.
 """
@@ -44,13 +47,23 @@ def _median_s(fn, reps: int) -> float:
     return statistics.median(times_s(fn, reps))
 
 
-def jax_times(layer, batch: int, impl: str, reps: int) -> tuple[float, float]:
+def layer_input(layer, batch: int, dense_front: bool = False) -> np.ndarray:
+    """The layer's input: unit normals, or for the one-channel front layer (unless dense_front)
+    a binary occupancy grid with 3% of the voxels set."""
+    grid, cin = layer[:2]
+    rng = np.random.default_rng(0)
+    if cin == 1 and not dense_front:
+        return (rng.random((batch, grid, grid, grid, cin)) < 0.03).astype(np.float32)
+    return rng.standard_normal((batch, grid, grid, grid, cin)).astype(np.float32)
+
+
+def jax_times(layer, batch: int, impl: str, reps: int, dense_front: bool = False) -> tuple[float, float]:
     if impl == "direct27":  # 'direct' with every 3^3 conv in the direct form, not Winograd's
         with c3.without_winograd():
-            return jax_times(layer, batch, "direct", reps)
+            return jax_times(layer, batch, "direct", reps, dense_front)
     grid, cin, cout, k, transposed, grad_x = layer
-    rng = np.random.default_rng(0)
-    x = jnp.asarray(rng.standard_normal((batch, grid, grid, grid, cin)), jnp.float32)
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(layer_input(layer, batch, dense_front))
     w = jnp.asarray(0.05 * rng.standard_normal((k, k, k, cin, cout)), jnp.float32)
     if transposed:
         fn = lambda x, w: c3.conv_transpose3d(x, w, k, impl)
@@ -65,12 +78,13 @@ def jax_times(layer, batch: int, impl: str, reps: int) -> tuple[float, float]:
             _median_s(lambda: jax.block_until_ready(bwd(x, w, probe)), reps))
 
 
-def torch_times(layer, batch: int, reps: int) -> tuple[float, float]:
+def torch_times(layer, batch: int, reps: int, dense_front: bool = False) -> tuple[float, float]:
     import torch
     import torch.nn.functional as F
 
     grid, cin, cout, k, transposed, grad_x = layer
-    x = torch.randn(batch, cin, grid, grid, grid, requires_grad=grad_x)
+    x = torch.from_numpy(np.ascontiguousarray(np.moveaxis(layer_input(layer, batch, dense_front), -1, 1)))
+    x.requires_grad_(grad_x)
     shape = (cin, cout, k, k, k) if transposed else (cout, cin, k, k, k)
     w = torch.randn(*shape).mul_(0.05).requires_grad_(True)
     fn = (lambda: F.conv_transpose3d(x, w, stride=k)) if transposed else (lambda: F.conv3d(x, w, padding=k // 2))
@@ -96,6 +110,8 @@ def main(argv=None) -> None:
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--xla-reps", type=int, default=1, help="repetitions of the slow native baseline")
+    p.add_argument("--dense-front", action="store_true",
+                   help="unit normals into the one-channel front layer too (not the network's sparse input)")
     args = p.parse_args(argv)
     impls = args.impls.split(",")
     if "torch" in impls:
@@ -113,9 +129,10 @@ def main(argv=None) -> None:
         res = {}
         for impl in impls:
             if impl == "torch":
-                res[impl] = torch_times(layer, args.batch, args.reps)
+                res[impl] = torch_times(layer, args.batch, args.reps, args.dense_front)
             else:
-                res[impl] = jax_times(layer, args.batch, impl, args.xla_reps if impl == "xla" else args.reps)
+                res[impl] = jax_times(layer, args.batch, impl, args.xla_reps if impl == "xla" else args.reps,
+                                      args.dense_front)
             tot = totals.setdefault(impl, [0.0, 0.0])
             tot[0] += res[impl][0]
             tot[1] += res[impl][1]

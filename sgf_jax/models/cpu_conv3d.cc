@@ -435,6 +435,128 @@ void conv_wgrad(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, cons
   }
 }
 
+// ---- one input channel, mostly zeros (PoseNet's first convolution) ----------------------------
+//
+// PoseNet's input is the voxelised depth, a surface in the volume: a few percent of its voxels are
+// nonzero. Its 7^3, 1 -> 16 convolution (the step's largest single kernel call, forward and kernel
+// gradient ~10% of the paper PoseNet step) then runs over the nonzeros only: each nonzero input
+// value v at (b, x, y, z) adds v w[i][j][k] to the outputs (x - i, y - j, z - k) and
+// v g[x - i][y - j][z - k] to dw[i][j][k], kx ky kz vector multiply-adds per nonzero instead of per
+// output. Used when the nonzeros are at most 1 / kSparseInputDensity of the outputs (the
+// register-blocked kernels do about four times the multiply-adds per cycle); the same sums in
+// another order, the same bits in every run.
+constexpr int64_t kSparseInputDensity = 8;
+
+struct SparseRows {  // xp's (B Xp Yp) rows of Zp values as their nonzeros: z and value, CSR
+  std::vector<int64_t> ptr;
+  std::vector<int32_t> z;
+  std::vector<float> v;
+};
+
+// The nonzeros of a one-channel xp, or false (and nothing kept) when there are too many.
+bool sparse_rows(const ConvShape& s, const float* xp, SparseRows* out) {
+  if (s.C != 1) return false;
+  const int64_t rows = s.B * s.Xp * s.Yp, total = rows * s.Zp;
+  int64_t nnz = 0;
+  for (int64_t i = 0; i < total; ++i) nnz += xp[i] != 0.f;
+  if (nnz * kSparseInputDensity > s.B * s.Xo * s.Yo * s.Zo) return false;  // the dense kernels' work per tap
+  out->ptr.assign(rows + 1, 0);
+  out->z.resize(nnz);
+  out->v.resize(nnz);
+  int64_t k = 0;
+  for (int64_t r = 0; r < rows; ++r) {
+    const float* row = xp + r * s.Zp;
+    for (int64_t z = 0; z < s.Zp; ++z) {
+      if (row[z] != 0.f) {
+        out->z[k] = static_cast<int32_t>(z);
+        out->v[k++] = row[z];
+      }
+    }
+    out->ptr[r + 1] = k;
+  }
+  return true;
+}
+
+// dst[0, n) += a * src[0, n), n a multiple of VW (dst and src unaligned)
+inline void axpy_vectors(float a, const float* src, float* dst, int64_t n) {
+  for (int64_t o = 0; o < n; o += VW)
+    *reinterpret_cast<vfu*>(dst + o) += a * *reinterpret_cast<const vfu*>(src + o);
+}
+
+// y (B, Xo, Yo, Zo, O) from the nonzeros of xp and w (kx, ky, kz, 1, OP) (not packed): per output
+// row, its (kx, ky) input rows' nonzeros added into a (Zo, OP) buffer, then stored.
+void conv_forward_sparse(ffi::ThreadPool* pool, const ConvShape& s, const SparseRows& x, const float* w, float* y) {
+  const int64_t rows = s.B * s.Xo * s.Yo;
+  parallel_for(pool, rows, std::max<int64_t>(1, rows / (16 * max_workers())), max_workers(),
+               [&](int64_t r0, int64_t r1, int) {
+    std::vector<float> buf(s.Zo * s.OP);
+    float* acc = buf.data();
+    for (int64_t row = r0; row < r1; ++row) {
+      const int64_t yy = row % s.Yo, xx = (row / s.Yo) % s.Xo, b = row / (s.Yo * s.Xo);
+      std::memset(acc, 0, s.Zo * s.OP * 4);
+      for (int64_t i = 0; i < s.kx; ++i) {
+        for (int64_t j = 0; j < s.ky; ++j) {
+          const int64_t r = (b * s.Xp + xx + i) * s.Yp + yy + j;
+          const float* wij = w + (i * s.ky + j) * s.kz * s.OP;
+          for (int64_t e = x.ptr[r]; e < x.ptr[r + 1]; ++e) {
+            const int64_t z = x.z[e];
+            const float v = x.v[e];
+            // outputs z - k for the taps k with 0 <= z - k < Zo
+            for (int64_t k = std::max<int64_t>(0, z - s.Zo + 1); k < std::min<int64_t>(s.kz, z + 1); ++k)
+              axpy_vectors(v, wij + k * s.OP, acc + (z - k) * s.OP, s.OP);
+          }
+        }
+      }
+      float* yr = y + row * s.Zo * s.O;
+      for (int64_t z = 0; z < s.Zo; ++z) std::memcpy(yr + z * s.O, acc + z * s.OP, s.O * 4);
+    }
+  });
+}
+
+// dw (kx, ky, kz, 1, O) from the nonzeros of xp and g (B, Xo, Yo, Zo, O): fixed shares of the input
+// rows, each adding into its own partial (kx ky kz, OP), the partials added in share order.
+void conv_wgrad_sparse(ffi::ThreadPool* pool, const ConvShape& s, const SparseRows& x, const float* g, float* dw) {
+  const int64_t rows = s.B * s.Xp * s.Yp, taps = s.kx * s.ky * s.kz, wsize = taps * s.OP;
+  const int workers = max_workers();
+  const int64_t per = std::max<int64_t>(1, (rows + 4 * workers - 1) / (4 * workers));
+  const int64_t shares = (rows + per - 1) / per;
+  std::vector<Floats> part;
+  for (int64_t t = 0; t < shares; ++t) {
+    part.push_back(aligned_floats(wsize));
+    std::memset(part.back().get(), 0, wsize * 4);
+  }
+  const int64_t ov = s.O / VW * VW;  // g's whole vectors; the rest of its O channels one by one
+  parallel_for(pool, rows, per, workers, [&](int64_t s0, int64_t s1, int) {
+    float* acc = part[s0 / per].get();
+    for (int64_t r = s0; r < s1; ++r) {
+      const int64_t yi = r % s.Yp, xi = (r / s.Yp) % s.Xp, b = r / (s.Yp * s.Xp);
+      for (int64_t e = x.ptr[r]; e < x.ptr[r + 1]; ++e) {
+        const int64_t z = x.z[e];
+        const float v = x.v[e];
+        for (int64_t i = std::max<int64_t>(0, xi - s.Xo + 1); i < std::min<int64_t>(s.kx, xi + 1); ++i) {
+          for (int64_t j = std::max<int64_t>(0, yi - s.Yo + 1); j < std::min<int64_t>(s.ky, yi + 1); ++j) {
+            const float* gr = g + ((b * s.Xo + xi - i) * s.Yo + yi - j) * s.Zo * s.O;
+            float* dij = acc + (i * s.ky + j) * s.kz * s.OP;
+            for (int64_t k = std::max<int64_t>(0, z - s.Zo + 1); k < std::min<int64_t>(s.kz, z + 1); ++k) {
+              const float* gz = gr + (z - k) * s.O;
+              float* d = dij + k * s.OP;
+              axpy_vectors(v, gz, d, ov);
+              for (int64_t o = ov; o < s.O; ++o) d[o] += v * gz[o];
+            }
+          }
+        }
+      }
+    }
+  });
+  for (int64_t t = 0; t < taps; ++t) {
+    for (int64_t o = 0; o < s.O; ++o) {
+      float sum = 0.f;
+      for (int64_t p = 0; p < shares; ++p) sum += part[p][t * s.OP + o];
+      dw[t * s.O + o] = sum;
+    }
+  }
+}
+
 // acc (C, OP) += u^T g over n rows (the Chebyshev and Winograd kernel gradients): RT taps x NV
 // vectors in registers over the rows, added into acc; g's NV vectors of row i at g + i * gs.
 template <int RT, int NV>
@@ -1080,6 +1202,10 @@ ffi::Error ConvImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Buffer<
   if (auto err = shape_of(xp.dimensions(), wd, y->dimensions(), wd.size() == 5 ? wd[4] : 0, {x_lo, x_hi, y_lo, y_hi}, &s);
       err.failure())
     return err;
+  if (SparseRows sx; sparse_rows(s, xp.typed_data(), &sx)) {
+    conv_forward_sparse(&pool, s, sx, w.typed_data(), y->typed_data());
+    return ffi::Error::Success();
+  }
   const Floats wp = pack_panels(&pool, w.typed_data(), 1, s.kx * s.ky * s.kz * s.C, s.OP);
   conv_forward(&pool, s, xp.typed_data(), wp.get(), y->typed_data());
   return ffi::Error::Success();
@@ -1095,6 +1221,10 @@ ffi::Error WgradImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Buffer
       err.failure())
     return err;
   if (dw->dimensions()[4] != o) return ffi::Error::InvalidArgument("sgf_conv3d_wgrad: inconsistent shapes");
+  if (SparseRows sx; s.B * s.Xo * s.Yo > 0 && sparse_rows(s, xp.typed_data(), &sx)) {
+    conv_wgrad_sparse(&pool, s, sx, g.typed_data(), dw->typed_data());
+    return ffi::Error::Success();
+  }
   conv_wgrad(&pool, s, xp.typed_data(), g.typed_data(), dw->typed_data());
   return ffi::Error::Success();
 }

@@ -433,3 +433,31 @@ def test_direct_kernels_take_an_empty_batch_or_grid(shape, winograd):
         assert (cpu_kernels.WINOGRAD_WGRAD_TARGET if winograd else cpu_kernels.WGRAD_TARGET) in text
         assert y.shape == shape + (cout,) and gx.shape == x.shape
         np.testing.assert_array_equal(gw, np.zeros(w.shape, np.float32))
+
+
+# (batch, spatial, Cout, kernel, density, padding): the one-channel convolutions with mostly zero
+# inputs (PoseNet's first, on the voxelised depth) run over the nonzeros (cpu_conv3d.cc); output
+# channels with a vector tail, rows of explicit padding, no nonzeros at all, and more nonzeros than
+# the sparse path takes (an eighth of the outputs: the dense kernels)
+SPARSE_CASES = [
+    (2, (9, 8, 10), 16, 7, 0.03, "SAME"),
+    (1, (12, 11, 12), 20, 3, 0.1, "SAME"),
+    (3, (6, 7, 5), 8, 5, 0.05, ((1, 2), (0, 3), (2, 2))),
+    (1, (10, 10, 10), 16, 7, 0.0, "SAME"),
+    (1, (8, 8, 8), 16, 7, 0.5, "SAME"),
+]
+
+
+@pytest.mark.parametrize("b,shape,cout,k,density,pads", SPARSE_CASES)
+def test_one_channel_sparse_input_matches_xla(b, shape, cout, k, density, pads):
+    _kernels_or_skip()
+    rng = np.random.default_rng(k)
+    x = ((rng.random((b,) + shape + (1,)) < density) * rng.normal(size=(b,) + shape + (1,))).astype(np.float32)
+    x, w = jnp.asarray(x), _randn(cout, (k, k, k, 1, cout))
+    fn = lambda i: jax.jit(lambda x, w: _grads(lambda a, b: c3.conv3d(a, b, 1, pads, i), x, w))
+    assert cpu_kernels.CONV_TARGET in fn("direct").lower(x, w).compile().as_text()
+    got = fn("direct")(x, w)
+    for g, r in zip(got, fn("xla")(x, w)):
+        _close(g, r)
+    # the kernel gradient's partials are added in share order: the same bits every run
+    np.testing.assert_array_equal(fn("direct")(x, w)[2], got[2])
