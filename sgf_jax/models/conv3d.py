@@ -13,7 +13,8 @@ through faster primitives. ``impl``:
                kernel; a custom VJP. The 3^3 and 5^3 convolutions with enough channels
                (winograd_applies) run all three in Winograd's F(2x2x2, 3x3x3) / F(2x2x2, 5x5x5)
                form instead (8 / 27 multiply-adds per output and channel pair, not 27 / 125;
-               without_winograd() switches it off). Runs float32
+               without_winograd() switches it off); a one-channel input that is mostly zeros
+               (PoseNet's voxelised depth) runs over its nonzeros. Runs float32
                stride-1 convolutions (1^3 included: their kernel
                gradient is a GEMM XLA:CPU runs slowly) on a single CPU device; everything else
                (bfloat16, strides, several devices, no compiler, inside portable()) runs 'stacked2d'.
