@@ -442,7 +442,8 @@ void conv_wgrad(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, cons
 // gradient ~10% of the paper PoseNet step) then runs over the nonzeros only: each nonzero input
 // value v at (b, x, y, z) adds v w[i][j][k] to the outputs (x - i, y - j, z - k) and
 // v g[x - i][y - j][z - k] to dw[i][j][k], kx ky kz vector multiply-adds per nonzero instead of per
-// output. Used when the nonzeros are at most 1 / kSparseInputDensity of the outputs (the
+// output. Both go by output rows: the forward adds into a row buffer, the kernel gradient reads
+// the row's gradient (in cache) and keeps each (i, j)'s kz sums in registers over an input row. Used when the nonzeros are at most 1 / kSparseInputDensity of the outputs (the
 // register-blocked kernels do about four times the multiply-adds per cycle); the same sums in
 // another order, the same bits in every run.
 constexpr int64_t kSparseInputDensity = 8;
@@ -513,10 +514,35 @@ void conv_forward_sparse(ffi::ThreadPool* pool, const ConvShape& s, const Sparse
   });
 }
 
-// dw (kx, ky, kz, 1, O) from the nonzeros of xp and g (B, Xo, Yo, Zo, O): fixed shares of the input
-// rows, each adding into its own partial (kx ky kz, OP), the partials added in share order.
+// One (output row, i, j) of conv_wgrad_sparse for O = VW outputs and kz <= kSparseTaps: d[k] +=
+// v g[z - k] over the input row's nonzeros (v at z), the kz sums in registers (the same order).
+constexpr int64_t kSparseTaps = 8;
+
+inline void sparse_wgrad_row(const ConvShape& s, const SparseRows& x, int64_t r, const float* gr, float* d) {
+  vf acc[kSparseTaps];
+  _Pragma("GCC unroll 8") for (int k = 0; k < kSparseTaps; ++k)
+    acc[k] = k < s.kz ? *reinterpret_cast<const vfu*>(d + k * VW) : vf{};
+  for (int64_t e = x.ptr[r]; e < x.ptr[r + 1]; ++e) {
+    const int64_t z = x.z[e];
+    const vf v = vf{} + x.v[e];
+    if (z >= s.kz - 1 && z < s.Zo) {  // every tap's output inside the row
+      _Pragma("GCC unroll 8") for (int k = 0; k < kSparseTaps; ++k)
+        if (k < s.kz) acc[k] += v * *reinterpret_cast<const vfu*>(gr + (z - k) * VW);
+    } else {
+      _Pragma("GCC unroll 8") for (int k = 0; k < kSparseTaps; ++k)
+        if (k < s.kz && z - k >= 0 && z - k < s.Zo) acc[k] += v * *reinterpret_cast<const vfu*>(gr + (z - k) * VW);
+    }
+  }
+  _Pragma("GCC unroll 8") for (int k = 0; k < kSparseTaps; ++k)
+    if (k < s.kz) *reinterpret_cast<vfu*>(d + k * VW) = acc[k];
+}
+
+// dw (kx, ky, kz, 1, O) from the nonzeros of xp and g (B, Xo, Yo, Zo, O): per output row its
+// gradient row (Zo x O, in cache) against the nonzeros of its (kx, ky) input rows, in fixed shares
+// of the output rows, each adding into its own partial (kx ky kz, OP), the partials added in share
+// order.
 void conv_wgrad_sparse(ffi::ThreadPool* pool, const ConvShape& s, const SparseRows& x, const float* g, float* dw) {
-  const int64_t rows = s.B * s.Xp * s.Yp, taps = s.kx * s.ky * s.kz, wsize = taps * s.OP;
+  const int64_t rows = s.B * s.Xo * s.Yo, taps = s.kx * s.ky * s.kz, wsize = taps * s.OP;
   const int workers = max_workers();
   const int64_t per = std::max<int64_t>(1, (rows + 4 * workers - 1) / (4 * workers));
   const int64_t shares = (rows + per - 1) / per;
@@ -528,15 +554,21 @@ void conv_wgrad_sparse(ffi::ThreadPool* pool, const ConvShape& s, const SparseRo
   const int64_t ov = s.O / VW * VW;  // g's whole vectors; the rest of its O channels one by one
   parallel_for(pool, rows, per, workers, [&](int64_t s0, int64_t s1, int) {
     float* acc = part[s0 / per].get();
-    for (int64_t r = s0; r < s1; ++r) {
-      const int64_t yi = r % s.Yp, xi = (r / s.Yp) % s.Xp, b = r / (s.Yp * s.Xp);
-      for (int64_t e = x.ptr[r]; e < x.ptr[r + 1]; ++e) {
-        const int64_t z = x.z[e];
-        const float v = x.v[e];
-        for (int64_t i = std::max<int64_t>(0, xi - s.Xo + 1); i < std::min<int64_t>(s.kx, xi + 1); ++i) {
-          for (int64_t j = std::max<int64_t>(0, yi - s.Yo + 1); j < std::min<int64_t>(s.ky, yi + 1); ++j) {
-            const float* gr = g + ((b * s.Xo + xi - i) * s.Yo + yi - j) * s.Zo * s.O;
-            float* dij = acc + (i * s.ky + j) * s.kz * s.OP;
+    for (int64_t row = s0; row < s1; ++row) {
+      const int64_t yy = row % s.Yo, xx = (row / s.Yo) % s.Xo, b = row / (s.Yo * s.Xo);
+      const float* gr = g + row * s.Zo * s.O;
+      for (int64_t i = 0; i < s.kx; ++i) {
+        for (int64_t j = 0; j < s.ky; ++j) {
+          const int64_t r = (b * s.Xp + xx + i) * s.Yp + yy + j;
+          float* dij = acc + (i * s.ky + j) * s.kz * s.OP;
+          if (x.ptr[r] == x.ptr[r + 1]) continue;
+          if (s.O == VW && s.kz <= kSparseTaps) {  // the kz taps' sums in registers over the row
+            sparse_wgrad_row(s, x, r, gr, dij);
+            continue;
+          }
+          for (int64_t e = x.ptr[r]; e < x.ptr[r + 1]; ++e) {
+            const int64_t z = x.z[e];
+            const float v = x.v[e];
             for (int64_t k = std::max<int64_t>(0, z - s.Zo + 1); k < std::min<int64_t>(s.kz, z + 1); ++k) {
               const float* gz = gr + (z - k) * s.O;
               float* d = dij + k * s.OP;
