@@ -443,9 +443,10 @@ void conv_wgrad(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, cons
 // value v at (b, x, y, z) adds v w[i][j][k] to the outputs (x - i, y - j, z - k) and
 // v g[x - i][y - j][z - k] to dw[i][j][k], kx ky kz vector multiply-adds per nonzero instead of per
 // output. Both go by output rows: the forward adds into a row buffer, the kernel gradient reads
-// the row's gradient (in cache) and keeps each (i, j)'s kz sums in registers over an input row. Used when the nonzeros are at most 1 / kSparseInputDensity of the outputs (the
-// register-blocked kernels do about four times the multiply-adds per cycle); the same sums in
-// another order, the same bits in every run.
+// the row's gradient (in cache) and keeps each (i, j)'s kz sums in registers over an input row.
+// Used when the nonzeros are at most 1 / kSparseInputDensity of the outputs (the register-blocked
+// kernels do about four times the multiply-adds per cycle); the same sums in another order, the
+// same bits in every run.
 constexpr int64_t kSparseInputDensity = 8;
 
 struct SparseRows {  // xp's (B Xp Yp) rows of Zp values as their nonzeros: z and value, CSR
@@ -515,7 +516,8 @@ void conv_forward_sparse(ffi::ThreadPool* pool, const ConvShape& s, const Sparse
 }
 
 // One (output row, i, j) of conv_wgrad_sparse for O = VW outputs and kz <= kSparseTaps: d[k] +=
-// v g[z - k] over the input row's nonzeros (v at z), the kz sums in registers (the same order).
+// v g[z - k] over the input row's nonzeros (v at z), the kz sums in registers (each summed in the
+// same order as through memory).
 constexpr int64_t kSparseTaps = 8;
 
 inline void sparse_wgrad_row(const ConvShape& s, const SparseRows& x, int64_t r, const float* gr, float* d) {
