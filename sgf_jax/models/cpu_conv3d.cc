@@ -162,6 +162,28 @@ Floats aligned_floats(int64_t n) {
   return Floats(static_cast<float*>(std::aligned_alloc(64, ((n * 4 + 63) / 64) * 64)));
 }
 
+// n zeroed buffers of `size` floats: the kernel gradients' partial sums, one per share of the work.
+std::vector<Floats> zeroed_partials(int64_t n, int64_t size) {
+  std::vector<Floats> part;
+  for (int64_t p = 0; p < n; ++p) {
+    part.push_back(aligned_floats(size));
+    std::memset(part.back().get(), 0, size * 4);
+  }
+  return part;
+}
+
+// out (rows, O) = the sum of the partials' (rows, OP) rows cropped to O, added in share order
+// (the same bits in every run, whichever thread filled which partial).
+void sum_partials(const std::vector<Floats>& part, int64_t rows, int64_t O, int64_t OP, float* out) {
+  for (int64_t t = 0; t < rows; ++t) {
+    for (int64_t o = 0; o < O; ++o) {
+      float sum = 0.f;
+      for (const Floats& p : part) sum += p[t * OP + o];
+      out[t * O + o] = sum;
+    }
+  }
+}
+
 struct ConvShape {
   int64_t B, Xp, Yp, Zp, C;   // padded input
   int64_t kx, ky, kz, O, OP;  // kernel; O output channels, OP padded to a multiple of VW
@@ -388,13 +410,8 @@ void conv_wgrad(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, cons
   const int64_t target = std::max<int64_t>(workers, std::min<int64_t>(4 * workers, (int64_t{4} << 20) / wsize));
   const int64_t per = ((rows + target - 1) / target + kWgradRows - 1) / kWgradRows * kWgradRows;
   const int64_t shares = (rows + per - 1) / per;
-  std::vector<Floats> part, gbuf;
-  for (int64_t t = 0; t < shares; ++t) {
-    part.push_back(aligned_floats(wsize));
-    std::memset(part.back().get(), 0, wsize * 4);
-    gbuf.push_back(aligned_floats(kWgradRows * s.Zo * s.OP));
-    std::memset(gbuf.back().get(), 0, kWgradRows * s.Zo * s.OP * 4);
-  }
+  const std::vector<Floats> part = zeroed_partials(shares, wsize);
+  const std::vector<Floats> gbuf = zeroed_partials(shares, kWgradRows * s.Zo * s.OP);
   parallel_for(pool, rows, per, workers, [&](int64_t s0, int64_t s1, int) {
     float* acc = part[s0 / per].get();
     float* gc = gbuf[s0 / per].get();
@@ -425,28 +442,22 @@ void conv_wgrad(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, cons
       }
     }
   });
-  // dw (kx, ky, kz, C, O) from the padded partials (.., OP), in share order
-  for (int64_t t = 0; t < s.kx * s.ky * T; ++t) {
-    for (int64_t o = 0; o < s.O; ++o) {
-      float sum = 0.f;
-      for (int64_t p = 0; p < shares; ++p) sum += part[p][t * s.OP + o];
-      dw[t * s.O + o] = sum;
-    }
-  }
+  sum_partials(part, s.kx * s.ky * T, s.O, s.OP, dw);  // dw (kx, ky, kz, C, O) from the padded partials
 }
 
 // ---- one input channel, mostly zeros (PoseNet's first convolution) ----------------------------
 //
 // PoseNet's input is the voxelised depth, a surface in the volume: a few percent of its voxels are
 // nonzero. Its 7^3, 1 -> 16 convolution (the step's largest single kernel call, forward and kernel
-// gradient ~10% of the paper PoseNet step) then runs over the nonzeros only: each nonzero input
+// gradient ~9% of the paper PoseNet step in a profile; benchmarks/README, "Session 22") then runs
+// over the nonzeros only: each nonzero input
 // value v at (b, x, y, z) adds v w[i][j][k] to the outputs (x - i, y - j, z - k) and
 // v g[x - i][y - j][z - k] to dw[i][j][k], kx ky kz vector multiply-adds per nonzero instead of per
 // output. Both go by output rows: the forward adds into a row buffer, the kernel gradient reads
 // the row's gradient (in cache) and keeps each (i, j)'s kz sums in registers over an input row.
-// Used when the nonzeros are at most 1 / kSparseInputDensity of the outputs (the register-blocked
-// kernels do about four times the multiply-adds per cycle); the same sums in another order, the
-// same bits in every run.
+// Used when the nonzeros are at most 1 / kSparseInputDensity of the outputs (a margin, not a
+// measured crossover: a multiply-add here goes through memory, the dense kernels' stay in
+// registers); the same sums in another order, the same bits in every run.
 constexpr int64_t kSparseInputDensity = 8;
 
 struct SparseRows {  // xp's (B Xp Yp) rows of Zp values as their nonzeros: z and value, CSR
@@ -547,12 +558,7 @@ void conv_wgrad_sparse(ffi::ThreadPool* pool, const ConvShape& s, const SparseRo
   const int64_t rows = s.B * s.Xo * s.Yo, taps = s.kx * s.ky * s.kz, wsize = taps * s.OP;
   const int workers = max_workers();
   const int64_t per = std::max<int64_t>(1, (rows + 4 * workers - 1) / (4 * workers));
-  const int64_t shares = (rows + per - 1) / per;
-  std::vector<Floats> part;
-  for (int64_t t = 0; t < shares; ++t) {
-    part.push_back(aligned_floats(wsize));
-    std::memset(part.back().get(), 0, wsize * 4);
-  }
+  const std::vector<Floats> part = zeroed_partials((rows + per - 1) / per, wsize);
   const int64_t ov = s.O / VW * VW;  // g's whole vectors; the rest of its O channels one by one
   parallel_for(pool, rows, per, workers, [&](int64_t s0, int64_t s1, int) {
     float* acc = part[s0 / per].get();
@@ -582,13 +588,7 @@ void conv_wgrad_sparse(ffi::ThreadPool* pool, const ConvShape& s, const SparseRo
       }
     }
   });
-  for (int64_t t = 0; t < taps; ++t) {
-    for (int64_t o = 0; o < s.O; ++o) {
-      float sum = 0.f;
-      for (int64_t p = 0; p < shares; ++p) sum += part[p][t * s.OP + o];
-      dw[t * s.O + o] = sum;
-    }
-  }
+  sum_partials(part, taps, s.O, s.OP, dw);
 }
 
 // acc (C, OP) += u^T g over n rows (the Chebyshev and Winograd kernel gradients): RT taps x NV
@@ -1020,11 +1020,8 @@ void wino_wgrad_partials(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, 
   // within ~16 MB), each with its own partial dU
   const int64_t target = std::max<int64_t>(workers, std::min<int64_t>(4 * workers, (int64_t{4} << 20) / usize));
   const int64_t per = (chunks + target - 1) / target, shares = (chunks + per - 1) / per;
-  std::vector<Floats> part, vbuf, dbuf;
-  for (int64_t p = 0; p < shares; ++p) {
-    part.push_back(aligned_floats(usize));
-    std::memset(part.back().get(), 0, usize * 4);
-  }
+  const std::vector<Floats> part = zeroed_partials(shares, usize);
+  std::vector<Floats> vbuf, dbuf;
   for (int w = 0; w < workers; ++w) {
     vbuf.push_back(aligned_floats(s.positions() * vs));
     dbuf.push_back(aligned_floats(s.positions() * ds));
@@ -1045,11 +1042,7 @@ void wino_wgrad_partials(ffi::ThreadPool* pool, const WinoShape& s, int64_t Xo, 
       }
     }
   });
-  for (int64_t i = 0; i < usize; ++i) {
-    float sum = 0.f;
-    for (int64_t p = 0; p < shares; ++p) sum += part[p][i];
-    du[i] = sum;
-  }
+  sum_partials(part, s.positions() * s.CP, s.OP, s.OP, du);
 }
 
 // A large dU: the tiles in passes (wino_wgrad_chunk), as above.
@@ -1255,6 +1248,7 @@ ffi::Error WgradImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> xp, ffi::Buffer
       err.failure())
     return err;
   if (dw->dimensions()[4] != o) return ffi::Error::InvalidArgument("sgf_conv3d_wgrad: inconsistent shapes");
+  // (no rows: conv_wgrad's zeros; the shares below index at least one partial)
   if (SparseRows sx; s.B * s.Xo * s.Yo > 0 && sparse_rows(s, xp.typed_data(), &sx)) {
     conv_wgrad_sparse(&pool, s, sx, g.typed_data(), dw->typed_data());
     return ffi::Error::Success();
