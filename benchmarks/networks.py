@@ -11,10 +11,10 @@ timed, so the slow XLA-native baseline runs only --xla-reps times (1 by default 
 The entries are timed in turns (one step of each per round) and each prints its median seconds
 per step, examples/s, and ratios against 'xla', 'stacked2d' and 'torch' measured in this same run.
 'torch_process' is the same PyTorch peer in a child process of its own, driven in the same turns
-through a pipe (each turn one step there, timed here: the pipe adds well under a millisecond): in
-this process PyTorch's turns slowed the sgf_jax steps on the AMX Xeon of session 21 (0.66 s alone,
-0.85 s in turns at 88^3), so there the in-process ratio understates what a process running only
-sgf_jax gets.
+through a pipe (each turn one step there, timed here, the pipe's round trip included). On the AMX
+Xeon of sessions 21-22 PyTorch's turns slowed the sgf_jax steps in or out of this process alike
+(0.66-0.77 s alone, 0.85-1.1 s in turns at 88^3; benchmarks/README, "Session 22"), so there the
+ratios in turns understate what a process running only sgf_jax gets.
 """
 from __future__ import annotations
 
