@@ -10,11 +10,17 @@ outputs, gradients of all parameters (not of the input). Compilation is done ahe
 timed, so the slow XLA-native baseline runs only --xla-reps times (1 by default at the paper size).
 The entries are timed in turns (one step of each per round) and each prints its median seconds
 per step, examples/s, and ratios against 'xla', 'stacked2d' and 'torch' measured in this same run.
+In its turn each entry first runs --warm untimed steps (1 by default), so its timed step follows a
+step of its own, as in a training loop: on a virtual machine that reports free memory to its host,
+the memory a step freed is given back to the host while the other entries take their turns, and
+the next step's first touches of it then cost several times more (benchmarks/idle_gap.py; PoseNet
+88^3 under --thp: 1.58x slower after a 2 s pause, unchanged after a warm step). Without the warm
+step the faster entries pay for the slower ones' turns (--warm 0 shows it).
 'torch_process' is the same PyTorch peer in a child process of its own, driven in the same turns
 through a pipe (each turn one step there, timed here, the pipe's round trip included). On the AMX
-Xeon of sessions 21-22 PyTorch's turns slowed the sgf_jax steps in or out of this process alike
-(0.66-0.77 s alone, 0.85-1.1 s in turns at 88^3; benchmarks/README, "Session 22"), so there the
-ratios in turns understate what a process running only sgf_jax gets.
+Xeon of sessions 21-22, before --warm, PyTorch's turns slowed the sgf_jax steps in or out of this
+process alike (0.66-0.77 s alone, 0.85-1.1 s in turns at 88^3; benchmarks/README, "Session 22"):
+that was the free-page reporting above (Session 23).
 """
 from __future__ import annotations
 
@@ -138,6 +144,8 @@ def main(argv=None) -> None:
                         "(in this process) / 'torch_process' (in a child process, in the same turns)")
     p.add_argument("--reps", type=int, default=3, help="timed steps per fast entry")
     p.add_argument("--xla-reps", type=int, default=1, help="timed steps of the native-XLA baseline")
+    p.add_argument("--warm", type=int, default=1,
+                   help="untimed steps of an entry in its turn before its timed one (0: none)")
     p.add_argument("--thp", action="store_true",
                    help="restart with glibc's transparent-huge-page tunable first (every entry, PyTorch's "
                         "included, runs under it), as python -m sgf_jax.train does (sgf_jax/runtime.py)")
@@ -152,7 +160,7 @@ def main(argv=None) -> None:
         except ImportError:
             print("torch not importable: skipping the PyTorch peer (pip install -e '.[bench]')")
             impls = [i for i in impls if i not in ("torch", "torch_process")]
-    print(f"jax {jax.__version__} backend {jax.default_backend()}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}, {os.cpu_count()} CPUs, "
+    print(f"jax {jax.__version__} backend {jax.default_backend()}, --warm {args.warm}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}, {os.cpu_count()} CPUs, "
           f"load average {os.getloadavg()[0]:.2f} at start")
     rows = []
     for cfg in args.configs.split(","):
@@ -172,6 +180,8 @@ def main(argv=None) -> None:
             for r in range(args.reps):
                 for impl in impls:
                     if impl != "xla" or r < args.xla_reps:
+                        for _ in range(args.warm):
+                            steps[impl]()
                         times[impl] += times_s(steps[impl], 1)
             del steps
             for close in closers:

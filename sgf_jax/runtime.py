@@ -52,6 +52,12 @@ step, compile time unchanged (benchmarks/malloc.py --setting thp: alternating pr
 in benchmarks/README.md). PyTorch in the same processes did not gain (0.91x there). The paper
 config's forward (what evaluate runs per batch): 1.04-1.06x (session 16). infer does not restart:
 the restart (~0.1 s) would cost about what it saves on one paper-size frame (~60 ms).
+On a virtual machine that reports free memory to its host (a virtio balloon with free page
+reporting, at 2 MiB blocks), the huge pages a step freed go back to the host when the process
+pauses for a second or more, and the next step faults them in at a higher cost: PoseNet 88^3 1.58x
+slower after a 2 s pause, 4 KiB pages not affected (benchmarks/idle_gap.py). Steps back to back do
+not pay it; a process serving frames with pauses between them on such a machine can keep its
+memory with SGF_JAX_MALLOC=1.
 """
 from __future__ import annotations
 
