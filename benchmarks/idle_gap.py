@@ -18,7 +18,7 @@ Each round sleeps each --gaps value in turn and then times one step (--warm N: N
 between the sleep and the timed one), so a drift in the machine's speed reaches every gap alike.
 Printed per gap: the median seconds per step, the ratio against gap 0 of this run, the minor page
 faults per step, and, where the kernel exposes it (/sys/module/page_reporting/parameters/reported_kib),
-the memory it reported free to the host during the pause and step. Also printed: what this machine
+the memory it reported free to the host from the start of the pause to the end of the timed step. Also printed: what this machine
 says about its balloon's features and its page-reporting order.
 """
 from __future__ import annotations
