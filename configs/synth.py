@@ -14,7 +14,7 @@ Variants:
         76.0 mm for the mean pose, hand V err 51.3 vs 72.5 mm, object V err 50.6 vs 57.4 mm
         (meshes still collapsed toward their centres; object corners 103 vs 93 mm, worse than
         the mean). 1600 more shape steps open the hand up (hand V err 52 -> 40 mm) but not the
-        randomly turned objects (50 -> 46 mm): README, "Training".
+        randomly turned objects (50 -> 46 mm): README, below the table of errors.
   paper the paper's sizes (88^3 / 44^3, sphere 2562, d=128 x 5 layers, refinement on), for a GPU.
 Append ',ABLATION' for an ablation row (no_vd, no_fv, no_voxel_shape, no_gcn, no_transformer,
 hand_only, hand_only_refine, no_refine, contact).
