@@ -42,6 +42,7 @@ def base(pose_grid: int = 88, shape_grid: int = 44) -> ml_collections.ConfigDict
     c.data.mano_path = ""
     c.data.sphere_level = 4  # object template: icosphere level (4 -> 2562 vertices)
     c.data.sphere_iters = 2000  # synth: iterations of the sphere-to-object registration (SPEC 5)
+    c.data.object_rotation = "uniform"  # synth: 'uniform' | 'fixed' (objects in their model frame)
     c.data.on_empty = "skip"  # too few points in the crop: "skip" | "raise" | "keep" (predict anyway;
     # evaluate --ho3d-submission switches to "keep": the challenge scores every frame)
     # real datasets (sgf_jax.data.ho3d / dexycb settings; docs/datasets.md)

@@ -141,3 +141,31 @@ def test_render_is_exact_on_a_known_plane():
     last_row = np.zeros_like(table.depth)
     last_row[-1] = table.depth[-1]
     np.testing.assert_allclose(depth_to_points(last_row, K)[:, 1], 100.0, atol=1e-2)
+
+
+def test_fixed_object_rotation_keeps_the_model_frame(train):
+    """object_rotation='fixed': every object in its model frame's orientation (the rest of the
+    scene drawn as with 'uniform'); an unknown value is an error naming the field; the training
+    config's data.object_rotation reaches the source (and older saved configs without it read as
+    'uniform')."""
+    import ml_collections
+    from sgf_jax import config as config_lib
+    from sgf_jax.training import task
+
+    fixed = SynthFrames(dataclasses.replace(CFG, object_rotation="fixed"), "train")
+    for i in range(3):
+        scene = fixed.scene(i)
+        np.testing.assert_array_equal(scene["rot_o"], np.eye(3))
+        np.testing.assert_allclose(scene["obj_mesh_verts"], scene["obj"].mesh.vertices + scene["t_o"])
+        np.testing.assert_allclose(fixed[i]["obj_corners"], scene["obj"].corners + scene["t_o"], atol=1e-3)
+    assert not np.allclose(train.scene(0)["rot_o"], np.eye(3))
+    with pytest.raises(ValueError, match="object_rotation"):
+        SynthFrames(dataclasses.replace(CFG, object_rotation="upright"), "train")
+
+    config = config_lib.apply_overrides(config_lib.load_config("configs/synth.py"),
+                                        ["data.object_rotation=fixed"])
+    assert task.source_kwargs(config, "train")["synth_config"].object_rotation == "fixed"
+    old = config.to_dict()
+    del old["data"]["object_rotation"]
+    old = ml_collections.ConfigDict(old)
+    assert task.source_kwargs(old, "train")["synth_config"].object_rotation == "uniform"

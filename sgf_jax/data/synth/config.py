@@ -32,6 +32,8 @@ class SynthConfig:
     sphere_iters: int = 2000  # registration iterations (paper 2000)
     sphere_method: str = "register"  # 'register' (SPEC 5) | 'project' (interim mapping)
     # scene
+    object_rotation: str = "uniform"  # 'uniform': any orientation | 'fixed': the model frame's (a
+    # sanity mode for the object branch: its vertices then sit where the shape alone says)
     distance_mm: tuple = (300.0, 800.0)  # object centre depth range
     lateral_frac: float = 0.25  # |x|, |y| of the object centre <= lateral_frac * depth
     shape_std: float = 1.0  # hand shape betas ~ N(0, shape_std), clipped to +-2.5

@@ -17,6 +17,7 @@ from sgf_jax.hands.procedural import local_to_pose
 from sgf_jax.objects.library import get_object, sphere_vertices, split_object_ids
 
 _FRAME_ID_STRIDE = 10 ** 10  # frame_id = split code * stride + index
+OBJECT_ROTATIONS = ("uniform", "fixed")  # SynthConfig.object_rotation
 
 
 def random_rotation(rng):
@@ -38,6 +39,9 @@ class SynthFrames:
     def __init__(self, cfg: SynthConfig = SynthConfig(), split: str = "train"):
         if split not in SPLIT_CODES:
             raise ValueError(f"SynthFrames: split {split!r}, expected one of {sorted(SPLIT_CODES)}")
+        if cfg.object_rotation not in OBJECT_ROTATIONS:
+            raise ValueError(f"SynthConfig.object_rotation: {cfg.object_rotation!r}, expected one of "
+                             f"{OBJECT_ROTATIONS}")
         if cfg.hand_model != "procedural":
             raise ValueError(f"SynthConfig.hand_model: the synthetic grasps need the procedural "
                              f"hand (its joint limits and links), got {cfg.hand_model!r}")
@@ -71,7 +75,9 @@ class SynthFrames:
         cfg, rng = self.cfg, self.rng(index)
         obj_id = int(self.object_ids[rng.integers(len(self.object_ids))])
         obj = get_object(obj_id)
-        rot_o = random_rotation(rng)
+        rot_o = random_rotation(rng)  # drawn either way: 'fixed' keeps the rest of the stream
+        if cfg.object_rotation == "fixed":
+            rot_o = np.eye(3)
         z = rng.uniform(*cfg.distance_mm)
         xy = rng.uniform(-cfg.lateral_frac, cfg.lateral_frac, 2) * z
         t_o = np.array([xy[0], xy[1], z])
