@@ -17,9 +17,10 @@ an idle pause they may be gone to the host.
 Each round sleeps each --gaps value in turn and then times one step (--warm N: N untimed steps
 between the sleep and the timed one), so a drift in the machine's speed reaches every gap alike.
 Printed per gap: the median seconds per step, the ratio against gap 0 of this run, the minor page
-faults per step, and, where the kernel exposes it (/sys/module/page_reporting/parameters/reported_kib),
-the memory it reported free to the host from the start of the pause to the end of the timed step. Also printed: what this machine
-says about its balloon's features and its page-reporting order.
+faults per step, and, where the kernel exposes it
+(/sys/module/page_reporting/parameters/reported_kib), the memory it reported free to the host from
+the start of the pause to the end of the timed step. Also printed: what this machine says about its
+balloon's features and its page-reporting order.
 """
 from __future__ import annotations
 
@@ -60,8 +61,9 @@ def machine_report() -> str:
     if order.exists():
         o = int(order.read_text())
         parts.append(f"page_reporting_order {o} ({4 << o} KiB blocks with 4 KiB pages)")
-    if REPORTED.exists():
-        parts.append(f"reported so far {reported_kib() / 2**20:.1f} GiB")
+    so_far = reported_kib()
+    if so_far is not None:
+        parts.append(f"reported so far {so_far / 2**20:.1f} GiB")
     return "; ".join(parts) or "no virtio balloon or page-reporting parameters in sysfs"
 
 
