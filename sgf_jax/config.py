@@ -180,6 +180,63 @@ def parse_argv(argv: Sequence[str], default_workdir_fn=None) -> tuple[ConfigDict
     return config, flags
 
 
+# ----------------------------------------------------------------------------- saved configs
+
+def from_saved(saved: dict | ConfigDict, source: str = "the saved config") -> ConfigDict:
+    """A run's saved config (WORKDIR/config.json, a checkpoint's meta) laid over the current
+    defaults of the config it was made from (its ``config_spec``; the shared defaults of
+    ``configs/common.py`` where that file is gone or the config has none).
+
+    So a run written before a key existed reads that key as its default (a new key's default keeps
+    the old behaviour), and a key the current code no longer has is dropped with a warning instead
+    of failing a typed view. Every saved value wins; the result is unlocked.
+    """
+    import logging
+    log = logging.getLogger("sgf_jax.config")
+    saved = saved.to_dict() if isinstance(saved, ConfigDict) else dict(saved)
+    spec = saved.get("config_spec") or ""
+    try:
+        defaults = load_config(spec).to_dict() if spec else None
+    except ConfigError as err:
+        log.warning("%s was made from %r, which does not load now (%s): filling keys it lacks "
+                    "from configs/common.py's defaults", source, spec, err)
+        defaults = None
+    if defaults is None:
+        defaults = _common_defaults()
+    added, dropped = [], []
+    merged = _lay_over(defaults, saved, "", added, dropped)
+    if added:
+        log.info("%s lacks %s (added to sgf_jax since): using the defaults", source, ", ".join(added))
+    if dropped:
+        log.warning("%s has setting(s) this sgf_jax does not know, ignored: %s", source,
+                    ", ".join(dropped))
+    return ConfigDict(merged)
+
+
+def _common_defaults() -> dict:
+    file = REPO_CONFIGS / "common.py"
+    mod_spec = importlib.util.spec_from_file_location("sgf_configs_common_defaults", file)
+    module = importlib.util.module_from_spec(mod_spec)
+    mod_spec.loader.exec_module(module)
+    return module.base().to_dict()
+
+
+def _lay_over(defaults: dict, saved: dict, prefix: str, added: list, dropped: list) -> dict:
+    out = {}
+    for key, default in defaults.items():
+        if key not in saved:
+            added.append(prefix + key)
+            out[key] = default
+        elif isinstance(default, dict) and isinstance(saved[key], dict):
+            out[key] = _lay_over(default, saved[key], f"{prefix}{key}.", added, dropped)
+        elif isinstance(default, tuple) and isinstance(saved[key], list):  # JSON has no tuples
+            out[key] = tuple(saved[key])
+        else:
+            out[key] = saved[key]
+    dropped += [prefix + k for k in saved if k not in defaults]
+    return out
+
+
 # ----------------------------------------------------------------------------- typed views
 
 def view(cls: type, section: ConfigDict | dict, **extra: Any):

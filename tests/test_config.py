@@ -72,3 +72,31 @@ def test_durations_convert_epochs_in_one_place():
     config_lib.apply_overrides(c, ["train.stages=pose,bogus"])
     with pytest.raises(config_lib.ConfigError, match="unknown stage"):
         config_lib.durations(c)
+
+
+def test_a_saved_config_reads_over_the_current_defaults(caplog):
+    """An older run's config.json (a key added since missing, a key removed since present, tuples
+    saved as JSON lists) reads as that config file's current defaults with every saved value kept."""
+    import json
+    import logging
+
+    c = config_lib.load_config("configs/synth.py:paper")
+    with c.unlocked():
+        c.config_spec = "configs/synth.py:paper"
+        c.train.pose_steps = 123
+    saved = json.loads(c.to_json())
+    del saved["data"]["object_rotation"]
+    saved["data"]["old_knob"] = 3
+    with caplog.at_level(logging.INFO, logger="sgf_jax.config"):
+        r = config_lib.from_saved(saved, "run/config.json")
+    assert r.data.object_rotation == "uniform" and "old_knob" not in r.data
+    assert r.train.pose_steps == 123 and r.train.stages == ("pose", "shape")
+    assert r.data.pose_grid == 88  # the paper variant's, not the tiny default's
+    assert "data.object_rotation" in caplog.text and "data.old_knob" in caplog.text
+    assert "run/config.json" in caplog.text
+    # a config file that is gone: the shared defaults fill the gaps, and the log says so
+    saved["config_spec"] = "configs/gone.py:tiny"
+    with caplog.at_level(logging.WARNING, logger="sgf_jax.config"):
+        r = config_lib.from_saved(saved)
+    assert r.data.object_rotation == "uniform" and r.train.pose_steps == 123
+    assert "configs/gone.py:tiny" in caplog.text

@@ -45,21 +45,22 @@ def make_predict(model):
 
 def resolve_config(workdir: str, spec: str | None, overrides: list[str], step: int | None = None):
     """--config FILE[:variant], else the workdir's saved config (WORKDIR/config.json, or the
-    checkpoint's meta), with --config.KEY=VALUE overrides applied."""
-    import ml_collections
+    checkpoint's meta) over the current defaults (config.from_saved), with --config.KEY=VALUE
+    overrides applied."""
     from sgf_jax import config as config_lib
 
     bad = [o for o in overrides if not o.startswith("--config.")]
     if bad:
         raise ValueError(f"unrecognised arguments: {' '.join(bad)}")
+    saved = os.path.join(workdir, "config.json")
     if spec:
         config = config_lib.load_config(spec)
-    elif os.path.isfile(os.path.join(workdir, "config.json")):
-        with open(os.path.join(workdir, "config.json")) as f:
-            config = ml_collections.ConfigDict(json.load(f))
-    else:
+    elif os.path.isfile(saved):
+        with open(saved) as f:
+            config = config_lib.from_saved(json.load(f), saved)
+    else:  # restore_model lays the checkpoint's config over the defaults too
         from sgf_jax.training import checkpointing
-        config = ml_collections.ConfigDict(checkpointing.restore_for_inference(workdir, step)[0].to_dict())
+        config = checkpointing.restore_for_inference(workdir, step)[0]
     config.lock()
     return config_lib.apply_overrides(config, overrides)
 

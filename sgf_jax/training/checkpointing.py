@@ -205,7 +205,8 @@ def restore_model(workdir: str | Path, step: int | None = None
     """restore_for_inference's (config, variables) and the model assets saved with the checkpoint
     (None for checkpoints written before assets were saved)."""
     _, meta, state, assets = restore_raw(workdir, step)
-    config = ml_collections.ConfigDict(meta["config"])
+    from sgf_jax import config as config_lib
+    config = config_lib.from_saved(meta["config"], f"the config in {workdir}'s checkpoint")
     variables = {"params": state["params"], "batch_stats": state.get("batch_stats", {})}
     return config, variables, assets
 

@@ -63,7 +63,7 @@ def source_kwargs(config: ml_collections.ConfigDict, split: str) -> dict:
         wanted = {"height": d.image_height, "width": d.image_width, "seed": config.seed,
                   "sphere_level": d.sphere_level, "sphere_iters": d.sphere_iters,
                   "hand_model": d.hand_model, "num_train": d.num_train, "num_val": d.num_val,
-                  "object_rotation": d.get("object_rotation", "uniform")}  # absent in older runs' configs
+                  "object_rotation": d.object_rotation}
         return {"synth_config": cfg_cls(**{k: v for k, v in wanted.items() if k in fields})}
     if d.source == "spheres":
         return {"num_frames": d.num_train if split == "train" else d.num_val,
