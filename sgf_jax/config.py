@@ -197,7 +197,7 @@ def from_saved(saved: dict | ConfigDict, source: str = "the saved config") -> Co
     spec = saved.get("config_spec") or ""
     try:
         defaults = load_config(spec).to_dict() if spec else None
-    except ConfigError as err:
+    except Exception as err:  # noqa: BLE001 - any failure of that file: fall back, say why
         log.warning("%s was made from %r, which does not load now (%s): filling keys it lacks "
                     "from configs/common.py's defaults", source, spec, err)
         defaults = None

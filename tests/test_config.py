@@ -100,3 +100,6 @@ def test_a_saved_config_reads_over_the_current_defaults(caplog):
         r = config_lib.from_saved(saved)
     assert r.data.object_rotation == "uniform" and r.train.pose_steps == 123
     assert "configs/gone.py:tiny" in caplog.text
+    saved["config_spec"] = "configs/synth.py:no_such_size"  # the file's get_config refuses it
+    assert config_lib.from_saved(saved).train.pose_steps == 123
+    assert "no_such_size" in caplog.text
