@@ -20,6 +20,7 @@ import numpy as np
 
 from sgf_jax.evaluate import metrics
 from sgf_jax.geometry import boxes
+from sgf_jax.io.files import write_text_atomic
 
 log = logging.getLogger("sgf_jax.evaluate")
 
@@ -55,12 +56,18 @@ def resolve_config(workdir: str, spec: str | None, overrides: list[str], step: i
     saved = os.path.join(workdir, "config.json")
     if spec:
         config = config_lib.load_config(spec)
-    elif os.path.isfile(saved):
-        with open(saved) as f:
-            config = config_lib.from_saved(json.load(f), saved)
-    else:  # restore_model lays the checkpoint's config over the defaults too
-        from sgf_jax.training import checkpointing
-        config = checkpointing.restore_for_inference(workdir, step)[0]
+    else:
+        config = None
+        if os.path.isfile(saved):
+            try:
+                with open(saved) as f:
+                    config = config_lib.from_saved(json.load(f), saved)
+            except (OSError, ValueError) as err:  # e.g. written by hand and broken
+                log.warning("%s does not read (%s): using the config saved with the checkpoint",
+                            saved, err)
+        if config is None:  # restore_model lays the checkpoint's config over the defaults too
+            from sgf_jax.training import checkpointing
+            config = checkpointing.restore_for_inference(workdir, step)[0]
     config.lock()
     return config_lib.apply_overrides(config, overrides)
 
@@ -311,8 +318,7 @@ def run(config, workdir: str, settings: EvalSettings = EvalSettings(), step: int
     elif settings.dexycb_results:
         raise ValueError(f"--dexycb-results needs a DexYCB source, got {config.data.source!r}")
     tag = settings.split.replace("/", "_")
-    with open(os.path.join(workdir, f"eval_{tag}.json"), "w") as f:
-        json.dump(json_safe(summary), f, indent=2)
+    write_text_atomic(os.path.join(workdir, f"eval_{tag}.json"), json.dumps(json_safe(summary), indent=2))
     if samples:
         pictures.prediction_grid(os.path.join(workdir, f"eval_{tag}.png"), samples, settings.picture_rows)
     if settings.ho3d_submission:

@@ -23,6 +23,7 @@ import ml_collections
 import numpy as np
 
 from sgf_jax import config as config_lib, runtime
+from sgf_jax.io.files import write_text_atomic
 from sgf_jax.training import checkpointing, optim, sharding as sharding_lib, step as step_lib
 from sgf_jax.training.metrics import MetricsWriter
 from sgf_jax.training.state import TrainState, create_state, parameter_overview, split_params
@@ -139,7 +140,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     is_main = jax.process_index() == 0
     if is_main:
         workdir.mkdir(parents=True, exist_ok=True)
-        (workdir / "config.json").write_text(config.to_json(indent=2))
+        write_text_atomic(workdir / "config.json", config.to_json(indent=2))
     dur = config_lib.durations(config)
     sharding = sharding_lib.Sharding.create()
     local_bs = sharding.check_batch_size(config.data.batch_size)
@@ -333,6 +334,6 @@ def validate(config, task, state: TrainState, sharding, stage: str, workdir: Pat
             path = task.picture(first_pred, val_batches[0], stage, workdir / "val_prediction.png")
             if path:
                 log.info("picture: %s", path)
-        (workdir / "val_metrics.json").write_text(json.dumps({"step": step, **results}, indent=2))
+        write_text_atomic(workdir / "val_metrics.json", json.dumps({"step": step, **results}, indent=2))
     writer.write(step, results, split="val")
     return results

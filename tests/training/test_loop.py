@@ -128,6 +128,20 @@ def test_half_written_and_damaged_checkpoints_are_reported_and_skipped(reference
     _assert_bitwise_equal(_params(workdir), _params(reference))
 
 
+def test_a_broken_config_json_reads_the_checkpoints_config(reference, tmp_path, caplog):
+    """evaluate / export without --config: a config.json that no longer parses is reported by
+    name and the config saved with the checkpoint is used (laid over the current defaults)."""
+    from sgf_jax.evaluate import runner
+    workdir = tmp_path / "broken"
+    shutil.copytree(reference, workdir)
+    assert runner.resolve_config(str(workdir), None, []).train.pose_steps == 5
+    (workdir / "config.json").write_text('{"data": {"source": "syn')
+    with caplog.at_level("WARNING"):
+        config = runner.resolve_config(str(workdir), None, ["--config.eval.batch_size=2"])
+    assert "config.json does not read" in caplog.text and str(workdir) in caplog.text
+    assert config.train.pose_steps == 5 and config.eval.batch_size == 2
+
+
 def test_stage_two_from_another_runs_checkpoint_keeps_posenet_frozen(reference, tmp_path):
     result = _run(tmp_path, **{"train.stages": "shape", "train.shape_steps": 2,
                                "train.init_from": str(reference)})
