@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 from pathlib import Path
@@ -41,6 +42,7 @@ class MetricsWriter:
         self._tb = _tb_writer(Path(workdir) / "tensorboard") if enabled else None
         if enabled:
             self.path.parent.mkdir(parents=True, exist_ok=True)
+            _end_last_line(self.path)
 
     def write(self, step: int, metrics: Mapping[str, Any], split: str = "train") -> None:
         if not self.enabled:
@@ -60,8 +62,33 @@ class MetricsWriter:
             self._tb.close()
 
 
+def _end_last_line(path: Path) -> None:
+    """A run killed inside a write can leave a last line without its newline: end it, so the
+    resumed run's records start on lines of their own (read_metrics skips the fragment)."""
+    try:
+        with path.open("rb+") as f:
+            if f.seek(0, 2) == 0:
+                return
+            f.seek(-1, 2)
+            if f.read(1) != b"\n":
+                f.write(b"\n")
+    except FileNotFoundError:
+        pass
+
+
 def read_metrics(workdir: str | Path) -> list[dict]:
+    """Every record of WORKDIR/metrics.jsonl; a line that does not parse (a write cut short) is
+    skipped with a warning naming the file and line."""
     path = Path(workdir) / "metrics.jsonl"
     if not path.exists():
         return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    records = []
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            records.append(json.loads(line))
+        except ValueError:
+            logging.getLogger(__name__).warning("%s line %d is not a whole record (a write cut "
+                                                "short?): skipped", path, i)
+    return records
