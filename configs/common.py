@@ -74,6 +74,7 @@ def base(pose_grid: int = 88, shape_grid: int = 44) -> ml_collections.ConfigDict
     c.loss.voxel_pos_weight = 10.0
     c.loss.vertex = 1.0
     c.loss.contact = 0.0  # > 0 adds the contact loss (attraction + repulsion) in stage 2
+    c.loss.obj_chamfer = 0.0  # > 0 adds a Chamfer term on the object vertices (not the paper's)
 
     c.optim = ml_collections.ConfigDict({"lr": 1e-3, "schedule": "constant", "warmup_steps": 0,
                                          "clip_norm": 0.0, "b1": 0.9, "b2": 0.999, "eps": 1e-8,

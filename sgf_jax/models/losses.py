@@ -50,6 +50,29 @@ def vertex_mse(pred, target, mask=None):
     return _batch_mean(d2.mean(-1), mask)
 
 
+def vertex_chamfer(pred, target, mask=None):
+    """Symmetric Chamfer distance between two vertex sets, blind to which vertex is which:
+    mean_i min_j |p_i - t_j|^2 + mean_j min_i |p_i - t_j|^2 per sample, mean over the batch
+    (PyTorch3D's chamfer_distance on the vertices). pred (B, N, 3), target (B, M, 3).
+
+    Not the paper's L_shape (per-vertex, vertex_mse): an optional extra term (loss.obj_chamfer)
+    that a turned or symmetric object's shape can satisfy before its orientation is learnt. The
+    nearest neighbours come from the (B, N, M) squared distances under stop_gradient (only an
+    argmin is kept); the gradient is that of the squared distances to them, as PyTorch3D's.
+    """
+    if pred.shape[0] != target.shape[0] or pred.shape[-1] != 3 or target.shape[-1] != 3:
+        raise ValueError(f"vertex_chamfer: pred {pred.shape} and target {target.shape} must be "
+                         f"(B, N, 3) and (B, M, 3)")
+    p, t = pred.astype(jnp.float32), target.astype(jnp.float32)
+    ps, ts = jax.lax.stop_gradient(p), jax.lax.stop_gradient(t)
+    d2 = (jnp.sum(ps * ps, -1)[:, :, None] - 2.0 * jnp.einsum("bnc,bmc->bnm", ps, ts)
+          + jnp.sum(ts * ts, -1)[:, None, :])
+    to_t = jnp.take_along_axis(t, jnp.argmin(d2, 2)[..., None], 1)  # (B, N, 3): nearest of t
+    to_p = jnp.take_along_axis(p, jnp.argmin(d2, 1)[..., None], 1)  # (B, M, 3): nearest of p
+    per = (jnp.sum(jnp.square(p - to_t), -1).mean(-1) + jnp.sum(jnp.square(t - to_p), -1).mean(-1))
+    return _batch_mean(per, mask)
+
+
 def shape_loss(outputs: dict, hand_verts, obj_verts=None, hand_mask=None):
     """L_shape over both stages: vertex_mse of hand (masked by hand_mask) and object for the
     first-stage keys and, when present, the '_refined' keys. Returns (total, parts dict)."""

@@ -312,7 +312,8 @@ def stage_losses(out: dict, b: dict, stage: str, w: ml_collections.ConfigDict, s
     """{name: (weight, value)} of one stage's loss terms (paper Sec. III-F, SPEC 6).
 
     pose: heatmap MSE (hand + object). shape: weighted voxel BCE, per-part vertex MSE of the
-    first-stage and refined vertices (hand terms masked by 'has_hand'), optional contact loss.
+    first-stage and refined vertices (hand terms masked by 'has_hand'), optional contact loss and
+    object Chamfer term (loss.obj_chamfer, not in the paper: see losses.vertex_chamfer).
     """
     from sgf_jax.models import losses
 
@@ -328,6 +329,9 @@ def stage_losses(out: dict, b: dict, stage: str, w: ml_collections.ConfigDict, s
         if "obj_verts" + suffix in out and not shape_cfg.hand_only:
             terms["obj" + suffix] = (w.vertex, losses.vertex_mse(out["obj_verts" + suffix],
                                                                  b["obj_verts"]))
+            if w.obj_chamfer > 0:
+                terms["obj_chamfer" + suffix] = (w.obj_chamfer, losses.vertex_chamfer(
+                    out["obj_verts" + suffix], b["obj_verts"]))
     if w.contact > 0 and not shape_cfg.hand_only:
         if tip_ids is None:
             raise ValueError("loss.contact > 0 needs a hand model with fingertip vertex ids")

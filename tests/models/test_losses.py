@@ -41,6 +41,42 @@ def test_vertex_mse_and_shape_loss():
                                rtol=1e-5)
 
 
+def _chamfer_reference(p, t):
+    d2 = np.sum((p[:, :, None] - t[:, None]) ** 2, -1)  # (B, N, M)
+    return d2.min(2).mean(1) + d2.min(1).mean(1)
+
+
+def test_vertex_chamfer_matches_brute_force_and_ignores_vertex_order():
+    p, t = rng.normal(size=(3, 9, 3)), rng.normal(size=(3, 5, 3))
+    np.testing.assert_allclose(losses.vertex_chamfer(p, t), _chamfer_reference(p, t).mean(), rtol=1e-5)
+    m = np.array([0.0, 1.0, 1.0])
+    np.testing.assert_allclose(losses.vertex_chamfer(p, t, m), _chamfer_reference(p, t)[1:].mean(),
+                               rtol=1e-5)
+    shuffled = p[:, rng.permutation(9)]
+    val, grad = jax.value_and_grad(losses.vertex_chamfer)(jnp.asarray(shuffled), jnp.asarray(p))
+    assert float(val) < 1e-10 and float(jnp.abs(grad).max()) < 1e-5
+    assert float(losses.vertex_mse(shuffled, p)) > 0.5  # the per-vertex loss is not blind to it
+
+
+def test_vertex_chamfer_gradient_is_that_of_the_nearest_pairs():
+    """d/dp_i = 2 (p_i - t_nn(i)) / N + sum over the t_j whose nearest is p_i of 2 (p_i - t_j) / M;
+    checked against numpy, and against central differences (the pairs don't change under eps)."""
+    p, t = rng.normal(size=(1, 6, 3)), rng.normal(size=(1, 4, 3))
+    grad = np.asarray(jax.grad(losses.vertex_chamfer)(jnp.asarray(p), jnp.asarray(t)))
+    d2 = np.sum((p[0, :, None] - t[0, None]) ** 2, -1)
+    want = 2 * (p[0] - t[0][d2.argmin(1)]) / 6
+    for j, i in enumerate(d2.argmin(0)):
+        want[i] += 2 * (p[0, i] - t[0, j]) / 4
+    np.testing.assert_allclose(grad[0], want, rtol=1e-4, atol=1e-6)
+    eps = 1e-3
+    for i, c in [(0, 0), (3, 2), (5, 1)]:
+        hi, lo = p.copy(), p.copy()
+        hi[0, i, c] += eps
+        lo[0, i, c] -= eps
+        fd = (_chamfer_reference(hi, t) - _chamfer_reference(lo, t))[0] / (2 * eps)
+        np.testing.assert_allclose(grad[0, i, c], fd, rtol=1e-3, atol=1e-5)
+
+
 def test_contact_loss_reference():
     v, f = icosphere(2)
     obj = jnp.asarray(v[None] * 0.5)  # sphere of radius 0.5

@@ -70,3 +70,25 @@ def test_example_batch_is_read_in_process(monkeypatch):
     batch = task.example_batch(3)
     assert seen == [0] and len(batch["joints"]) == 3
     assert task_lib.data_configs(config, "train", 4, train=True)[0].num_workers == 2
+
+
+def test_the_object_chamfer_term_is_added_only_when_weighted():
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from sgf_jax.models import losses
+    rng = np.random.default_rng(0)
+    out = {"voxel_logits": rng.normal(size=(2, 4, 4, 4, 2)), "obj_verts": rng.normal(size=(2, 6, 3)),
+           "obj_verts_refined": rng.normal(size=(2, 6, 3))}
+    b = {"vox": (rng.random((2, 4, 4, 4, 2)) < 0.2).astype(np.float32),
+         "obj_verts": rng.normal(size=(2, 6, 3))}
+    w = config_lib.load_config("configs/synth.py").loss
+    shape_cfg = SimpleNamespace(hand_only=False)
+    assert set(task_lib.stage_losses(out, b, "shape", w, shape_cfg)) == {"voxel", "obj", "obj_refined"}
+    with w.unlocked():
+        w.obj_chamfer = 0.5
+    terms = task_lib.stage_losses(out, b, "shape", w, shape_cfg)
+    assert terms["obj_chamfer_refined"][0] == 0.5
+    np.testing.assert_allclose(terms["obj_chamfer"][1],
+                               losses.vertex_chamfer(out["obj_verts"], b["obj_verts"]), rtol=1e-6)
