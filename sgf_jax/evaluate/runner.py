@@ -108,6 +108,10 @@ class Accumulator:
         err("hand_j_err", "hand_joints", "joints", has_hand)
         err("hand_j_err_posenet", "hand_joints_posenet", "joints", has_hand)
         err("obj_v_err", "obj_verts", "obj_verts")
+        if "obj_verts" in pred:  # the object's surface whatever the vertex order: (gt->pred + pred->gt) / 2
+            gt_o, pr_o = mm(batch["obj_verts"]), mm(pred["obj_verts"])
+            per["obj_chamfer"] = np.array([np.mean([d.mean() for d in metrics.nearest_distances(g, p)])
+                                           for g, p in zip(gt_o, pr_o)])
         err("obj_corner_err", "obj_corners", "corners")
         if "obj_corners" in pred:  # the same, up to the box's half turns (geometry.boxes)
             per["obj_corner_err_sym"] = boxes.symmetric_corner_error(mm(batch["corners"]),
@@ -148,6 +152,7 @@ LABELS = {
     "hand_j_err_posenet_cm": "hand J err, PoseNet (cm)",
     "hand_v_err_cm": "hand V err (cm)",
     "obj_v_err_cm": "object V err (cm)",
+    "obj_chamfer_cm": "  object Chamfer, vertex order-blind (cm)",
     "obj_corner_err_cm": "object corner err (cm)",
     "obj_corner_err_sym_cm": "  up to box half turns (cm)",
     "obj_corners_outside": "  GT corners outside the cube",

@@ -35,6 +35,11 @@ def test_accumulator_units_and_masks():
     assert s["hand_j_err_posenet_cm"] == pytest.approx(0.0)
     assert s["obj_v_err_cm"] == pytest.approx((4 + 3 + 3) / 3)
     assert s["obj_v_err_cm_per_object"] == pytest.approx({"mug": 3.5, "2": 3.0})
+    assert 0 < s["obj_chamfer_cm"] <= s["obj_v_err_cm"] + 1e-9  # nearest points: never farther
+    acc = runner.Accumulator()
+    acc.add(batch, {"obj_verts": batch["obj_verts"][:, ::-1]})  # the same surface, order reversed
+    assert acc.summary()["obj_chamfer_cm"] == pytest.approx(0.0, abs=1e-9)
+    assert acc.summary()["obj_v_err_cm"] > 1.0
     assert s["voxel_iou_hand"] == 1.0 and s["voxel_iou_obj"] == 1.0
     assert s["num_frames"] == 3 and s["num_frames_with_hand"] == 2
     table = runner.format_table(s)
