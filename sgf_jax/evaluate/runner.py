@@ -152,7 +152,7 @@ LABELS = {
     "hand_j_err_posenet_cm": "hand J err, PoseNet (cm)",
     "hand_v_err_cm": "hand V err (cm)",
     "obj_v_err_cm": "object V err (cm)",
-    "obj_chamfer_cm": "  object Chamfer, vertex order-blind (cm)",
+    "obj_chamfer_cm": "  object Chamfer, order-blind (cm)",
     "obj_corner_err_cm": "object corner err (cm)",
     "obj_corner_err_sym_cm": "  up to box half turns (cm)",
     "obj_corners_outside": "  GT corners outside the cube",
