@@ -13,6 +13,7 @@ from __future__ import annotations
 import ast
 import dataclasses
 import importlib.util
+import logging
 import sys
 import typing
 from pathlib import Path
@@ -21,6 +22,7 @@ from typing import Any, Sequence
 import ml_collections
 
 ConfigDict = ml_collections.ConfigDict
+log = logging.getLogger("sgf_jax.config")
 
 REPO_CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 DEFAULT_CONFIG = "configs/synth.py:tiny"
@@ -191,9 +193,12 @@ def from_saved(saved: dict | ConfigDict, source: str = "the saved config") -> Co
     the old behaviour), and a key the current code no longer has is dropped with a warning instead
     of failing a typed view. Every saved value wins; the result is unlocked.
     """
-    import logging
-    log = logging.getLogger("sgf_jax.config")
-    saved = saved.to_dict() if isinstance(saved, ConfigDict) else dict(saved)
+    if isinstance(saved, ConfigDict):
+        saved = saved.to_dict()
+    if not isinstance(saved, dict):
+        raise ValueError(f"{source}: expected a JSON object of config sections, got "
+                         f"{type(saved).__name__}")
+    saved = dict(saved)
     spec = saved.get("config_spec") or ""
     try:
         defaults = load_config(spec).to_dict() if spec else None

@@ -103,3 +103,5 @@ def test_a_saved_config_reads_over_the_current_defaults(caplog):
     saved["config_spec"] = "configs/synth.py:no_such_size"  # the file's get_config refuses it
     assert config_lib.from_saved(saved).train.pose_steps == 123
     assert "no_such_size" in caplog.text
+    with pytest.raises(ValueError, match="run/config.json: expected a JSON object"):
+        config_lib.from_saved([], "run/config.json")
