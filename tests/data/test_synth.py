@@ -147,8 +147,7 @@ def test_fixed_object_rotation_keeps_the_model_frame(train):
     """object_rotation='fixed': every object in its model frame's orientation (the rest of the
     scene drawn as with 'uniform'); an unknown value is an error naming the field; the training
     config's data.object_rotation reaches the source (and older saved configs without it read as
-    'uniform')."""
-    import ml_collections
+    'uniform', through config.from_saved as evaluate / export read them)."""
     from sgf_jax import config as config_lib
     from sgf_jax.training import task
 
@@ -165,7 +164,7 @@ def test_fixed_object_rotation_keeps_the_model_frame(train):
     config = config_lib.apply_overrides(config_lib.load_config("configs/synth.py"),
                                         ["data.object_rotation=fixed"])
     assert task.source_kwargs(config, "train")["synth_config"].object_rotation == "fixed"
-    old = config.to_dict()
+    old = config.to_dict()  # a run saved before the option existed, read back as evaluate does
     del old["data"]["object_rotation"]
-    old = ml_collections.ConfigDict(old)
+    old = config_lib.from_saved(old)
     assert task.source_kwargs(old, "train")["synth_config"].object_rotation == "uniform"
