@@ -268,6 +268,8 @@ class HandObjectTask:
             res["hand_j_err_mm"] = err(pred["hand_joints"], b["joints"])
         if "obj_verts" in pred:
             res["obj_v_err_mm"] = err(pred["obj_verts"], b["obj_verts"])
+            res["obj_chamfer_mm"] = _chamfer(pred["obj_verts"].astype(jnp.float32),
+                                             b["obj_verts"]) * half[:, 0]
         return res, pred
 
     def baseline(self, val_batches, stage):
@@ -295,6 +297,10 @@ class HandObjectTask:
         out["obj_corner_err_sym_mm"] = float(np.concatenate([
             boxes.symmetric_corner_error(np.asarray(vb["corners"], np.float64), mean) * vb["cube"] / 2
             for vb in val_batches]).mean())
+        mean = sums["obj_verts"] / n
+        out["obj_chamfer_mm"] = float(np.concatenate([
+            np.asarray(_chamfer(np.broadcast_to(mean, vb["obj_verts"].shape), vb["obj_verts"]))
+            * vb["cube"] / 2 for vb in val_batches]).mean())
         return out
 
     def picture(self, pred, batch, stage, path):
@@ -305,6 +311,17 @@ class HandObjectTask:
         gt = {k: np.asarray(batch[k][0]) for k in ("joints", "corners", "hand_verts", "obj_verts")}
         vd = np.asarray(unpack_bits(np.asarray(batch["vd_shape"][0]), self.shape_grid))
         return prediction_figure(pred, gt, vd, self.hand_faces, self.obj_faces, Path(path))
+
+
+def _chamfer(a, b):
+    """(B, N, 3), (B, M, 3) -> (B,) order-blind surface distance in the inputs' units: the mean
+    distance of each point to the other set's nearest, averaged over both directions (evaluate's
+    object Chamfer metric)."""
+    a, b = jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)
+    d2 = (jnp.sum(a * a, -1)[:, :, None] - 2.0 * jnp.einsum("bnc,bmc->bnm", a, b)
+          + jnp.sum(b * b, -1)[:, None, :])
+    d = jnp.sqrt(jnp.maximum(d2, 0.0))
+    return 0.5 * (d.min(2).mean(1) + d.min(1).mean(1))
 
 
 def stage_losses(out: dict, b: dict, stage: str, w: ml_collections.ConfigDict, shape_cfg,

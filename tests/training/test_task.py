@@ -92,3 +92,18 @@ def test_the_object_chamfer_term_is_added_only_when_weighted():
     assert terms["obj_chamfer_refined"][0] == 0.5
     np.testing.assert_allclose(terms["obj_chamfer"][1],
                                losses.vertex_chamfer(out["obj_verts"], b["obj_verts"]), rtol=1e-6)
+
+
+def test_the_validation_chamfer_is_evaluates_object_chamfer():
+    """The train-time validation's obj_chamfer_mm (dense, on the device) and evaluate's
+    (exact nearest neighbours by k-d tree, on the host) are one metric."""
+    import numpy as np
+
+    from sgf_jax.evaluate import runner
+    rng = np.random.default_rng(1)
+    pred, gt = rng.uniform(-0.5, 0.5, (3, 9, 3)), rng.uniform(-0.5, 0.5, (3, 9, 3))
+    acc = runner.Accumulator()
+    acc.add({"obj_verts": gt, "center": np.zeros((3, 3)), "cube": np.full(3, 200.0),
+             "obj_id": np.zeros(3, int)}, {"obj_verts": pred})
+    np.testing.assert_allclose(np.asarray(task_lib._chamfer(pred, gt)).mean() * 100.0 / 10.0,
+                               acc.summary()["obj_chamfer_cm"], rtol=1e-5)
