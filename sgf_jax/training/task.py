@@ -320,8 +320,8 @@ def _chamfer(a, b):
     a, b = jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)
     d2 = (jnp.sum(a * a, -1)[:, :, None] - 2.0 * jnp.einsum("bnc,bmc->bnm", a, b)
           + jnp.sum(b * b, -1)[:, None, :])
-    d = jnp.sqrt(jnp.maximum(d2, 0.0))
-    return 0.5 * (d.min(2).mean(1) + d.min(1).mean(1))
+    near = lambda axis: jnp.sqrt(jnp.maximum(d2.min(axis), 0.0))  # sqrt after the min: no 2nd N x M array
+    return 0.5 * (near(2).mean(1) + near(1).mean(1))
 
 
 def stage_losses(out: dict, b: dict, stage: str, w: ml_collections.ConfigDict, shape_cfg,
