@@ -210,12 +210,19 @@ def from_saved(saved: dict | ConfigDict, source: str = "the saved config") -> Co
         defaults = _common_defaults()
     added, dropped = [], []
     merged = _lay_over(defaults, saved, "", added, dropped)
-    if added:
-        log.info("%s lacks %s (added to sgf_jax since): using the defaults", source, ", ".join(added))
-    if dropped:
-        log.warning("%s has setting(s) this sgf_jax does not know, ignored: %s", source,
-                    ", ".join(dropped))
+    said = (tuple(added), tuple(dropped))
+    if said not in _REPORTED:  # once per process: a run's config.json and its checkpoint agree
+        _REPORTED.add(said)
+        if added:
+            log.info("%s lacks %s (added to sgf_jax since): using the defaults", source,
+                     ", ".join(added))
+        if dropped:
+            log.warning("%s has setting(s) this sgf_jax does not know, ignored: %s", source,
+                        ", ".join(dropped))
     return ConfigDict(merged)
+
+
+_REPORTED: set[tuple[tuple[str, ...], tuple[str, ...]]] = set()
 
 
 def _common_defaults() -> dict:

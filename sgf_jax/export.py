@@ -31,9 +31,11 @@ def main(argv=None) -> int:
                    help="compare the artifact with the in-process model on N validation examples")
     a, rest = p.parse_known_args(argv)
 
+    from sgf_jax import runtime
     from sgf_jax.evaluate.runner import resolve_config
     from sgf_jax.inference import export_run
 
+    runtime.setup_logging(stream=sys.stderr, force=False)  # stdout: the manifest summary (JSON)
     try:
         config = resolve_config(a.workdir, a.config, rest, a.step)
         result = export_run.run(config, a.workdir, a.out, a.step, tuple(a.platforms.split(",")), a.verify_batch,

@@ -64,6 +64,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import json
+import logging
 import os
 import pathlib
 import subprocess
@@ -72,6 +73,16 @@ import sys
 CPU_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=",)
 ENV = "SGF_JAX_XLA_CPU_FLAGS"
 _OFF = ("0", "false", "off", "no")  # what an SGF_JAX_* switch takes for off
+
+
+def setup_logging(level: int = logging.INFO, stream=None, force: bool = True) -> None:
+    """Our log lines ("HH:MM:SS message") on ``stream`` (default stdout); absl / orbax / jax /
+    grain chatter only from WARNING up. ``force=False`` leaves a root logger that already has
+    handlers alone (a host program's or pytest's)."""
+    logging.basicConfig(level=level, format="%(asctime)s %(message)s", datefmt="%H:%M:%S",
+                        stream=stream or sys.stdout, force=force)
+    for name in ("absl", "orbax", "jax", "grain"):
+        logging.getLogger(name).setLevel(logging.WARNING)
 
 
 def _flag_name(flag: str) -> str:

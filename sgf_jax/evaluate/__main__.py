@@ -34,6 +34,7 @@ def main(argv=None) -> int:
     from sgf_jax import runtime
     from sgf_jax.evaluate import runner
 
+    runtime.setup_logging(stream=sys.stderr, force=False)  # stdout: the table and the JSON line
     try:
         config = runner.resolve_config(a.workdir, a.config, rest, a.step)
         runtime.enable_compilation_cache(config.train.get("compilation_cache", ""))  # as the run had it

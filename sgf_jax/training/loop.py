@@ -12,7 +12,6 @@ import contextlib
 import json
 import logging
 import signal
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -80,10 +79,7 @@ class _StopFlag:
 
 def setup_logging(level: int = logging.INFO) -> None:
     """Our progress lines on stdout; orbax / absl chatter only from WARNING up."""
-    logging.basicConfig(level=level, format="%(asctime)s %(message)s", datefmt="%H:%M:%S",
-                        stream=sys.stdout, force=True)
-    for name in ("absl", "orbax", "jax", "grain"):
-        logging.getLogger(name).setLevel(logging.WARNING)
+    runtime.setup_logging(level)
 
 
 def _fmt_time(seconds: float) -> str:
