@@ -50,6 +50,13 @@ def vertex_mse(pred, target, mask=None):
     return _batch_mean(d2.mean(-1), mask)
 
 
+def pairwise_sq_distances(a, b):
+    """(B, N, 3), (B, M, 3) -> (B, N, M) squared distances, |a|^2 - 2 a.b + |b|^2 (one batched
+    matrix product; may dip a little below 0 by round-off)."""
+    return (jnp.sum(a * a, -1)[:, :, None] - 2.0 * jnp.einsum("bnc,bmc->bnm", a, b)
+            + jnp.sum(b * b, -1)[:, None, :])
+
+
 def vertex_chamfer(pred, target, mask=None):
     """Symmetric Chamfer distance between two vertex sets, blind to which vertex is which:
     mean_i min_j |p_i - t_j|^2 + mean_j min_i |p_i - t_j|^2 per sample, mean over the batch
@@ -64,9 +71,7 @@ def vertex_chamfer(pred, target, mask=None):
         raise ValueError(f"vertex_chamfer: pred {pred.shape} and target {target.shape} must be "
                          f"(B, N, 3) and (B, M, 3)")
     p, t = pred.astype(jnp.float32), target.astype(jnp.float32)
-    ps, ts = jax.lax.stop_gradient(p), jax.lax.stop_gradient(t)
-    d2 = (jnp.sum(ps * ps, -1)[:, :, None] - 2.0 * jnp.einsum("bnc,bmc->bnm", ps, ts)
-          + jnp.sum(ts * ts, -1)[:, None, :])
+    d2 = pairwise_sq_distances(jax.lax.stop_gradient(p), jax.lax.stop_gradient(t))
     to_t = jnp.take_along_axis(t, jnp.argmin(d2, 2)[..., None], 1)  # (B, N, 3): nearest of t
     to_p = jnp.take_along_axis(p, jnp.argmin(d2, 1)[..., None], 1)  # (B, M, 3): nearest of p
     per = (jnp.sum(jnp.square(p - to_t), -1).mean(-1) + jnp.sum(jnp.square(t - to_p), -1).mean(-1))

@@ -317,9 +317,8 @@ def _chamfer(a, b):
     """(B, N, 3), (B, M, 3) -> (B,) order-blind surface distance in the inputs' units: the mean
     distance of each point to the other set's nearest, averaged over both directions (evaluate's
     object Chamfer metric)."""
-    a, b = jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)
-    d2 = (jnp.sum(a * a, -1)[:, :, None] - 2.0 * jnp.einsum("bnc,bmc->bnm", a, b)
-          + jnp.sum(b * b, -1)[:, None, :])
+    from sgf_jax.models.losses import pairwise_sq_distances
+    d2 = pairwise_sq_distances(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32))
     near = lambda axis: jnp.sqrt(jnp.maximum(d2.min(axis), 0.0))  # sqrt after the min: no 2nd N x M array
     return 0.5 * (near(2).mean(1) + near(1).mean(1))
 
