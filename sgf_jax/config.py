@@ -207,7 +207,11 @@ def from_saved(saved: dict | ConfigDict, source: str = "the saved config") -> Co
                     "from configs/common.py's defaults", source, spec, err)
         defaults = None
     if defaults is None:
-        defaults = _common_defaults()
+        try:
+            defaults = _common_defaults()
+        except OSError as err:  # no configs/ beside the package (not a source checkout)
+            log.warning("%s: no current defaults to read it over (%s): using it as saved", source, err)
+            return ConfigDict(saved)
     added, dropped = [], []
     merged = _lay_over(defaults, saved, "", added, dropped)
     said = (tuple(added), tuple(dropped))

@@ -105,3 +105,14 @@ def test_a_saved_config_reads_over_the_current_defaults(caplog):
     assert "no_such_size" in caplog.text
     with pytest.raises(ValueError, match="run/config.json: expected a JSON object"):
         config_lib.from_saved([], "run/config.json")
+
+
+def test_a_saved_config_without_configs_beside_the_package_is_used_as_saved(tmp_path, monkeypatch,
+                                                                             caplog):
+    monkeypatch.setattr(config_lib, "REPO_CONFIGS", tmp_path / "configs")  # an installed wheel's view
+    monkeypatch.chdir(tmp_path)
+    with caplog.at_level("WARNING", logger="sgf_jax.config"):
+        r = config_lib.from_saved({"config_spec": "configs/synth.py:tiny", "data": {"batch_size": 4}},
+                                  "run/config.json")
+    assert r.to_dict() == {"config_spec": "configs/synth.py:tiny", "data": {"batch_size": 4}}
+    assert "using it as saved" in caplog.text
