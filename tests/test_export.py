@@ -193,6 +193,44 @@ def test_foreign_params_file_is_refused(exported, tmp_path):
         artifact.load(str(tmp_path))
 
 
+def test_export_over_an_artifact_never_leaves_a_mix(tmp_path, monkeypatch):
+    """Re-exporting into an artifact's folder replaces it; an export stopped before its manifest is
+    in place leaves no manifest (the loader's error says to export again), not new files under the
+    old manifest; files in the folder that no export wrote are kept, and a file the old manifest
+    listed that the new export does not write is removed."""
+    out = str(tmp_path / "art")
+    first = tiny_model.make(G, seed=0)
+    second = tiny_model.make(G, seed=1)
+    spec = exporter.ArtifactSpec(G, G // 2, 200.0, first[2], first[3])
+    exporter.export_artifact(out, first[0], first[1], spec, cpu_kernels=False)
+    (tmp_path / "art" / "notes.txt").write_text("mine")
+    (tmp_path / "art" / "function_cpu_kernels.jax").write_bytes(b"old")  # as if the old export had one
+    _edit_manifest(out, lambda m: m["files"].update(cpu_function={"path": "function_cpu_kernels.jax", "sha256": "0"}))
+
+    real_replace = os.replace
+
+    def killed_before_manifest(src, dst):
+        if os.path.basename(dst) == "manifest.json":
+            raise KeyboardInterrupt  # the process stops here
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", killed_before_manifest)
+    with pytest.raises(KeyboardInterrupt):
+        exporter.export_artifact(out, second[0], second[1], spec, cpu_kernels=False)
+    monkeypatch.setattr(os, "replace", real_replace)
+    with pytest.raises(artifact.ArtifactError, match="no manifest.json.*export again"):
+        artifact.load(out)
+    os.makedirs(os.path.join(out, exporter.STAGE_PREFIX + "killed"))  # what a SIGKILL leaves
+
+    exporter.export_artifact(out, second[0], second[1], spec, cpu_kernels=False)
+    assert sorted(os.listdir(out)) == ["function.jax", "manifest.json", "notes.txt", "params.npz", "sgf_artifact.py"]
+    x = _inputs(2)
+    got = artifact.load(out)(x["vd_pose"], x["vd_shape"], x["center"], x["cube"])
+    want = jax.jit(exporter.camera_function(second[0]))(exporter.flatten_variables(second[1]), x)
+    for k in want:
+        np.testing.assert_allclose(got[k], np.asarray(want[k]), rtol=1e-6, atol=1e-4)
+
+
 def test_hand_object_net_exports_with_a_symbolic_batch(tmp_path):
     """The real HandObjectNet (tiny: grid 8/4, icosphere-1 meshes, random parameters from its
     abstract shapes) lowers for cpu and cuda with a symbolic batch; compiling it is left to the

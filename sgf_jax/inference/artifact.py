@@ -63,7 +63,8 @@ def read_manifest(directory: str) -> dict[str, Any]:
     """manifest.json -> dict, checked: format name and version, required fields, grid consistency."""
     path = os.path.join(directory, MANIFEST)
     if not os.path.isfile(path):
-        raise ArtifactError(f"{directory}: no {MANIFEST}; not an sgf_jax inference artifact")
+        raise ArtifactError(f"{directory}: no {MANIFEST}; not an sgf_jax inference artifact (or an "
+                            "export stopped before it finished: export again)")
     try:
         with open(path) as f:
             m = json.load(f)

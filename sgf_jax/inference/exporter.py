@@ -12,11 +12,13 @@ cpu_kernels.cc, sgf_artifact_kernels.py), which the loader uses where it can bui
 from __future__ import annotations
 
 import dataclasses
+import glob
 import json
 import os
 import platform
 import re
 import shutil
+import tempfile
 from typing import Any, Callable, Mapping
 
 import jax
@@ -28,6 +30,7 @@ from sgf_jax.inference import artifact
 from sgf_jax.models import conv3d
 
 FUNCTION_FILE, PARAMS_FILE, LOADER_FILE = "function.jax", "params.npz", "sgf_artifact.py"
+STAGE_PREFIX = ".export-"  # the folder in out_dir that an export writes before moving its files in
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,9 +155,10 @@ def export_artifact(out_dir: str, infer_fn: Callable, variables: Mapping, spec: 
     cpu_kernels (and 'cpu' among the platforms, and the kernels built here), the artifact also
     carries the CPU program as traced in-process, calling sgf_jax's C++ kernels, with their source
     and its builder: the loader builds them (a C++ compiler is all it needs) and runs that program
-    on CPU, or falls back to the portable one, saying why (artifact.py)."""
-    from sgf_jax.models import cpu_kernels as kernels_lib, ffi_build
+    on CPU, or falls back to the portable one, saying why (artifact.py).
 
+    The files are written into a folder inside out_dir and then moved into place (_swap_in), so
+    re-exporting over an artifact, or a killed export, never leaves a mix of two exports."""
     flat = flatten_variables(variables)
     fn = camera_function(infer_fn)
     param_specs = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in flat.items()}
@@ -163,18 +167,33 @@ def export_artifact(out_dir: str, infer_fn: Callable, variables: Mapping, spec: 
         exp = export.export(jax.jit(fn), platforms=tuple(spec.platforms))(param_specs, specs)
     fast = _export_cpu_kernels(fn, param_specs, specs) if cpu_kernels and "cpu" in spec.platforms else None
     os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, FUNCTION_FILE), "wb") as f:
+    for left in glob.glob(os.path.join(out_dir, STAGE_PREFIX + "*")):  # a killed export's
+        shutil.rmtree(left, ignore_errors=True)
+    stage = tempfile.mkdtemp(prefix=STAGE_PREFIX, dir=out_dir)  # same filesystem: renames, not copies
+    try:
+        manifest = _write_files(stage, exp, fast, flat, spec, fn, param_specs)
+        _swap_in(stage, out_dir, [f["path"] for f in manifest["files"].values()])
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    return manifest
+
+
+def _write_files(stage: str, exp, fast, flat, spec: ArtifactSpec, fn, param_specs) -> dict:
+    """Write every file of the artifact, the manifest last, into the empty folder ``stage``."""
+    from sgf_jax.models import cpu_kernels as kernels_lib, ffi_build
+
+    with open(os.path.join(stage, FUNCTION_FILE), "wb") as f:
         f.write(exp.serialize())
-    np.savez(os.path.join(out_dir, PARAMS_FILE), **flat)
-    shutil.copyfile(artifact.__file__, os.path.join(out_dir, LOADER_FILE))
+    np.savez(os.path.join(stage, PARAMS_FILE), **flat)
+    shutil.copyfile(artifact.__file__, os.path.join(stage, LOADER_FILE))
     files = [("function", FUNCTION_FILE), ("params", PARAMS_FILE), ("loader", LOADER_FILE)]
     kernels = None
     if fast is not None:
         fast_exp, used = fast
-        with open(os.path.join(out_dir, artifact.CPU_FUNCTION_FILE), "wb") as f:
+        with open(os.path.join(stage, artifact.CPU_FUNCTION_FILE), "wb") as f:
             f.write(fast_exp.serialize())
-        shutil.copyfile(kernels_lib.SOURCE, os.path.join(out_dir, artifact.CPU_KERNELS_SOURCE))
-        shutil.copyfile(ffi_build.__file__, os.path.join(out_dir, artifact.CPU_KERNELS_BUILDER))
+        shutil.copyfile(kernels_lib.SOURCE, os.path.join(stage, artifact.CPU_KERNELS_SOURCE))
+        shutil.copyfile(ffi_build.__file__, os.path.join(stage, artifact.CPU_KERNELS_BUILDER))
         files += [("cpu_function", artifact.CPU_FUNCTION_FILE), ("cpu_kernels_source", artifact.CPU_KERNELS_SOURCE),
                   ("cpu_kernels_builder", artifact.CPU_KERNELS_BUILDER)]
         kernels = {"vector_width": kernels_lib.load().vector_width,
@@ -197,11 +216,45 @@ def export_artifact(out_dir: str, infer_fn: Callable, variables: Mapping, spec: 
         "obj_faces": np.asarray(spec.obj_faces, np.int32).tolist(),
         "versions": _versions(),
         "extra": _jsonable(spec.extra),
-        "files": {key: {"path": name, "sha256": artifact.sha256(os.path.join(out_dir, name))}
+        "files": {key: {"path": name, "sha256": artifact.sha256(os.path.join(stage, name))}
                   for key, name in files},
     }
     if kernels is not None:
         manifest["cpu_kernels"] = kernels
-    with open(os.path.join(out_dir, artifact.MANIFEST), "w") as f:
+    with open(os.path.join(stage, artifact.MANIFEST), "w") as f:
         json.dump(manifest, f)
+    for name in [f["path"] for f in manifest["files"].values()] + [artifact.MANIFEST]:
+        _fsync(os.path.join(stage, name))
     return manifest
+
+
+def _fsync(path: str) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _swap_in(stage: str, out_dir: str, names: list[str]) -> None:
+    """Move the staged artifact into out_dir. The old manifest goes first and the new one comes
+    last, each in one rename, so a process killed at any point leaves out_dir holding the old
+    artifact whole, the new one whole, or no manifest (which the loader reports as no artifact),
+    never a manifest whose files belong to another export. Files the old manifest listed and the
+    new one does not (e.g. the CPU-kernel program) are removed; any other file in out_dir is kept."""
+    old_manifest = os.path.join(out_dir, artifact.MANIFEST)
+    stale: list[str] = []
+    try:
+        with open(old_manifest) as f:
+            stale = [e["path"] for e in json.load(f)["files"].values()]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        pass  # no previous artifact here, or not one this exporter wrote
+    if os.path.lexists(old_manifest):
+        os.remove(old_manifest)
+    for name in names:
+        os.replace(os.path.join(stage, name), os.path.join(out_dir, name))
+    for name in set(stale) - set(names):
+        p = os.path.join(out_dir, os.path.basename(name))
+        if os.path.isfile(p):
+            os.remove(p)
+    os.replace(os.path.join(stage, artifact.MANIFEST), old_manifest)
