@@ -269,31 +269,25 @@ def test_hand_object_net_exports_with_a_symbolic_batch(tmp_path):
     assert art.exported.in_avals[-2].shape[1:] == (8, 8, 8)  # inputs flatten by name: ..., vd_pose, vd_shape
 
 
-def test_export_from_a_trained_workdir_needs_no_dataset(tmp_path, monkeypatch, caplog):
-    """A short real run (spheres source, both stages) saves the model's meshes with its
-    checkpoints; `python -m sgf_jax.export` rebuilds the model from the checkpoint alone, so with
-    the data source unavailable it still writes an artifact, equal to the in-process model built
-    from the source. A checkpoint without assets (older sgf_jax) falls back to the source."""
+def test_export_from_a_trained_workdir_needs_no_dataset(spheres_run, tmp_path, monkeypatch, caplog):
+    """A short real run (spheres source, both stages; conftest.spheres_run) saves the model's
+    meshes with its checkpoints; `python -m sgf_jax.export` rebuilds the model from the checkpoint
+    alone, so with the data source unavailable it still writes an artifact, equal to the
+    in-process model built from the source. A checkpoint without assets (older sgf_jax) falls
+    back to the source."""
     import shutil
 
     import jax.numpy as jnp
-    from sgf_jax import config as config_lib, export
+    from sgf_jax import export
     from sgf_jax.data import sources
     from sgf_jax.models import conv3d
     from sgf_jax.models.pipeline import make_infer
-    from sgf_jax.training import checkpointing, loop, task as task_lib
+    from sgf_jax.training import checkpointing, task as task_lib
 
-    config = config_lib.load_config("configs/synth.py")
-    config_lib.apply_overrides(config, [
-        "data.source=spheres", "data.pose_grid=16", "data.shape_grid=8", "data.batch_size=2",
-        "data.num_train=8", "data.num_val=2", "model.posenet.width=0.25",
-        "model.voxelnet.width=0.25", "model.graformer.hidden=16", "model.graformer.num_layers=1",
-        "model.shape.fv_features=8", "model.shape.shape_features=8", "model.shape.refine=false",
-        "train.pose_steps=1", "train.shape_steps=1", "train.log_every=1",
-        "train.checkpoint_every=1", "eval.batch_size=2", "eval.num_batches=1",
-        "eval.baseline_batches=1", "train.compilation_cache="])
+    config, run_dir, result = spheres_run
+    assert result["status"] == "done"
     work = tmp_path / "run"
-    assert loop.train_and_evaluate(config, work)["status"] == "done"
+    shutil.copytree(run_dir, work)  # assets are removed from its checkpoints below
     task = task_lib.build_task(config)  # opens the source: the reference model and meshes
     _, variables, assets = checkpointing.restore_model(work)
     assert sorted(assets) == sorted(task.model_assets)

@@ -1,10 +1,10 @@
 """The real task (HandObjectNet + grain pipeline) behind the loop: typed views for every config
-variant, and a short pose-stage run on the analytic 'spheres' source at grid 16 / 8."""
+variant, and a short run of both stages on the analytic 'spheres' source at grid 16 / 8."""
 
 import pytest
 
 from sgf_jax import config as config_lib
-from sgf_jax.training import loop, task as task_lib
+from sgf_jax.training import task as task_lib
 from sgf_jax.training.metrics import read_metrics
 
 VARIANTS = ["configs/synth.py", "configs/synth.py:paper"] + [
@@ -34,23 +34,17 @@ def test_bad_model_setting_names_the_dataclass():
         task_lib.model_config(config)
 
 
-def test_pose_stage_trains_and_validates_on_spheres(tmp_path):
-    config = config_lib.load_config("configs/synth.py")
-    config_lib.apply_overrides(config, [
-        "data.source=spheres", "data.pose_grid=16", "data.shape_grid=8", "data.batch_size=2",
-        "data.num_train=16", "data.num_val=4", "model.posenet.width=0.25", "train.stages=pose",
-        "model.voxelnet.width=0.25", "model.graformer.hidden=16", "model.shape.fv_features=16",
-        "model.shape.shape_features=8", "model.shape.refine=false",
-        "train.pose_steps=2", "train.log_every=1", "train.checkpoint_every=2", "eval.batch_size=2",
-        "eval.num_batches=1", "eval.baseline_batches=1", "train.compilation_cache="])
-    result = loop.train_and_evaluate(config, tmp_path)
-    assert result["status"] == "done" and result["step"] == 2
-    assert result["posenet_j_err_mm"] > 0 and result["baseline_posenet_j_err_mm"] > 0
-    for k in ("obj_corner_err_mm", "obj_corner_err_sym_mm"):  # the spheres' boxes: axis-aligned
-        assert result[k] > 0 and result[f"baseline_{k}"] > 0
+def test_both_stages_train_and_validate_on_spheres(spheres_run):
+    config, work, result = spheres_run  # conftest: 2 pose steps, 1 shape step, at grid 16 / 8
+    assert result["status"] == "done" and result["step"] == 3
+    for k in ("posenet_j_err_mm", "obj_corner_err_mm", "obj_corner_err_sym_mm",  # spheres' boxes:
+              "hand_v_err_mm", "obj_v_err_mm", "obj_chamfer_mm"):           # axis-aligned
+        assert result[k] > 0 and result[f"baseline_{k}"] > 0, k
     assert result["obj_corner_err_sym_mm"] <= result["obj_corner_err_mm"] + 1e-3
-    assert [r["step"] for r in read_metrics(tmp_path) if r["split"] == "train"] == [1, 2]
-    assert (tmp_path / "val_prediction.png").stat().st_size > 10_000
+    assert result["obj_chamfer_mm"] <= result["obj_v_err_mm"] + 1e-3  # order-blind: at most the V err
+    assert [(r["stage"], r["step"]) for r in read_metrics(work) if r["split"] == "train"] == [
+        ("pose", 1), ("pose", 2), ("shape", 3)]
+    assert (work / "val_prediction.png").stat().st_size > 10_000
 
 
 def test_example_batch_is_read_in_process(monkeypatch):
