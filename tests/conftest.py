@@ -1,4 +1,4 @@
-"""Test-wide settings: CPU only, deterministic, quiet."""
+"""Test-wide settings (CPU only, deterministic, quiet) and the shared short training run."""
 import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")

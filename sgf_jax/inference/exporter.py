@@ -246,7 +246,7 @@ def _swap_in(stage: str, out_dir: str, names: list[str]) -> None:
     stale: list[str] = []
     try:
         with open(old_manifest) as f:
-            stale = [e["path"] for e in json.load(f)["files"].values()]
+            stale = [e["path"] for e in json.load(f)["files"].values() if isinstance(e.get("path"), str)]
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         pass  # no previous artifact here, or not one this exporter wrote
     if os.path.lexists(old_manifest):
