@@ -108,3 +108,20 @@ def test_revolved_sdf_equals_the_segment_by_segment_definition():
         p[:10, :2] = 0.0  # on the axis
         np.testing.assert_array_equal(sdf(p), _revolved_sdf_reference(profile, p))
         assert sdf(np.zeros((0, 3))).shape == (0,)
+
+
+def test_package_names_are_the_library_s_and_its_command_runs_once():
+    """sgf_jax.objects re-exports the library's names lazily, so `python -m sgf_jax.objects.library`
+    is not imported a second time beside __main__ (runpy's RuntimeWarning)."""
+    import os
+    import subprocess
+    import sys
+
+    import sgf_jax.objects as objects
+    from sgf_jax.objects import library
+    assert objects.OBJECT_NAMES is library.OBJECT_NAMES and objects.get_object is library.get_object
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        objects.nope
+    res = subprocess.run([sys.executable, "-W", "error::RuntimeWarning", "-m", "sgf_jax.objects.library", "--help"],
+                         capture_output=True, text=True, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    assert res.returncode == 0 and "--level" in res.stdout, res.stderr
