@@ -41,6 +41,20 @@ def _shm_segments() -> set[str]:
     return set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
 
 
+def _left_in_shm(before: set[str], wait_s: float = 15.0) -> set[str]:
+    """/dev/shm entries that were not there before and are still there after up to wait_s. Names
+    do not say which process made them, and another process on the machine that uses grain or
+    multiprocessing holds its own for a while (two copies of the test below run at once: one
+    failed before this wait); what this process leaked stays."""
+    import gc
+    import time
+    deadline = time.monotonic() + wait_s
+    while (new := _shm_segments() - before) and time.monotonic() < deadline:
+        gc.collect()
+        time.sleep(0.25)
+    return new
+
+
 def test_same_examples_with_0_and_2_workers():
     """Each example depends only on (seed, record position): the same examples with 0 and 2
     workers (the workers batch their own records, so which batch holds an example differs).
@@ -52,7 +66,7 @@ def test_same_examples_with_0_and_2_workers():
     with pipeline.make_iterator(_cfg(num_workers=2), TCFG) as it2:
         got = [next(it2) for _ in range(6)]
         assert not any(type(v) is not np.ndarray for v in got[-1].values())  # plain arrays
-    assert _shm_segments() <= before
+    assert not _left_in_shm(before)
     a, b = _examples(ref), _examples(got)
     assert len(a) == 24 and set(a) == set(b)
     for key in a:
