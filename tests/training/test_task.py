@@ -37,8 +37,9 @@ def test_bad_model_setting_names_the_dataclass():
 def test_both_stages_train_and_validate_on_spheres(spheres_run):
     config, work, result = spheres_run  # conftest: 2 pose steps, 1 shape step, at grid 16 / 8
     assert result["status"] == "done" and result["step"] == 3
-    for k in ("posenet_j_err_mm", "obj_corner_err_mm", "obj_corner_err_sym_mm",  # spheres' boxes:
-              "hand_v_err_mm", "obj_v_err_mm", "obj_chamfer_mm"):           # axis-aligned
+    # the object corners are the spheres' axis-aligned boxes'
+    for k in ("posenet_j_err_mm", "obj_corner_err_mm", "obj_corner_err_sym_mm", "hand_v_err_mm",
+              "obj_v_err_mm", "obj_chamfer_mm"):
         assert result[k] > 0 and result[f"baseline_{k}"] > 0, k
     assert result["obj_corner_err_sym_mm"] <= result["obj_corner_err_mm"] + 1e-3
     assert result["obj_chamfer_mm"] <= result["obj_v_err_mm"] + 1e-3  # order-blind: at most the V err
