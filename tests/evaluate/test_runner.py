@@ -145,6 +145,8 @@ def test_ho3d_submission_predicts_every_evaluation_frame(tmp_path, monkeypatch):
     fx.write_fake_mano(mano)
     root = str(tmp_path / "HO3D_v3")
     fx.write_ho3d_tree(root, mano, version=3)
+    from sgf_jax.models import cpu_kernels
+    cpu_kernels.load()  # from the usual cache, before the object cache moves: else built again, ~20 s
     monkeypatch.setenv("SGF_JAX_CACHE", str(tmp_path / "cache"))
     from sgf_jax.data import ycb
     from sgf_jax.objects import approximation
