@@ -36,7 +36,7 @@ def assert_graformer_trains_alike(impl, hidden=16):
         return lambda p: jnp.sum(jnp.sin(models[i].apply(p, x, train=True, rngs={"dropout": jax.random.PRNGKey(3)})))
     (l0, g0), (l1, g1) = (jax.jit(jax.value_and_grad(loss(i)))(variables) for i in ("xla", impl))
     np.testing.assert_allclose(l1, l0, rtol=1e-5)
-    scale = max(float(jnp.abs(a).max()) for a in jax.tree.leaves(g0))
+    scale = max(float(np.abs(a).max()) for a in jax.tree.leaves(g0))
     for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1)):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * scale)
     att = g1["params"]["attention0"]["attention"]["query"]["kernel"]

@@ -51,8 +51,8 @@ def test_tiny_forward_backward_finite(cfg):
 
     y, grads = run(x)
     assert y.shape == (2, g.num_nodes, 3)
-    assert all(bool(jnp.isfinite(a).all()) for a in jax.tree.leaves(grads))
-    assert sum(float(jnp.abs(a).sum()) for a in jax.tree.leaves(grads)) > 0
+    assert all(bool(np.isfinite(a).all()) for a in jax.tree.leaves(grads))
+    assert sum(float(np.abs(a).sum()) for a in jax.tree.leaves(grads)) > 0
     if cfg.graphnet_adjacency == "learned":
         assert float(jnp.abs(grads["params"]["attention0"]["graphnet"]["adjacency"]).sum()) > 0
 
@@ -179,7 +179,7 @@ def test_graformer_blocked_attention_matches_unblocked():
     loss = lambda m: (lambda v: jnp.sum(jnp.sin(m.apply(v, x))))
     (l0, g0), (l1, g1) = (jax.jit(jax.value_and_grad(loss(m)))(variables) for m in (plain, blocked))
     np.testing.assert_allclose(l1, l0, rtol=1e-5)
-    scale = max(float(jnp.abs(a).max()) for a in jax.tree.leaves(g0))  # some leaves are ~0 (noise)
+    scale = max(float(np.abs(a).max()) for a in jax.tree.leaves(g0))  # some leaves are ~0 (noise)
     for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1)):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * scale)
     # training mode (dropout) runs blocked and gives finite, non-zero attention gradients

@@ -51,10 +51,10 @@ def test_posenet_tiny_forward_backward():
     x = (jax.random.uniform(jax.random.PRNGKey(1), (2, 8, 8, 8, 1)) > 0.7).astype(jnp.float32)
     (hm_hand, hm_obj), upd, grads, v = _tiny_step(model, x)
     assert hm_hand.shape == (2, 4, 4, 4, 21) and hm_obj.shape == (2, 4, 4, 4, 8)
-    assert all(bool(jnp.isfinite(g).all()) for g in jax.tree.leaves(grads))
-    assert float(jnp.abs(grads["hand_head"]["kernel"]).sum()) > 0
+    assert all(bool(np.isfinite(g).all()) for g in jax.tree.leaves(grads))
+    assert float(np.abs(grads["hand_head"]["kernel"]).sum()) > 0
     # train mode updated the running statistics
-    moved = [float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(upd["batch_stats"]),
+    moved = [float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(jax.tree.leaves(upd["batch_stats"]),
                                                           jax.tree.leaves(v["batch_stats"]))]
     assert max(moved) > 0
 
@@ -74,7 +74,7 @@ def test_voxelnet_tiny_forward_backward():
     x = jax.random.uniform(jax.random.PRNGKey(1), (2, 8, 8, 8, 30))
     (logits, f_v), _, grads, _ = _tiny_step(model, x)
     assert logits.shape == (2, 8, 8, 8, 2) and f_v.shape == (2, 2, 2, 2, model.cfg.fv_channels)
-    assert all(bool(jnp.isfinite(g).all()) for g in jax.tree.leaves(grads))
+    assert all(bool(np.isfinite(g).all()) for g in jax.tree.leaves(grads))
 
 
 def test_bad_grid_is_a_clear_error():

@@ -230,7 +230,7 @@ def test_blocks_with_the_bias_in_the_batch_norm_equal_flax_layers(which):
         (l1, u1), g1 = jax.jit(jax.value_and_grad(lambda p, x: loss(ours, p, x, train), (0, 1), has_aux=True))(params, x)
         (l2, u2), g2 = jax.jit(jax.value_and_grad(lambda p, x: loss(ref, p, x, train), (0, 1), has_aux=True))(params, x)
         np.testing.assert_allclose(float(l1), float(l2), rtol=1e-5, atol=1e-5)
-        scale = max(float(jnp.max(jnp.abs(t))) for t in jax.tree.leaves(g2))  # round-off scale
+        scale = max(float(np.max(np.abs(t))) for t in jax.tree.leaves(g2))  # round-off scale
         for a, b in zip(jax.tree.leaves((u1, g1)), jax.tree.leaves((u2, g2))):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=2e-5 + 1e-5 * scale)
 

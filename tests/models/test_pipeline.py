@@ -52,13 +52,13 @@ def test_two_stages_and_infer():
         model, v, b, train=True, stage="pose", rng=jax.random.PRNGKey(1)), v)
     assert set(out_pose) == {"hm_hand", "hm_obj"}  # stage 'pose' runs PoseNet alone
     assert out_shape["voxel_logits"].shape == (2, 4, 4, 4, 2)
-    nonzero = lambda t: sum(float(jnp.abs(a).sum()) for a in jax.tree.leaves(t)) > 0
+    nonzero = lambda t: sum(float(np.abs(a).sum()) for a in jax.tree.leaves(t)) > 0
     assert not nonzero(g_shape["posenet"])  # frozen
     assert nonzero(g_shape["voxelnet"]) and nonzero(g_shape["sgf"])
     # stage 'shape' leaves PoseNet's running statistics alone (eval-mode BatchNorm)
     for a, c in zip(jax.tree.leaves(stats_shape["posenet"]), jax.tree.leaves(v["batch_stats"]["posenet"])):
         np.testing.assert_array_equal(a, c)
-    assert all(bool(jnp.isfinite(x).all()) for x in jax.tree.leaves(g_shape))
+    assert all(bool(np.isfinite(x).all()) for x in jax.tree.leaves(g_shape))
     assert pred["hand_verts"].shape == (2, len(HV), 3) and pred["obj_verts"].shape == (2, len(OV), 3)
     assert pred["hand_joints"].shape == pred["hand_joints_posenet"].shape == (2, 21, 3)
     assert pred["obj_corners"].shape == (2, 8, 3)

@@ -76,8 +76,8 @@ def test_runs_with_finite_gradients(switch):
 
     grads, out = run(*x)
     assert out["hand_verts"].shape == (2, len(HAND_V), 3)
-    assert all(bool(jnp.isfinite(o).all()) for o in out.values())
-    assert all(bool(jnp.isfinite(g).all()) for g in jax.tree.leaves(grads))
+    assert all(bool(np.isfinite(o).all()) for o in out.values())
+    assert all(bool(np.isfinite(g).all()) for g in jax.tree.leaves(grads))
 
 
 def test_bad_settings_are_clear_errors():
