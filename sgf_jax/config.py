@@ -59,7 +59,11 @@ def load_config(spec: str = DEFAULT_CONFIG) -> ConfigDict:
     mod_spec.loader.exec_module(module)
     if not hasattr(module, "get_config"):
         raise ConfigError(f"{file} has no get_config(variant) function")
-    config = module.get_config(variant) if variant else module.get_config()
+    try:
+        config = module.get_config(variant) if variant else module.get_config()
+    except (ValueError, KeyError) as err:  # an unknown variant or ablation, as the file says it
+        msg = str(err).strip("'\"")
+        raise ConfigError(msg if path in msg or file.name in msg else f"{path}: {msg}") from err
     if not isinstance(config, ConfigDict):
         raise ConfigError(f"{file}: get_config must return an ml_collections.ConfigDict")
     config.lock()

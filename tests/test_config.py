@@ -44,6 +44,15 @@ def test_unknown_key_lists_the_valid_ones():
         c.train.new_key = 1
 
 
+def test_an_unknown_variant_or_ablation_names_the_file_and_the_valid_ones():
+    with pytest.raises(config_lib.ConfigError, match=r"configs/synth.py: unknown variant 'tinyy' "
+                                                     r"\(valid: tiny, paper"):
+        config_lib.load_config("configs/synth.py:tinyy")
+    with pytest.raises(config_lib.ConfigError,
+                       match=r"configs/ho3d_v3.py: unknown ablation 'nogcn'; valid: .*'no_gcn'"):
+        config_lib.load_config("configs/ho3d_v3.py:nogcn")
+
+
 def test_view_builds_frozen_dataclasses_and_rejects_unknown_fields():
     @dataclasses.dataclass(frozen=True)
     class Inner:

@@ -105,8 +105,9 @@ class DexYcbSource:
     hand_model_name = "mano"
 
     def __init__(self, split: str = "train", root: str | None = None, **kwargs):
-        if root is None:
-            raise ValueError("DexYCB: data.root is required (the folder holding the subjects and calibration/)")
+        if not root:  # None or the configs' '' default
+            raise FileNotFoundError("DexYCB: data.root is not set: --config.data.root=DIR, the folder "
+                                    "holding the subjects and calibration/")
         from sgf_jax.hands.mano import mano_source_kwargs
         self.settings = s = DexYcbSettings(root=root, **mano_source_kwargs(kwargs))
         split = SPLIT_ALIASES.get(split, split)

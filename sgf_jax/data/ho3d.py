@@ -119,8 +119,9 @@ class Ho3dSource:
     hand_model_name = "mano"
 
     def __init__(self, split: str = "train", root: str | None = None, **kwargs):
-        if root is None:
-            raise ValueError("HO-3D: data.root is required (the folder holding train/ and train.txt)")
+        if not root:  # None or the configs' '' default
+            raise FileNotFoundError("HO-3D: data.root is not set: --config.data.root=DIR, the folder "
+                                    "holding train/, evaluation/ and train.txt")
         from sgf_jax.hands.mano import mano_source_kwargs
         self.settings = s = Ho3dSettings(root=root, **mano_source_kwargs(kwargs))
         split = SPLIT_ALIASES.get(split, split)

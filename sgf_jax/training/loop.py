@@ -134,9 +134,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     runtime.enable_compilation_cache(config.train.compilation_cache)
     jax.config.update("jax_default_prng_impl", config.prng_impl)
     is_main = jax.process_index() == 0
-    if is_main:
-        workdir.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(workdir / "config.json", config.to_json(indent=2))
     dur = config_lib.durations(config)
     sharding = sharding_lib.Sharding.create()
     local_bs = sharding.check_batch_size(config.data.batch_size)
@@ -144,6 +141,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
         from sgf_jax.training.task import build_task  # the real models, imported lazily
         task = build_task(config)
     optim_cfg = config_lib.view(optim.OptimConfig, config.optim)
+    if is_main:  # only a config that builds: a typo on resume leaves the run's config.json alone
+        workdir.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(workdir / "config.json", config.to_json(indent=2))
     writer = MetricsWriter(workdir, enabled=is_main)
     ckpt = checkpointing.Checkpointer(workdir, keep=config.train.keep_checkpoints,
                                       async_save=config.train.async_checkpoint)

@@ -6,7 +6,6 @@ resumed ends bitwise equal; a workdir with a half-written and a damaged checkpoi
 the last good one and also ends bitwise equal.
 """
 
-import json
 import os
 import shutil
 import socket
@@ -140,6 +139,22 @@ def test_a_broken_config_json_reads_the_checkpoints_config(reference, tmp_path, 
         config = runner.resolve_config(str(workdir), None, ["--config.eval.batch_size=2"])
     assert "config.json does not read" in caplog.text and str(workdir) in caplog.text
     assert config.train.pose_steps == 5 and config.eval.batch_size == 2
+
+
+def test_a_config_that_does_not_build_leaves_the_runs_config_json(reference, tmp_path, capsys):
+    """A typo on resume (an unknown stage, an unknown data source) stops before anything is
+    written: the run's config.json is the one it trained with; the command says it in one line."""
+    from sgf_jax import config as config_lib, train
+    workdir = tmp_path / "typo"
+    shutil.copytree(reference, workdir)
+    before = (workdir / "config.json").read_bytes()
+    with pytest.raises(config_lib.ConfigError, match="unknown stage 'shapes'"):
+        _run(workdir, **{"train.stages": "pose,shapes"})
+    assert (workdir / "config.json").read_bytes() == before
+    assert train.main([f"--workdir={workdir}", "--config.data.source=nope"]) == 2
+    err = capsys.readouterr().err
+    assert "error: data source 'nope': unknown; known: [" in err and "Traceback" not in err
+    assert (workdir / "config.json").read_bytes() == before
 
 
 def test_stage_two_from_another_runs_checkpoint_keeps_posenet_frozen(reference, tmp_path):
