@@ -14,7 +14,7 @@ from typing import Sequence
 import numpy as np
 
 from sgf_jax.evaluate import metrics
-from sgf_jax.hands.joints import CANONICAL_TO_HO3D, HO3D_TO_CANONICAL
+from sgf_jax.hands.joints import CANONICAL_TO_HO3D
 
 OPENGL_FROM_OPENCV = np.diag([1.0, -1.0, -1.0])
 

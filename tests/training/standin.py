@@ -141,9 +141,7 @@ def tiny_config(**overrides):
 def main(argv):
     """Subprocess entry: flags like python -m sgf_jax.train plus --nan_index, --dump."""
     import json
-    import logging
 
-    from sgf_jax import config as config_lib
     from sgf_jax.training import loop, sharding
 
     loop.setup_logging()
