@@ -129,7 +129,10 @@ def _source_kwargs(pairs):
 def main(argv=None) -> int:
     args = _parse_args(sys.argv[1:] if argv is None else argv)
     kwargs = _source_kwargs(args.arg)
-    source = sources.make_source(args.source, args.split, **kwargs)
+    try:
+        source = sources.make_source(args.source, args.split, **kwargs)
+    except (ValueError, FileNotFoundError) as e:  # unknown source or split, missing folder
+        raise SystemExit(f"error: {e}") from None
     cfg = TransformConfig(cube_mm=args.cube_mm, center=args.center, min_points=args.min_points,
                           on_empty=args.on_empty)
     meta = prepare(source, args.out, args.num, cfg, num_workers=args.num_workers,

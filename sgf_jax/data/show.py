@@ -133,7 +133,10 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--arg", action="append", default=[], metavar="KEY=VALUE", help="source argument")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
-    src = sources.make_source(args.source, args.split, **_source_kwargs(args.arg))
+    try:
+        src = sources.make_source(args.source, args.split, **_source_kwargs(args.arg))
+    except (ValueError, FileNotFoundError) as e:  # unknown source or split, missing folder
+        raise SystemExit(f"error: {e}") from None
     if src.kind != "frame":
         raise SystemExit(f"--source {args.source}: show needs a frame source (depth image), got kind={src.kind!r}")
     if not 0 <= args.index < len(src):

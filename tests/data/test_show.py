@@ -1,7 +1,8 @@
 """show: the picture is written, and its heatmap peaks agree with the joints."""
 import numpy as np
+import pytest
 
-from sgf_jax.data import show
+from sgf_jax.data import prepare, show
 from sgf_jax.data.sources import SpheresSource
 from sgf_jax.data.transforms import Transform, TransformConfig
 from sgf_jax.geometry import voxels
@@ -24,3 +25,16 @@ def test_show_cli_writes_png(tmp_path):
     from PIL import Image
     img = np.asarray(Image.open(out))
     assert img.shape[0] > 400 and img.shape[1] > 800 and img.std() > 1  # a drawn figure, not blank
+
+
+def test_show_and_prepare_name_a_bad_source_or_folder_in_one_line(tmp_path):
+    cases = [(["--source", "nope"], "error: data source 'nope': unknown; known: ["),
+             (["--source", "ho3d_v3"], "error: HO-3D: no root folder given"),
+             (["--source", "dexycb_s1", "--arg", f"root={tmp_path / 'none'}"],
+              f"error: DexYCB root {tmp_path / 'none'} not found")]
+    for args, msg in cases:
+        for cli in (show, prepare):
+            with pytest.raises(SystemExit) as exit_:
+                cli.main([*args, "--out", str(tmp_path / "out")])
+            assert str(exit_.value.code).startswith(msg), (cli.__name__, exit_.value.code)
+    assert not (tmp_path / "out").exists()
