@@ -283,7 +283,10 @@ def view(cls: type, section: ConfigDict | dict, **extra: Any):
         elif isinstance(v, list):
             v = tuple(v)
         kwargs[k] = v
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as err:  # the dataclass's own checks (its message names the field)
+        raise ConfigError(str(err)) from err
 
 
 # ----------------------------------------------------------------------------- durations
@@ -326,6 +329,8 @@ def _steps(value: float, steps_per_epoch: float, unit: str, key: str) -> int:
 def durations(config: ConfigDict) -> Durations:
     """The one place durations are converted: ``train.{pose,shape}_steps`` in ``train.duration_unit``."""
     t = config.train
+    if config.data.batch_size <= 0:
+        raise ConfigError(f"data.batch_size must be > 0, got {config.data.batch_size}")
     steps_per_epoch = max(1.0, config.data.num_train / config.data.batch_size)
     unit = t.get("duration_unit", "steps")
     stages = []

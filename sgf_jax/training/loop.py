@@ -137,6 +137,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     dur = config_lib.durations(config)
     sharding = sharding_lib.Sharding.create()
     local_bs = sharding.check_batch_size(config.data.batch_size)
+    if config.eval.num_batches > 0:  # now, not after training
+        sharding.check_batch_size(config.eval.batch_size, "eval.batch_size")
     if task is None:
         from sgf_jax.training.task import build_task  # the real models, imported lazily
         task = build_task(config)
@@ -287,7 +289,7 @@ def validate(config, task, state: TrainState, sharding, stage: str, workdir: Pat
     if config.eval.num_batches <= 0:
         return {}
     t0 = time.time()
-    local_bs = sharding.check_batch_size(config.eval.batch_size)
+    local_bs = sharding.check_batch_size(config.eval.batch_size, "eval.batch_size")
     val_iter = task.val_iterator(local_bs, jax.process_index(), jax.process_count())
     variables = state.variables
     eval_fn = None

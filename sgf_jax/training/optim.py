@@ -6,6 +6,8 @@ import dataclasses
 
 import optax
 
+SCHEDULES = ("constant", "cosine", "step")
+
 
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
@@ -21,6 +23,18 @@ class OptimConfig:
     b2: float = 0.999
     eps: float = 1e-8
     weight_decay: float = 0.0
+
+    def __post_init__(self):
+        bad = [f"lr={self.lr} (must be > 0)"] if not self.lr > 0 else []
+        bad += [f"{k}={getattr(self, k)} (must be >= 0)"
+                for k in ("warmup_steps", "clip_norm", "weight_decay") if not getattr(self, k) >= 0]
+        bad += [f"{k}={getattr(self, k)} (must be in [0, 1))" for k in ("b1", "b2")
+                if not 0 <= getattr(self, k) < 1]
+        bad += [f"eps={self.eps} (must be > 0)"] if not self.eps > 0 else []
+        if self.schedule not in SCHEDULES:
+            bad.append(f"schedule={self.schedule!r} (must be one of {SCHEDULES})")
+        if bad:
+            raise ValueError("OptimConfig: " + ", ".join(bad))
 
 
 def learning_rate(cfg: OptimConfig, num_steps: int) -> optax.Schedule:

@@ -66,11 +66,13 @@ class Sharding:
     def batch_shardings(self, batch: Any) -> Any:
         return jax.tree.map(lambda _: self.batch, batch)
 
-    def check_batch_size(self, global_batch: int) -> int:
-        """The per-process batch for ``global_batch``; errors when it does not divide evenly."""
-        if global_batch % self.num_devices:
-            raise ValueError(f"data.batch_size={global_batch} must be a multiple of the "
-                             f"{self.num_devices} devices of the mesh")
+    def check_batch_size(self, global_batch: int, key: str = "data.batch_size") -> int:
+        """The per-process batch for ``global_batch`` (config ``key``); a ConfigError when it is
+        not a positive multiple of the mesh's devices."""
+        from sgf_jax.config import ConfigError
+        if global_batch <= 0 or global_batch % self.num_devices:
+            raise ConfigError(f"{key}={global_batch} must be a positive multiple of the "
+                              f"{self.num_devices} device(s) of the mesh")
         return global_batch // jax.process_count()
 
     def global_batch(self, local: dict[str, np.ndarray]) -> dict[str, jax.Array]:

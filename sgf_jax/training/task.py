@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from sgf_jax.config import view
+from sgf_jax.config import ConfigError, view
 
 log = logging.getLogger("sgf_jax.train")
 
@@ -43,12 +43,16 @@ def model_config(config: ml_collections.ConfigDict):
 
     m, d = config.model, config.data
     common = {"dtype": m.dtype, "conv_impl": m.conv_impl}
-    return HandObjectNetConfig(
-        posenet=view(PoseNetConfig, m.posenet, grid=d.pose_grid, **common),
-        voxelnet=view(VoxelNetConfig, m.voxelnet, grid=d.shape_grid, **common),
-        shape=view(ShapeGraFormerConfig, m.shape, grid=d.shape_grid,
-                   graformer=view(GraFormerConfig, m.graformer, dtype=m.dtype), **common),
-        gt_heatmaps=m.gt_heatmaps)
+    try:
+        return HandObjectNetConfig(
+            posenet=view(PoseNetConfig, m.posenet, grid=d.pose_grid, **common),
+            voxelnet=view(VoxelNetConfig, m.voxelnet, grid=d.shape_grid, **common),
+            shape=view(ShapeGraFormerConfig, m.shape, grid=d.shape_grid,
+                       graformer=view(GraFormerConfig, m.graformer, dtype=m.dtype), **common),
+            gt_heatmaps=m.gt_heatmaps)
+    except ValueError as err:
+        raise ConfigError(f"{err} (the models' settings: model.*, their grids data.pose_grid and "
+                          f"data.shape_grid)") from err
 
 
 def source_kwargs(config: ml_collections.ConfigDict, split: str) -> dict:

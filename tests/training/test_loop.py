@@ -157,6 +157,37 @@ def test_a_config_that_does_not_build_leaves_the_runs_config_json(reference, tmp
     assert (workdir / "config.json").read_bytes() == before
 
 
+@pytest.mark.parametrize("override, message", [
+    ("optim.lr=-1", "OptimConfig: lr=-1.0 (must be > 0)"),
+    ("optim.schedule=cos", "schedule='cos' (must be one of"),
+    ("data.batch_size=0", "data.batch_size must be > 0, got 0"),
+    ("data.batch_size=3", "data.batch_size=3 must be a positive multiple of the 2 device(s)"),
+    ("eval.batch_size=0", "eval.batch_size=0 must be a positive multiple"),
+    ("data.pose_grid=30", "PoseNetConfig.grid must be a positive multiple of 8, got 30 (the "
+                          "models' settings: model.*, their grids data.pose_grid and data.shape_grid)"),
+    ("data.shape_grid=12", "needs voxelnet.grid = shape.grid = 16, got 12"),
+    ("model.dtype=float16", "compute dtype must be one of ['bfloat16', 'float32'], got 'float16'"),
+    ("model.graformer.num_heads=3", "must be divisible by num_heads=3"),
+])
+def test_the_command_refuses_a_bad_setting_before_training(tmp_path, capsys, monkeypatch, override,
+                                                           message):
+    """Each one, before any step or file: one line naming the setting, exit status 2 (the real
+    task on the quick 'spheres' source: the models' settings are checked where their configs are
+    built). The mesh claims 2 devices."""
+    from sgf_jax import train
+    from sgf_jax.training import sharding
+
+    def past_the_checks(*_):
+        raise AssertionError(f"--config.{override} was not refused")
+    monkeypatch.setattr(sharding.Sharding, "num_devices", property(lambda self: 2))
+    monkeypatch.setattr(loop, "write_text_atomic", past_the_checks)  # the run's first file
+    argv = [f"--workdir={tmp_path / 'run'}", "--config.data.source=spheres", f"--config.{override}"]
+    assert train.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "error: " in err and message in err and "Traceback" not in err, err
+    assert not (tmp_path / "run").exists()
+
+
 def test_stage_two_from_another_runs_checkpoint_keeps_posenet_frozen(reference, tmp_path):
     result = _run(tmp_path, **{"train.stages": "shape", "train.shape_steps": 2,
                                "train.init_from": str(reference)})
