@@ -23,7 +23,6 @@ def default_workdir(spec: str) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     from sgf_jax import config as config_lib
-    from sgf_jax.data.sources import UnknownSourceError
     from sgf_jax.training import loop, sharding
 
     argv = sys.argv[1:] if argv is None else argv
@@ -47,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     workdir = flags.get("workdir") or default_workdir(config.config_spec or config_lib.DEFAULT_CONFIG)
     try:
         result = loop.train_and_evaluate(config, workdir)
-    except (config_lib.ConfigError, FileNotFoundError, UnknownSourceError) as err:
+    except (config_lib.ConfigError, FileNotFoundError) as err:
         # a setting that does not build (stages, sections), a missing dataset or MANO file:
         # one line naming it, as for the flags above; other errors keep their traceback
         print(f"error: {err}", file=sys.stderr)

@@ -188,10 +188,6 @@ PLUGINS = {"ho3d_v2": "sgf_jax.data.ho3d", "ho3d_v3": "sgf_jax.data.ho3d",
            "dexycb_s1": "sgf_jax.data.dexycb"}
 
 
-class UnknownSourceError(ValueError):
-    """A source name that is neither registered nor in PLUGINS (the message lists the known ones)."""
-
-
 def register_source(name: str, constructor: Callable[..., object]) -> None:
     """Add a source constructor `(split, **kwargs) -> source` under `name`."""
     SOURCES[name] = constructor
@@ -202,8 +198,7 @@ def make_source(name: str, split: str, **kwargs):
     if name not in SOURCES and name in PLUGINS:
         importlib.import_module(PLUGINS[name])
     if name not in SOURCES:
-        raise UnknownSourceError(f"data source {name!r}: unknown; known: "
-                                 f"{sorted(set(SOURCES) | set(PLUGINS))}")
+        raise ValueError(f"data source {name!r}: unknown; known: {sorted(set(SOURCES) | set(PLUGINS))}")
     return SOURCES[name](split=split, **kwargs)
 
 

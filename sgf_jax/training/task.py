@@ -174,11 +174,24 @@ class HandObjectTask:
         self.config = config
         self.pose_grid, self.shape_grid = config.data.pose_grid, config.data.shape_grid
         self._pipeline = data_pipeline
-        self.train_source = sources.make_source(config.data.source, config.data.train_split,
-                                                **source_kwargs(config, "train"))
-        self.val_source = sources.make_source(config.data.source, config.data.val_split,
-                                              **source_kwargs(config, "val"))
-        self.model_assets = model_assets(self.train_source, config.data.hand_model)
+        negative = [f"loss.{k}={v}" for k, v in config.loss.items() if v < 0]
+        if negative:
+            raise ConfigError(f"{', '.join(negative)}: loss weights must be >= 0")
+        d = config.data
+        try:  # the data settings: the sources and transforms check their own (messages name them)
+            self.train_source, self.val_source = (
+                sources.make_source(d.source, split, **source_kwargs(config, kind))
+                for split, kind in ((d.train_split, "train"), (d.val_split, "val")))
+            for split, train in ((d.train_split, True), (d.val_split, False)):
+                data_configs(config, split, d.batch_size, train)
+        except ValueError as err:
+            raise ConfigError(f"{err} (the data settings: data.*)") from err
+        for split, src, needed in ((d.train_split, self.train_source, True),
+                                   (d.val_split, self.val_source, config.eval.num_batches > 0)):
+            if needed and len(src) == 0:
+                raise ConfigError(f"data source {d.source!r}, split {split!r}: no frames "
+                                  f"(data.num_train / data.num_val, or the dataset's frame list)")
+        self.model_assets = model_assets(self.train_source, d.hand_model)
         self._set_model(config)
 
     def _set_model(self, config):

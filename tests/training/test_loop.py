@@ -168,6 +168,12 @@ def test_a_config_that_does_not_build_leaves_the_runs_config_json(reference, tmp
     ("data.shape_grid=12", "needs voxelnet.grid = shape.grid = 16, got 12"),
     ("model.dtype=float16", "compute dtype must be one of ['bfloat16', 'float32'], got 'float16'"),
     ("model.graformer.num_heads=3", "must be divisible by num_heads=3"),
+    ("loss.obj_chamfer=-1", "loss.obj_chamfer=-1.0: loss weights must be >= 0"),
+    ("data.cube_mm=0", "TransformConfig.cube_mm: expected > 0, got 0.0 (the data settings: data.*)"),
+    ("data.on_empty=drop", "TransformConfig.on_empty: expected one of"),
+    ("data.source=synth data.image_width=-5", "SynthConfig: image -5 x 120 pixels"),
+    ("data.source=synth data.object_rotation=fix", "SynthConfig.object_rotation: 'fix'"),
+    ("data.source=synth data.num_train=0", "data source 'synth', split 'train': no frames"),
 ])
 def test_the_command_refuses_a_bad_setting_before_training(tmp_path, capsys, monkeypatch, override,
                                                            message):
@@ -181,7 +187,8 @@ def test_the_command_refuses_a_bad_setting_before_training(tmp_path, capsys, mon
         raise AssertionError(f"--config.{override} was not refused")
     monkeypatch.setattr(sharding.Sharding, "num_devices", property(lambda self: 2))
     monkeypatch.setattr(loop, "write_text_atomic", past_the_checks)  # the run's first file
-    argv = [f"--workdir={tmp_path / 'run'}", "--config.data.source=spheres", f"--config.{override}"]
+    argv = [f"--workdir={tmp_path / 'run'}", "--config.data.source=spheres",
+            *(f"--config.{o}" for o in override.split())]
     assert train.main(argv) == 2
     err = capsys.readouterr().err
     assert "error: " in err and message in err and "Traceback" not in err, err

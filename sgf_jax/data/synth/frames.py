@@ -42,6 +42,9 @@ class SynthFrames:
         if cfg.object_rotation not in OBJECT_ROTATIONS:
             raise ValueError(f"SynthConfig.object_rotation: {cfg.object_rotation!r}, expected one of "
                              f"{OBJECT_ROTATIONS}")
+        if cfg.width < 16 or cfg.height < 16:
+            raise ValueError(f"SynthConfig: image {cfg.width} x {cfg.height} pixels, expected at "
+                             f"least 16 x 16 (width x height)")
         if cfg.hand_model != "procedural":
             raise ValueError(f"SynthConfig.hand_model: the synthetic grasps need the procedural "
                              f"hand (its joint limits and links), got {cfg.hand_model!r}")
