@@ -24,10 +24,29 @@ import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 
+from sgf_jax.config import ConfigError
+
 log = logging.getLogger(__name__)
 
 TMP_MARKER = ".orbax-checkpoint-tmp"
 ITEMS = ("state", "data", "meta", "assets")
+
+
+class IncompatibleCheckpointError(ConfigError):
+    """A checkpoint whose variables are not the ones this config's model has (another model
+    setting): not damage, so no older step is tried and nothing is moved."""
+
+
+def _handlers() -> dict:
+    """Every item's handler, given up front: without them ``item_metadata`` is None for items
+    not yet restored (and orbax warns for each)."""
+    return {"state": ocp.StandardCheckpointHandler(), "meta": ocp.JsonCheckpointHandler(),
+            "assets": ocp.StandardCheckpointHandler(), "data": grain.checkpoint.CheckpointHandler()}
+
+
+def _shapes(tree: Any) -> dict[str, tuple]:
+    return {jax.tree_util.keystr(path, simple=True, separator="/"): tuple(leaf.shape)
+            for path, leaf in jax.tree_util.tree_leaves_with_path(tree)}
 
 
 def checkpoint_dir(workdir: str | Path) -> Path:
@@ -61,7 +80,8 @@ class Checkpointer:
         options = ocp.CheckpointManagerOptions(
             max_to_keep=keep, create=True, cleanup_tmp_directories=True,
             enable_async_checkpointing=async_save)
-        self.manager = ocp.CheckpointManager(self.directory, options=options, item_names=ITEMS)
+        self.manager = ocp.CheckpointManager(self.directory, options=options, item_names=ITEMS,
+                                             item_handlers=_handlers())
 
     def steps(self) -> list[int]:
         return sorted(self.manager.all_steps())
@@ -88,6 +108,31 @@ class Checkpointer:
         out = self.manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
         return dict(out["meta"])
 
+    def check_shapes(self, step: int, expected: dict[str, Any]) -> None:
+        """Raise IncompatibleCheckpointError when ``step``'s state items (e.g. ``{'params': ...,
+        'batch_stats': ...}``) do not have the variables and shapes of ``expected`` (abstract
+        arrays). A step whose metadata does not read is left to ``restore`` to report."""
+        try:
+            stored = self.manager.item_metadata(step)["state"]
+            have = {k: _shapes(stored[k]) for k in expected}
+        except Exception:  # noqa: BLE001 - damaged or partial: restore reports it
+            return
+        for item, tree in expected.items():
+            want = _shapes(tree)
+            got = have[item]
+            problems = [f"{item}/{k}: stored {got[k]}, this config {want[k]}"
+                        for k in sorted(want.keys() & got.keys()) if want[k] != got[k]]
+            problems += [f"{item}/{k}: not in the checkpoint" for k in sorted(want.keys() - got.keys())]
+            problems += [f"{item}/{k}: not in this config's model"
+                         for k in sorted(got.keys() - want.keys())]
+            if problems:
+                more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
+                raise IncompatibleCheckpointError(
+                    f"checkpoint step {step} in {self.directory} was written by another model than "
+                    f"this config builds: {'; '.join(problems[:3])}{more}. Resume with the "
+                    f"settings the run was trained with (its config.json), or train in another "
+                    f"--workdir")
+
     def restore(self, step: int, abstract_state: Any, data_iter: Any) -> Any:
         """The TrainState saved at ``step`` (shaped/sharded like ``abstract_state``); the
         iterator ``data_iter`` is set to its saved position in place."""
@@ -106,6 +151,8 @@ class Checkpointer:
             try:
                 found = step, restore_fn(step)
                 break
+            except IncompatibleCheckpointError:
+                raise
             except Exception as err:  # noqa: BLE001 - a damaged step is reported, then skipped
                 log.error("checkpoint step %d in %s cannot be restored (%s: %s); trying an "
                           "older one", step, self.directory, type(err).__name__,
@@ -147,12 +194,11 @@ def restore_raw(workdir: str | Path, step: int | None = None
                                 f"--workdir {workdir})")
     # read_only with the settings it implies spelled out (orbax warns about each it changes)
     options = ocp.CheckpointManagerOptions(read_only=True, create=False, save_interval_steps=0)
-    # Handlers up front: without them item_metadata() is None for items not yet restored (and
-    # orbax warns for each, e.g. the grain state, which is never read here), and a restore
-    # without numpy restore_args looks for the saving run's devices (fails for a checkpoint
-    # written by several processes when read by one).
-    handlers = {"state": ocp.PyTreeCheckpointHandler(), "meta": ocp.JsonCheckpointHandler(),
-                "assets": ocp.PyTreeCheckpointHandler(), "data": grain.checkpoint.CheckpointHandler()}
+    # Handlers up front (the grain state is never read here), and numpy restore_args: a restore
+    # without them looks for the saving run's devices (fails for a checkpoint written by several
+    # processes when read by one).
+    handlers = {**_handlers(), "state": ocp.PyTreeCheckpointHandler(),
+                "assets": ocp.PyTreeCheckpointHandler()}
     absl_log = logging.getLogger("absl")
     absl_log.addFilter(_read_only_notice)
     try:

@@ -102,20 +102,23 @@ def _init_from(variables: dict, source_workdir: str, modules: tuple[str, ...]) -
     _, src = checkpointing.restore_for_inference(source_workdir)
     names = modules or tuple(k for k in variables["params"] if k in src["params"])
     if not names:
-        raise ValueError(f"train.init_from={source_workdir!r} shares no module with this model "
-                         f"({sorted(variables['params'])} vs {sorted(src['params'])})")
+        raise config_lib.ConfigError(
+            f"train.init_from={source_workdir!r} shares no module with this model "
+            f"({sorted(variables['params'])} vs {sorted(src['params'])})")
     out = {"params": dict(variables["params"]), "batch_stats": dict(variables["batch_stats"])}
     for name in names:
         for coll in ("params", "batch_stats"):
             if name not in variables[coll]:
                 continue
             if name not in src[coll]:
-                raise ValueError(f"train.init_from: {source_workdir} has no {coll}/{name}")
+                raise config_lib.ConfigError(
+                    f"train.init_from: {source_workdir} has no {coll}/{name}")
             want = jax.tree.map(lambda x: (x.shape, str(x.dtype)), variables[coll][name])
             got = jax.tree.map(lambda x: (x.shape, str(x.dtype)), src[coll][name])
             if want != got:
-                raise ValueError(f"train.init_from: {coll}/{name} in {source_workdir} has other "
-                                 f"shapes than this config's model (different sizes?)")
+                raise config_lib.ConfigError(
+                    f"train.init_from: {coll}/{name} in {source_workdir} has other shapes than "
+                    f"this config's model (different sizes?)")
             out[coll][name] = jax.tree.map(jnp.asarray, src[coll][name])
     log.info("initialised %s from %s", ", ".join(names), source_workdir)
     return out
@@ -143,9 +146,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
         from sgf_jax.training.task import build_task  # the real models, imported lazily
         task = build_task(config)
     optim_cfg = config_lib.view(optim.OptimConfig, config.optim)
-    if is_main:  # only a config that builds: a typo on resume leaves the run's config.json alone
+    if is_main:
         workdir.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(workdir / "config.json", config.to_json(indent=2))
     writer = MetricsWriter(workdir, enabled=is_main)
     ckpt = checkpointing.Checkpointer(workdir, keep=config.train.keep_checkpoints,
                                       async_save=config.train.async_checkpoint)
@@ -175,6 +177,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
             tx_saved = optimizer_for(meta["stage"])
             abstract = _abstract_state(task, tx_saved, task.trained_modules(meta["stage"]),
                                        variables_shape, sharding)
+            ckpt.check_shapes(step_no, {"params": abstract.params,
+                                        "batch_stats": abstract.batch_stats})
             return meta["stage"], ckpt.restore(step_no, abstract, train_iter)
         found = ckpt.restore_latest_good(restore)
         if found is None:
@@ -193,7 +197,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
             create_state(jax.device_get(variables), tx0, task.trained_modules(first_stage),
                          jax.device_get(state_rng))))
         state_stage = first_stage
-    if is_main:
+    if is_main:  # a config that builds and fits the workdir's checkpoints (a typo on resume
+        # leaves the run's config.json alone)
+        write_text_atomic(workdir / "config.json", config.to_json(indent=2))
         log.info("parameters:\n%s", parameter_overview(
             state.params, task.trained_modules(state_stage)))
 

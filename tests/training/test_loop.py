@@ -195,6 +195,31 @@ def test_the_command_refuses_a_bad_setting_before_training(tmp_path, capsys, mon
     assert not (tmp_path / "run").exists()
 
 
+class _OtherHead(StandInTask):
+    """The stand-in with a head layer of another width (as another model setting would give)."""
+
+    def init(self, rng, batch):
+        variables = super().init(rng, batch)
+        variables["params"]["head"]["Dense_0"]["bias"] = jax.numpy.zeros(9)
+        return variables
+
+
+def test_resuming_with_another_model_says_so_and_moves_nothing(reference, tmp_path):
+    """Not damage: no older step is tried, no checkpoint renamed, config.json kept."""
+    workdir = tmp_path / "other"
+    shutil.copytree(reference, workdir)
+    listing = lambda: sorted(p.name for p in (workdir / "checkpoints").iterdir())
+    before, config_json = listing(), (workdir / "config.json").read_bytes()
+    config = tiny_config(**{**RUN, "train.shape_steps": 9})
+    with pytest.raises(checkpointing.IncompatibleCheckpointError,
+                       match=r"checkpoint step 12 in .* was written by another model than this "
+                             r"config builds: params/head/Dense_0/bias: stored \(8,\), this config "
+                             r"\(9,\)\. Resume with the settings"):
+        loop.train_and_evaluate(config, workdir, task=_OtherHead(config))
+    assert listing() == before and (workdir / "config.json").read_bytes() == config_json
+    assert _run(workdir, **{"train.shape_steps": 9})["step"] == 14  # the right model resumes
+
+
 def test_stage_two_from_another_runs_checkpoint_keeps_posenet_frozen(reference, tmp_path):
     result = _run(tmp_path, **{"train.stages": "shape", "train.shape_steps": 2,
                                "train.init_from": str(reference)})
