@@ -109,29 +109,34 @@ class Checkpointer:
         return dict(out["meta"])
 
     def check_shapes(self, step: int, expected: dict[str, Any]) -> None:
-        """Raise IncompatibleCheckpointError when ``step``'s state items (e.g. ``{'params': ...,
-        'batch_stats': ...}``) do not have the variables and shapes of ``expected`` (abstract
-        arrays). A step whose metadata does not read is left to ``restore`` to report."""
+        """Raise IncompatibleCheckpointError when ``step``'s state items (``{'params': ...,
+        'batch_stats': ..., 'opt_state': ...}``, in that order) do not have the leaves and shapes
+        of ``expected`` (abstract arrays). A step whose metadata does not read is left to
+        ``restore`` to report."""
         try:
             stored = self.manager.item_metadata(step)["state"]
             have = {k: _shapes(stored[k]) for k in expected}
         except Exception:  # noqa: BLE001 - damaged or partial: restore reports it
             return
         for item, tree in expected.items():
-            want = _shapes(tree)
-            got = have[item]
+            want, got = _shapes(tree), have[item]
             problems = [f"{item}/{k}: stored {got[k]}, this config {want[k]}"
                         for k in sorted(want.keys() & got.keys()) if want[k] != got[k]]
             problems += [f"{item}/{k}: not in the checkpoint" for k in sorted(want.keys() - got.keys())]
-            problems += [f"{item}/{k}: not in this config's model"
-                         for k in sorted(got.keys() - want.keys())]
-            if problems:
-                more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
-                raise IncompatibleCheckpointError(
-                    f"checkpoint step {step} in {self.directory} was written by another model than "
-                    f"this config builds: {'; '.join(problems[:3])}{more}. Resume with the "
-                    f"settings the run was trained with (its config.json), or train in another "
-                    f"--workdir")
+            problems += [f"{item}/{k}: not in this config's" for k in sorted(got.keys() - want.keys())]
+            if not problems:
+                continue
+            more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
+            if item == "opt_state":  # the model fits: optimizer settings changed its state
+                what, fix = ("another optimizer (optim.* settings such as clip_norm or "
+                             "weight_decay) than this config builds", "or start a new --workdir "
+                             f"from its weights with --config.train.init_from={self.directory.parent}")
+            else:
+                what, fix = "another model than this config builds", "or train in another --workdir"
+            raise IncompatibleCheckpointError(
+                f"checkpoint step {step} in {self.directory} was written by {what}: "
+                f"{'; '.join(problems[:3])}{more}. Resume with the settings the run was trained "
+                f"with (its config.json), {fix}")
 
     def restore(self, step: int, abstract_state: Any, data_iter: Any) -> Any:
         """The TrainState saved at ``step`` (shaped/sharded like ``abstract_state``); the

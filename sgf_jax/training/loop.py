@@ -177,8 +177,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
             tx_saved = optimizer_for(meta["stage"])
             abstract = _abstract_state(task, tx_saved, task.trained_modules(meta["stage"]),
                                        variables_shape, sharding)
-            ckpt.check_shapes(step_no, {"params": abstract.params,
-                                        "batch_stats": abstract.batch_stats})
+            ckpt.check_shapes(step_no, {"params": abstract.params, "batch_stats":
+                                        abstract.batch_stats, "opt_state": abstract.opt_state})
             return meta["stage"], ckpt.restore(step_no, abstract, train_iter)
         found = ckpt.restore_latest_good(restore)
         if found is None:

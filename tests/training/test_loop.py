@@ -205,7 +205,8 @@ class _OtherHead(StandInTask):
 
 
 def test_resuming_with_another_model_says_so_and_moves_nothing(reference, tmp_path):
-    """Not damage: no older step is tried, no checkpoint renamed, config.json kept."""
+    """Another model, or another optimizer state: not damage, so no older step is tried, no
+    checkpoint renamed, config.json kept."""
     workdir = tmp_path / "other"
     shutil.copytree(reference, workdir)
     listing = lambda: sorted(p.name for p in (workdir / "checkpoints").iterdir())
@@ -216,6 +217,10 @@ def test_resuming_with_another_model_says_so_and_moves_nothing(reference, tmp_pa
                              r"config builds: params/head/Dense_0/bias: stored \(8,\), this config "
                              r"\(9,\)\. Resume with the settings"):
         loop.train_and_evaluate(config, workdir, task=_OtherHead(config))
+    with pytest.raises(checkpointing.IncompatibleCheckpointError,
+                       match=r"written by another optimizer .*opt_state/1/.*: not in the "
+                             r"checkpoint.*--config.train.init_from="):
+        _run(workdir, **{"train.shape_steps": 9, "optim.clip_norm": 1.0})  # adds a chain stage
     assert listing() == before and (workdir / "config.json").read_bytes() == config_json
     assert _run(workdir, **{"train.shape_steps": 9})["step"] == 14  # the right model resumes
 
