@@ -33,8 +33,8 @@ ITEMS = ("state", "data", "meta", "assets")
 
 
 class IncompatibleCheckpointError(ConfigError):
-    """A checkpoint whose variables are not the ones this config's model has (another model
-    setting): not damage, so no older step is tried and nothing is moved."""
+    """A checkpoint whose variables or optimizer state are not those this config builds (other
+    model or optimizer settings): not damage, so no older step is tried and nothing is moved."""
 
 
 def _handlers() -> dict:
@@ -122,8 +122,8 @@ class Checkpointer:
             want, got = _shapes(tree), have[item]
             problems = [f"{item}/{k}: stored {got[k]}, this config {want[k]}"
                         for k in sorted(want.keys() & got.keys()) if want[k] != got[k]]
-            problems += [f"{item}/{k}: not in the checkpoint" for k in sorted(want.keys() - got.keys())]
-            problems += [f"{item}/{k}: not in this config's" for k in sorted(got.keys() - want.keys())]
+            problems += [f"{item}/{k}: only in this config" for k in sorted(want.keys() - got.keys())]
+            problems += [f"{item}/{k}: only in the checkpoint" for k in sorted(got.keys() - want.keys())]
             if not problems:
                 continue
             more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""

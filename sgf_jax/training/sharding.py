@@ -15,6 +15,8 @@ import jax
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec as P
 
+from sgf_jax.config import ConfigError
+
 
 def initialize_distributed(coordinator: str = "", num_processes: int = 0, process_id: int = -1,
                            cpu_collectives: str = "") -> None:
@@ -69,7 +71,6 @@ class Sharding:
     def check_batch_size(self, global_batch: int, key: str = "data.batch_size") -> int:
         """The per-process batch for ``global_batch`` (config ``key``); a ConfigError when it is
         not a positive multiple of the mesh's devices."""
-        from sgf_jax.config import ConfigError
         if global_batch <= 0 or global_batch % self.num_devices:
             raise ConfigError(f"{key}={global_batch} must be a positive multiple of the "
                               f"{self.num_devices} device(s) of the mesh")

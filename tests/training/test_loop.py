@@ -218,8 +218,8 @@ def test_resuming_with_another_model_says_so_and_moves_nothing(reference, tmp_pa
                              r"\(9,\)\. Resume with the settings"):
         loop.train_and_evaluate(config, workdir, task=_OtherHead(config))
     with pytest.raises(checkpointing.IncompatibleCheckpointError,
-                       match=r"written by another optimizer .*opt_state/1/.*: not in the "
-                             r"checkpoint.*--config.train.init_from="):
+                       match=r"written by another optimizer .*opt_state/1/.*: only in this "
+                             r"config.*--config.train.init_from="):
         _run(workdir, **{"train.shape_steps": 9, "optim.clip_norm": 1.0})  # adds a chain stage
     assert listing() == before and (workdir / "config.json").read_bytes() == config_json
     assert _run(workdir, **{"train.shape_steps": 9})["step"] == 14  # the right model resumes
