@@ -31,6 +31,8 @@ def main(argv=None) -> int:
                    help="compare the artifact with the in-process model on N validation examples")
     a, rest = p.parse_known_args(argv)
 
+    import flax
+
     from sgf_jax import runtime
     from sgf_jax.evaluate.runner import resolve_config
     from sgf_jax.inference import export_run
@@ -42,6 +44,10 @@ def main(argv=None) -> int:
                                 cpu_kernels=not a.portable_only)
     except (FileNotFoundError, ValueError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except flax.errors.ScopeParamShapeError as e:  # a --config whose model is not the trained one
+        print(f"error: the checkpoint in {a.workdir} does not fit this config's model (a --config "
+              f"or override that changes the model?): {e}", file=sys.stderr)
         return 2
     print(json.dumps(result, indent=2))
     return 0

@@ -332,3 +332,20 @@ def test_export_from_a_trained_workdir_needs_no_dataset(spheres_run, tmp_path, m
     assert "has no model assets" in caplog.text
     old = artifact.load(str(tmp_path / "art_old"))
     assert old.manifest["params"] == art.manifest["params"] and old.cpu_kernels == "not in this artifact"
+
+
+def test_a_config_that_changes_the_model_is_refused_in_one_line(spheres_run, tmp_path, capsys):
+    """evaluate / export with an override the checkpoint's variables do not fit: exit 2 and one
+    line naming the parameter, nothing written."""
+    from sgf_jax import export
+    from sgf_jax.evaluate import __main__ as evaluate_main
+
+    _, run_dir, _ = spheres_run  # trained with model.graformer.hidden=16
+    other = ["--config.model.graformer.hidden=8"]
+    assert export.main(["--workdir", str(run_dir), "--out", str(tmp_path / "art"),
+                        "--platforms", "cpu", *other]) == 2
+    assert evaluate_main.main(["--workdir", str(run_dir), "--max-batches", "1", *other]) == 2
+    err = capsys.readouterr().err
+    assert err.count(f"error: the checkpoint in {run_dir} does not fit this config's model") == 2
+    assert "Traceback" not in err and "but the existing parameter it received has shape" in err
+    assert not (tmp_path / "art").exists() and not list(run_dir.glob("eval_*"))

@@ -31,6 +31,8 @@ def main(argv=None) -> int:
     p.add_argument("--dexycb-results", help="write the dex-ycb-toolkit HPE results file (DexYCB S1) here")
     a, rest = p.parse_known_args(argv)
 
+    import flax
+
     from sgf_jax import runtime
     from sgf_jax.evaluate import runner
 
@@ -44,6 +46,10 @@ def main(argv=None) -> int:
         summary = runner.run(config, a.workdir, settings, a.step)
     except (FileNotFoundError, ValueError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except flax.errors.ScopeParamShapeError as e:  # a --config whose model is not the trained one
+        print(f"error: the checkpoint in {a.workdir} does not fit this config's model (a --config "
+              f"or override that changes the model?): {e}", file=sys.stderr)
         return 2
     print(runner.format_table(summary))
     if "dexycb_s1" in summary:
