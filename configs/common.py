@@ -87,6 +87,7 @@ def base(pose_grid: int = 88, shape_grid: int = 44) -> ml_collections.ConfigDict
     c.train.shape_steps = 60_000
     c.train.log_every = 100
     c.train.checkpoint_every = 2_000
+    c.train.eval_every = 5_000  # also validate every N steps while training (0: only at the end)
     c.train.keep_checkpoints = 3
     c.train.async_checkpoint = False
     c.train.compilation_cache = "default"  # $SGF_JAX_CACHE/xla (unset: ~/.cache/sgf_jax/xla); '' = off; or a folder

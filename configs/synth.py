@@ -53,6 +53,7 @@ def get_config(variant: str = "tiny"):
         c.train.shape_steps = 400
         c.train.log_every = 10
         c.train.checkpoint_every = 50
+        c.train.eval_every = 0  # validated once, at the end
         c.eval.batch_size = 8
         c.eval.num_batches = 8
         c.eval.baseline_batches = 8

@@ -302,6 +302,7 @@ class Durations:
     log_every: int
     checkpoint_every: int
     eval_batches: int
+    eval_every: int = 0  # validate every N global steps during training too (0: at the end only)
 
     @property
     def total(self) -> int:
@@ -346,5 +347,10 @@ def durations(config: ConfigDict) -> Durations:
     for key in ("log_every", "checkpoint_every"):
         if t[key] <= 0:
             raise ConfigError(f"train.{key} must be > 0 steps, got {t[key]}")
+    eval_every = t.get("eval_every", 0)  # .get: a saved config used as saved (no configs/)
+    if eval_every < 0:
+        raise ConfigError(f"train.eval_every must be >= 0 (0: validate at the end only), got "
+                          f"{eval_every}")
+    eval_every = _steps(eval_every, steps_per_epoch, unit, "train.eval_every") if eval_every else 0
     return Durations(tuple(stages), int(t.log_every), int(t.checkpoint_every),
-                     int(config.eval.num_batches))
+                     int(config.eval.num_batches), eval_every)

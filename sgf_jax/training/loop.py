@@ -205,6 +205,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
 
     step = int(jax.device_get(state.step))
     result: dict[str, Any] = {"status": "done", "step": step}
+    val_cache: dict[tuple[str, str], Any] = {}  # validate's compiled step and baseline per stage
     # _closing: the training iterator's worker processes stop (and their prefetched shared-memory
     # batches are released) when training ends, is preempted or fails, not at interpreter exit.
     with _StopFlag() as stop, _closing(train_iter):
@@ -264,6 +265,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
                     ckpt.save(step, state, train_iter, {"stage": stage_name, "step": step,
                                                         "config": config.to_dict()},
                               assets=getattr(task, "model_assets", None))
+                if dur.eval_every and step % dur.eval_every == 0 and step < dur.total \
+                        and not stopping:  # the last step's validation follows the loop
+                    validate(config, task, state, sharding, stage_name, workdir, writer, step,
+                             val_cache)
+                    t_last, n_last = time.time(), step  # steps/s: training time only
                 if stopping:
                     ckpt.close()
                     log.warning("signal %d: saved step %d in %s, exiting; run again to resume",
@@ -273,7 +279,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
             log.info("stage %s done in %s", stage_name, _fmt_time(time.time() - t_stage))
     ckpt.close()
     result["step"] = step
-    result.update(validate(config, task, state, sharding, state_stage, workdir, writer, step))
+    result.update(validate(config, task, state, sharding, state_stage, workdir, writer, step,
+                           val_cache))
     writer.close()
     return result
 
@@ -287,9 +294,12 @@ def _stage_spans(dur: config_lib.Durations) -> list[tuple[str, int, int]]:
 
 
 def validate(config, task, state: TrainState, sharding, stage: str, workdir: Path,
-             writer: MetricsWriter, step: int) -> dict[str, float]:
+             writer: MetricsWriter, step: int, cache: dict | None = None) -> dict[str, float]:
     """Per-example errors over ``eval.num_batches`` held-out batches, the mean-prediction
-    baseline, a picture; logged and written to metrics.jsonl (split 'val')."""
+    baseline, a picture; logged and written to metrics.jsonl (split 'val'; val_metrics.json and
+    the picture hold the latest). ``cache`` keeps the compiled step and the baseline per stage
+    across calls (the periodic validations of one run). Reads no training state but the
+    variables: the run's data order and rng are untouched."""
     from jax.experimental import multihost_utils
 
     if config.eval.num_batches <= 0:
@@ -298,7 +308,8 @@ def validate(config, task, state: TrainState, sharding, stage: str, workdir: Pat
     local_bs = sharding.check_batch_size(config.eval.batch_size, "eval.batch_size")
     val_iter = task.val_iterator(local_bs, jax.process_index(), jax.process_count())
     variables = state.variables
-    eval_fn = None
+    cache = {} if cache is None else cache
+    eval_fn = cache.get(("eval_fn", stage))
     per_example: dict[str, list[np.ndarray]] = {}
     val_batches = []
     first_pred = None
@@ -310,8 +321,8 @@ def validate(config, task, state: TrainState, sharding, stage: str, workdir: Pat
         val_batches.append(local)
         batch = sharding.global_batch(local)
         if eval_fn is None:
-            eval_fn = jax.jit(lambda v, b: task.evaluate(v, b, stage),
-                              out_shardings=sharding.batch)
+            eval_fn = cache["eval_fn", stage] = jax.jit(lambda v, b: task.evaluate(v, b, stage),
+                                                        out_shardings=sharding.batch)
         out, pred = eval_fn(variables, batch)
         if first_pred is None:  # the picture's prediction: this process's share of batch 1
             first_pred = {k: np.asarray(v.addressable_data(0)) for k, v in pred.items()}
@@ -322,7 +333,9 @@ def validate(config, task, state: TrainState, sharding, stage: str, workdir: Pat
         val_iter.close()
     results = {k: float(np.mean(np.concatenate(v))) for k, v in per_example.items()}
     n = int(sum(len(a) for a in per_example[next(iter(per_example))])) if per_example else 0
-    baseline = task.baseline(val_batches, stage)  # this process's examples only
+    if ("baseline", stage) not in cache:  # the same numbers every time: computed once
+        cache["baseline", stage] = task.baseline(val_batches, stage)  # this process's examples
+    baseline = cache["baseline", stage]
     results.update({f"baseline_{k}": v for k, v in baseline.items() if k in results})
     results["num_examples"] = n
     if jax.process_index() == 0:

@@ -6,6 +6,7 @@ resumed ends bitwise equal; a workdir with a half-written and a damaged checkpoi
 the last good one and also ends bitwise equal.
 """
 
+import json
 import os
 import shutil
 import socket
@@ -17,6 +18,7 @@ import jax
 import numpy as np
 import pytest
 
+from sgf_jax import config as config_lib
 from sgf_jax.training import checkpointing, loop
 from sgf_jax.training.metrics import read_metrics
 from tests.training.standin import GRID, StandInTask, tiny_config
@@ -75,6 +77,40 @@ def test_reference_run_writes_metrics_checkpoints_and_validation(reference):
     config, variables, assets = checkpointing.restore_model(reference)
     assert config.train.pose_steps == 5 and set(variables["params"]) == {"posenet", "head"}
     np.testing.assert_array_equal(assets["voxel_centres"], StandInTask(config).model_assets["voxel_centres"])
+
+
+class _CountingTask(StandInTask):
+    """The stand-in, counting validation compiles (traces of evaluate) and baselines per stage."""
+
+    def __init__(self, config):
+        super().__init__(config)
+        self.traces, self.baselines = [], []
+
+    def evaluate(self, variables, batch, stage):
+        self.traces.append(stage)
+        return super().evaluate(variables, batch, stage)
+
+    def baseline(self, val_batches, stage):
+        self.baselines.append(stage)
+        return super().baseline(val_batches, stage)
+
+
+def test_validating_every_4_steps_leaves_the_training_bitwise_alone(reference, tmp_path):
+    """train.eval_every=4: validation rows at steps 4 (pose), 8 and 12 (shape; 12 = the end), one
+    compile and one baseline per stage, and the run ends bitwise equal to the reference (which
+    validates only at the end): validation reads no training rng or data."""
+    config = tiny_config(**{**RUN, "train.eval_every": 4})
+    task = _CountingTask(config)
+    result = loop.train_and_evaluate(config, tmp_path / "every4", task=task)
+    assert result["status"] == "done" and result["step"] == 12
+    val = [r for r in read_metrics(tmp_path / "every4") if r["split"] == "val"]
+    assert [r["step"] for r in val] == [4, 8, 12]
+    assert task.traces == ["pose", "shape"] and task.baselines == ["pose", "shape"]
+    assert json.loads((tmp_path / "every4" / "val_metrics.json").read_text())["step"] == 12
+    assert _losses(tmp_path / "every4") == _losses(reference)
+    _assert_bitwise_equal(_params(tmp_path / "every4"), _params(reference))
+    with pytest.raises(config_lib.ConfigError, match="train.eval_every must be >= 0"):
+        config_lib.durations(tiny_config(**{"train.eval_every": -1}))
 
 
 def test_one_device_and_four_fake_devices_give_the_same_losses(reference, tmp_path):
@@ -144,7 +180,7 @@ def test_a_broken_config_json_reads_the_checkpoints_config(reference, tmp_path, 
 def test_a_config_that_does_not_build_leaves_the_runs_config_json(reference, tmp_path, capsys):
     """A typo on resume (an unknown stage, an unknown data source) stops before anything is
     written: the run's config.json is the one it trained with; the command says it in one line."""
-    from sgf_jax import config as config_lib, train
+    from sgf_jax import train
     workdir = tmp_path / "typo"
     shutil.copytree(reference, workdir)
     before = (workdir / "config.json").read_bytes()
