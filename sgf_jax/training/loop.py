@@ -97,8 +97,10 @@ def _abstract_state(task, tx, trained, variables_shape, sharding) -> TrainState:
     return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=repl), shapes)
 
 
-def _init_from(variables: dict, source_workdir: str, modules: tuple[str, ...]) -> dict:
-    """Replace top-level ``modules`` (all shared ones when empty) by another run's checkpoint."""
+def _init_from(variables: dict, source_workdir: str, modules: tuple[str, ...]
+               ) -> tuple[dict, tuple[str, ...]]:
+    """Replace top-level ``modules`` (all shared ones when empty) by another run's checkpoint;
+    -> (variables, the modules replaced)."""
     _, src = checkpointing.restore_for_inference(source_workdir)
     names = modules or tuple(k for k in variables["params"] if k in src["params"])
     if not names:
@@ -121,7 +123,7 @@ def _init_from(variables: dict, source_workdir: str, modules: tuple[str, ...]) -
                     f"this config's model (different sizes?)")
             out[coll][name] = jax.tree.map(jnp.asarray, src[coll][name])
     log.info("initialised %s from %s", ", ".join(names), source_workdir)
-    return out
+    return out, names
 
 
 def _summary(acc: dict[str, list[float]]) -> dict[str, float]:
@@ -187,10 +189,17 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
         latest, (state_stage, state) = found
         log.info("resumed from %s step %d (stage %s)", ckpt.directory, latest, state_stage)
     else:
-        variables = init(init_rng, example)
+        variables, loaded = init(init_rng, example), ()
         if config.train.init_from:
-            variables = _init_from(variables, config.train.init_from,
-                                   tuple(config.train.init_from_modules))
+            variables, loaded = _init_from(variables, config.train.init_from,
+                                           tuple(config.train.init_from_modules))
+        never = sorted(set(variables["params"]) - set(loaded)
+                       - {m for s, _ in dur.stages for m in task.trained_modules(s)})
+        if never and is_main:  # e.g. stages=shape without init_from: PoseNet stays random
+            log.warning("%s: trained by no stage of train.stages=%s and not loaded by "
+                        "train.init_from, so frozen at initialisation (set "
+                        "--config.train.init_from=A_RUN_THAT_TRAINED_THEM)", ", ".join(never),
+                        ",".join(s for s, _ in dur.stages))
         first_stage = dur.stages[0][0]
         tx0 = optimizer_for(first_stage)
         state = sharding.put_replicated(jax.device_get(

@@ -261,10 +261,11 @@ def test_resuming_with_another_model_says_so_and_moves_nothing(reference, tmp_pa
     assert _run(workdir, **{"train.shape_steps": 9})["step"] == 14  # the right model resumes
 
 
-def test_stage_two_from_another_runs_checkpoint_keeps_posenet_frozen(reference, tmp_path):
-    result = _run(tmp_path, **{"train.stages": "shape", "train.shape_steps": 2,
-                               "train.init_from": str(reference)})
-    assert result["step"] == 2
+def test_stage_two_from_another_runs_checkpoint_keeps_posenet_frozen(reference, tmp_path, caplog):
+    with caplog.at_level("WARNING", logger="sgf_jax"):
+        result = _run(tmp_path, **{"train.stages": "shape", "train.shape_steps": 2,
+                                   "train.init_from": str(reference)})
+    assert result["step"] == 2 and "frozen at initialisation" not in caplog.text
     _, ref = checkpointing.restore_for_inference(reference)
     _, new = checkpointing.restore_for_inference(tmp_path)
     for coll in ("params", "batch_stats"):  # PoseNet: taken over, then frozen (BN in eval mode)
@@ -272,6 +273,13 @@ def test_stage_two_from_another_runs_checkpoint_keeps_posenet_frozen(reference, 
                               jax.tree_util.tree_leaves_with_path(ref[coll]["posenet"]))
     assert not np.array_equal(new["params"]["head"]["Dense_1"]["kernel"],
                               ref["params"]["head"]["Dense_1"]["kernel"])
+
+
+def test_stage_two_alone_without_init_from_warns_that_posenet_stays_random(tmp_path, caplog):
+    with caplog.at_level("WARNING", logger="sgf_jax"):
+        assert _run(tmp_path, **{"train.stages": "shape", "train.shape_steps": 1})["step"] == 1
+    assert ("posenet: trained by no stage of train.stages=shape and not loaded by "
+            "train.init_from, so frozen at initialisation") in caplog.text
 
 
 def test_nan_in_a_batch_stops_cleanly_keeping_the_last_good_checkpoint(tmp_path):
