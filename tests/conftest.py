@@ -12,24 +12,30 @@ os.environ.setdefault("JAX_DEFAULT_PRNG_IMPL", "rbg")
 import pytest  # noqa: E402
 
 
-@pytest.fixture(scope="session")
-def spheres_run(tmp_path_factory):
-    """One short real run, both stages, on the analytic 'spheres' source at grid 16 / 8 (the real
-    task and HandObjectNet, tiny widths): -> (config, workdir, result of train_and_evaluate).
-    Shared by the tests that need a trained workdir (training one costs ~50 s here); treat the
-    workdir as read-only (copy it to change it)."""
+def spheres_config(*overrides: str):
+    """configs/synth.py on the analytic 'spheres' source at grid 16 / 8 with tiny widths (the real
+    task and HandObjectNet), 2 pose steps and 1 shape step; ``overrides`` 'key=value' on top."""
     from sgf_jax import config as config_lib
-    from sgf_jax.training import loop
 
     config = config_lib.load_config("configs/synth.py")
-    config_lib.apply_overrides(config, [
+    return config_lib.apply_overrides(config, [
         "data.source=spheres", "data.pose_grid=16", "data.shape_grid=8", "data.batch_size=2",
         "data.num_train=8", "data.num_val=2", "model.posenet.width=0.25",
         "model.voxelnet.width=0.25", "model.graformer.hidden=16", "model.graformer.num_layers=1",
         "model.shape.fv_features=8", "model.shape.shape_features=8", "model.shape.refine=false",
         "train.pose_steps=2", "train.shape_steps=1", "train.log_every=1",
         "train.checkpoint_every=1", "eval.batch_size=2", "eval.num_batches=1",
-        "eval.baseline_batches=1", "train.compilation_cache="])
+        "eval.baseline_batches=1", "train.compilation_cache=", *overrides])
+
+
+@pytest.fixture(scope="session")
+def spheres_run(tmp_path_factory):
+    """One short real run of spheres_config, both stages: -> (config, workdir, result of
+    train_and_evaluate). Shared by the tests that need a trained workdir (training one costs
+    ~50 s here); treat the workdir as read-only (copy it to change it)."""
+    from sgf_jax.training import loop
+
+    config = spheres_config()
     work = tmp_path_factory.mktemp("spheres_run") / "run"
     result = loop.train_and_evaluate(config, work)
     return config, work, result

@@ -73,7 +73,7 @@ def prediction_grid(path: str, samples: list[dict], max_rows: int = 6) -> None:
     """Predictions vs ground truth, one row per sample, cube frame.
 
     samples: dicts with 'vd' (G, G, G) occupancy, 'hand_pred', 'hand_gt' (Vh, 3), 'obj_pred',
-    'obj_gt' (Vo, 3), optional 'title'. Columns: hand over the input's front view (x-y), object
+    'obj_gt' (Vo, 3) (or joints and corners), optional 'title'. Columns: hand over the input's front view (x-y), object
     over it, and a side view (z-y) of both; prediction red / blue, ground truth green.
     """
     rows = samples[:max_rows]
@@ -93,7 +93,8 @@ def prediction_grid(path: str, samples: list[dict], max_rows: int = 6) -> None:
             ax.imshow(img, cmap="gray_r", extent=(-1, 1, 1, -1), alpha=0.4)
             for key, color in sets:
                 p = np.asarray(s[key])
-                ax.scatter(p[:, i], p[:, j], s=0.4, c=color, alpha=0.5)
+                big = len(p) <= 100  # joints or corners (a PoseNet-only model), not a mesh
+                ax.scatter(p[:, i], p[:, j], s=8.0 if big else 0.4, c=color, alpha=0.8 if big else 0.5)
             ax.set_xlim(-1, 1)
             ax.set_ylim(1, -1)
             ax.set_aspect("equal")

@@ -25,10 +25,21 @@ from sgf_jax.io.files import write_text_atomic
 log = logging.getLogger("sgf_jax.evaluate")
 
 
-def make_predict(model):
+def trained_stage(variables) -> str:
+    """'shape' for a checkpoint with every network, 'pose' for one of a train.stages=pose run
+    (PoseNet's variables only)."""
+    return "shape" if "voxelnet" in variables["params"] else "pose"
+
+
+def make_predict(model, stage: str = "shape"):
     """predict(variables, vd_pose (B,G,G,G,1), vd_shape (B,g,g,g,1)) -> model.infer's dict (cube frame)
-    + 'voxel_probs' (B,g,g,g,2) (hand, object) read from VoxelNet's output in the same pass."""
+    + 'voxel_probs' (B,g,g,g,2) (hand, object) read from VoxelNet's output in the same pass;
+    stage 'pose': model.infer_pose's dict (PoseNet's joints and corners)."""
     from sgf_jax.models.voxelnet import VoxelNet
+
+    if stage == "pose":
+        return lambda variables, vd_pose, vd_shape: model.apply(
+            variables, vd_pose, method=type(model).infer_pose)
 
     def predict(variables, vd_pose, vd_shape):
         pred, state = model.apply(variables, vd_pose, vd_shape, method=type(model).infer,
@@ -237,22 +248,29 @@ def evaluate_batches(predict, variables, batches: Iterable[dict], pose_grid: int
         pred = jax.tree.map(np.asarray, jitted(variables, dev["vd_pose"], dev["vd_shape"]))
         batch = dict(host, vox=np.asarray(dev["vox"]))
         acc.add(batch, pred)
+        meshes = "hand_verts" in pred  # else PoseNet only: its joints and corners
         if keep_predictions:
             joints = pred.get("hand_joints", pred.get("hand_joints_posenet"))
-            jm, vm = to_mm(joints, host["center"], host["cube"]), to_mm(pred["hand_verts"], host["center"], host["cube"])
+            jm = to_mm(joints, host["center"], host["cube"])
+            vm = to_mm(pred["hand_verts"], host["center"], host["cube"]) if meshes else [None] * len(jm)
             gm = to_mm(host["joints"], host["center"], host["cube"])
             for j, fid in enumerate(np.asarray(host["frame_id"]).reshape(-1)):
                 kept[int(fid)] = (jm[j], vm[j], gm[j])
         for j in range(len(host["center"])):
             if len(samples) >= picture_rows:
                 break
-            s = {"vd": np.asarray(dev["vd_pose"][j, ..., 0]), "hand_pred": pred["hand_verts"][j],
-                 "hand_gt": host["hand_verts"][j], "title": f"frame {int(host['frame_id'][j])}"}
-            if "obj_verts" in pred:
-                s.update(obj_pred=pred["obj_verts"][j], obj_gt=host["obj_verts"][j])
+            title = f"frame {int(host['frame_id'][j])}"
+            if not meshes:
+                s = {"hand_pred": pred["hand_joints_posenet"][j], "hand_gt": host["joints"][j],
+                     "obj_pred": pred["obj_corners"][j], "obj_gt": host["corners"][j],
+                     "title": title + ", PoseNet"}
+            elif "obj_verts" in pred:
+                s = {"hand_pred": pred["hand_verts"][j], "hand_gt": host["hand_verts"][j],
+                     "obj_pred": pred["obj_verts"][j], "obj_gt": host["obj_verts"][j], "title": title}
             else:
-                s.update(obj_pred=np.zeros((0, 3)), obj_gt=host["obj_verts"][j])
-            samples.append(s)
+                s = {"hand_pred": pred["hand_verts"][j], "hand_gt": host["hand_verts"][j],
+                     "obj_pred": np.zeros((0, 3)), "obj_gt": host["obj_verts"][j], "title": title}
+            samples.append({"vd": np.asarray(dev["vd_pose"][j, ..., 0]), **s})
     return acc, samples, kept
 
 
@@ -283,7 +301,15 @@ def run(config, workdir: str, settings: EvalSettings = EvalSettings(), step: int
 
     # the model as trained: its meshes come from the checkpoint, not from today's source / cache
     config, variables, assets, model = task_lib.restore_model(workdir, step, config)
-    predict = make_predict(model)
+    stage = trained_stage(variables)
+    if stage == "pose":
+        log.info("the checkpoint holds PoseNet only (a train.stages=pose run): its joints and "
+                 "corners are evaluated")
+        if settings.ho3d_submission:
+            raise ValueError(f"--ho3d-submission needs hand meshes, and the checkpoint in {workdir} "
+                             f"holds PoseNet only: train stage shape from it first "
+                             f"(--config.train.stages=shape --config.train.init_from={workdir})")
+    predict = make_predict(model, stage)
     src = sources.make_source(config.data.source, settings.split, **task_lib.source_kwargs(config, settings.split))
     check_meshes(assets, src, f"{config.data.source}:{settings.split}")
     dcfg, tcfg = task_lib.data_configs(config, settings.split, settings.batch_size, train=False)

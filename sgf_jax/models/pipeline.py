@@ -100,6 +100,12 @@ class HandObjectNet(nn.Module):
         out.update(self.sgf(f_v, logits, vd, train=train))
         return out
 
+    def infer_pose(self, vd_pose):
+        """PoseNet alone (a checkpoint of a train.stages=pose run), eval mode, cube frame:
+        'hand_joints_posenet' (B,21,3) and 'obj_corners' (B,8,3) decoded from the heatmaps."""
+        out = self({"vd_pose": vd_pose}, train=False, stage="pose")
+        return {"hand_joints_posenet": decode(out["hm_hand"]), "obj_corners": decode(out["hm_obj"])}
+
     def infer(self, vd_pose, vd_shape):
         """Eval-mode prediction, cube frame: 'hand_verts' (B,Vh,3) and 'obj_verts' (B,Vo,3) (refined
         when refinement is on), 'hand_joints' (B,21,3) from the mesh (when a regressor is given),

@@ -209,3 +209,30 @@ def test_entry_point_restarts_with_transparent_huge_pages_first(tmp_path, monkey
     with pytest.raises(SystemExit) as exit_:
         runpy.run_module("sgf_jax.evaluate", run_name="__main__")
     assert len(calls) == 1 and exit_.value.code == 2
+
+
+def test_a_posenet_only_run_is_evaluated_on_its_joints_and_corners(tmp_path, capsys):
+    """A train.stages=pose checkpoint (PoseNet's variables only): evaluate reports PoseNet's
+    joint and corner errors and draws them; export and an HO-3D submission say what is missing."""
+    from sgf_jax import export
+    from sgf_jax.evaluate import __main__ as evaluate_main
+    from sgf_jax.training import loop
+    from tests.conftest import spheres_config
+
+    work = tmp_path / "pose"
+    loop.train_and_evaluate(spheres_config("train.stages=pose", "train.pose_steps=1",
+                                           "eval.num_batches=0"), work)
+    assert evaluate_main.main(["--workdir", str(work), "--max-batches", "1"]) == 0
+    out = capsys.readouterr().out
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert sorted(k for k in summary if k.endswith("_cm")) == [
+        "hand_j_err_posenet_cm", "obj_corner_err_cm", "obj_corner_err_sym_cm"]
+    assert np.isfinite(summary["hand_j_err_posenet_cm"]) and summary["num_frames"] == 2
+    assert (work / "eval_val.png").stat().st_size > 10_000
+    assert export.main(["--workdir", str(work), "--out", str(tmp_path / "art")]) == 2
+    with pytest.raises(ValueError, match="--ho3d-submission needs hand meshes, and the checkpoint"):
+        runner.run(runner.resolve_config(str(work), None, []), str(work),
+                   runner.EvalSettings(split="val", ho3d_submission=str(tmp_path / "sub")))
+    assert "holds PoseNet only (a train.stages=pose run) and an artifact predicts meshes" in \
+        capsys.readouterr().err
+    assert not (tmp_path / "art").exists() and not (tmp_path / "sub").exists()
