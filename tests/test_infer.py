@@ -175,3 +175,25 @@ def test_frames_in_batches_match_one_at_a_time(model_dir, tmp_path, monkeypatch,
     assert infer.main(["--model", model_dir, "--depth", str(src), "--intrinsics", INTRINSICS,
                        "--out", str(tmp_path / "x"), "--batch-size", "0"]) == 2
     assert "--batch-size must be a positive integer" in capsys.readouterr().err
+
+
+def test_a_hand_only_model_writes_no_object_mesh(tmp_path):
+    """An artifact without object vertices (the hand_only ablation) still writes the hand, its
+    joints (the mesh's and PoseNet's) and the picture."""
+    infer_fn, variables, hf, of = tiny_model.make(8)
+
+    def hand_only(v, a, b):
+        out = dict(infer_fn(v, a, b))
+        out["hand_joints_posenet"] = out["hand_joints"] + 0.01
+        del out["obj_verts"]
+        return out
+
+    model = str(tmp_path / "model")
+    exporter.export_artifact(model, hand_only, variables, exporter.ArtifactSpec(8, 4, 200.0, hf, of))
+    np.save(tmp_path / "f.npy", synthetic_depth())
+    summary = predict.run(model, str(tmp_path / "f.npy"), INTRINSICS, str(tmp_path / "out"),
+                          progress=False)
+    assert len(summary["ok"]) == 1 and not summary["failed"], summary
+    assert sorted(os.listdir(tmp_path / "out" / "f")) == ["hand.ply", "joints.json", "preview.png"]
+    rec = json.load(open(tmp_path / "out" / "f" / "joints.json"))
+    assert len(rec["hand_joints_mm"]) == len(rec["hand_joints_posenet_mm"]) == 21

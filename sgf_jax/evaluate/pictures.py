@@ -31,10 +31,11 @@ def _equal_3d(ax, pts):
 
 
 def frame_preview(path: str, depth_mm: np.ndarray, K: np.ndarray, hand_verts: np.ndarray, hand_faces: np.ndarray,
-                  obj_verts: np.ndarray, obj_faces: np.ndarray, joints: np.ndarray | None = None,
-                  title: str = "", tight_layout: bool = False) -> None:
+                  obj_verts: np.ndarray | None, obj_faces: np.ndarray | None,
+                  joints: np.ndarray | None = None, title: str = "", tight_layout: bool = False) -> None:
     """Left: the depth image with projected hand (red) / object (blue) vertices and the joints;
-    right: a 3D view of both meshes (camera frame, mm; y and z flipped so up is up). The panels
+    right: a 3D view of both meshes (camera frame, mm; y and z flipped so up is up). obj_verts
+    None: the hand alone (a hand-only model). The panels
     sit at fixed positions; tight_layout=True fits them with matplotlib's tight layout instead,
     which draws the figure once more to measure it (1.47-1.48x slower: benchmarks/inference.py
     --preview; infer writes one picture per frame)."""
@@ -44,6 +45,8 @@ def frame_preview(path: str, depth_mm: np.ndarray, K: np.ndarray, hand_verts: np
     lo, hi = (np.percentile(valid, [1, 99]) if valid.size else (0, 1))
     ax.imshow(np.where(depth_mm > 0, depth_mm, np.nan), cmap="gray_r", vmin=lo, vmax=hi)
     for v, color in ((obj_verts, OBJ_COLOR), (hand_verts, HAND_COLOR)):
+        if v is None:
+            continue
         uv = camera.project(np.asarray(v, np.float64), np.asarray(K, np.float64))
         ax.scatter(uv[:, 0], uv[:, 1], s=0.5, c=color, alpha=0.6)
     if joints is not None:
@@ -55,8 +58,10 @@ def frame_preview(path: str, depth_mm: np.ndarray, K: np.ndarray, hand_verts: np
     ax.axis("off")
     ax3 = fig.add_subplot(1, 2, 2, projection="3d")
     flip = np.array([1.0, -1.0, -1.0])  # OpenCV -> a y-up view
-    h, o = np.asarray(hand_verts) * flip, np.asarray(obj_verts) * flip
-    _mesh_3d(ax3, o, obj_faces, OBJ_COLOR, 0.35)
+    h = np.asarray(hand_verts) * flip
+    o = np.zeros((0, 3)) if obj_verts is None else np.asarray(obj_verts) * flip
+    if obj_verts is not None:
+        _mesh_3d(ax3, o, obj_faces, OBJ_COLOR, 0.35)
     _mesh_3d(ax3, h, hand_faces, HAND_COLOR, 0.6)
     _equal_3d(ax3, np.concatenate([h, o]))
     ax3.view_init(elev=15, azim=-70)

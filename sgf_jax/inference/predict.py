@@ -103,12 +103,15 @@ def _model_batch(art: artifact_lib.Artifact, batch: list[_Frame]) -> list[dict]:
 
 
 def _write(art: artifact_lib.Artifact, frame: _Frame, K: np.ndarray, out: dict, settings: InferSettings) -> dict:
-    """A frame's outputs -> hand.ply, object.ply, joints.json (and preview.png); returns the record."""
+    """A frame's outputs -> hand.ply, object.ply (not for a hand-only model), joints.json (and
+    preview.png); returns the record."""
     path, out_dir = frame.path, frame.out_dir
-    hand, obj = _pick(out, HAND_KEYS, "hand vertices"), _pick(out, OBJ_KEYS, "object vertices")
+    hand = _pick(out, HAND_KEYS, "hand vertices")
+    obj = _pick(out, OBJ_KEYS, "object vertices") if any(k in out for k in OBJ_KEYS) else None
     os.makedirs(out_dir, exist_ok=True)
     trimesh.Trimesh(hand, art.hand_faces, process=False).export(os.path.join(out_dir, "hand.ply"))
-    trimesh.Trimesh(obj, art.obj_faces, process=False).export(os.path.join(out_dir, "object.ply"))
+    if obj is not None:
+        trimesh.Trimesh(obj, art.obj_faces, process=False).export(os.path.join(out_dir, "object.ply"))
     record = {
         "frame": os.path.abspath(path),
         "units": "mm, camera frame (OpenCV: x right, y down, z forward)",
@@ -116,13 +119,13 @@ def _write(art: artifact_lib.Artifact, frame: _Frame, K: np.ndarray, out: dict, 
         "cube_mm": art.cube_mm, "crop_points": frame.grids.num_points,
         "joint_order": list(CANONICAL_NAMES),
     }
-    for key in ("hand_joints", "pose_joints", "obj_corners"):
+    for key in ("hand_joints", "hand_joints_posenet", "obj_corners"):  # mesh joints, PoseNet's
         if key in out:
             record[f"{key}_mm"] = out[key][0].tolist()
     with open(os.path.join(out_dir, "joints.json"), "w") as f:
         json.dump(record, f, indent=1)
     if settings.preview:
-        joints = out.get("hand_joints", out.get("pose_joints"))
+        joints = out.get("hand_joints", out.get("hand_joints_posenet"))
         pictures.frame_preview(os.path.join(out_dir, "preview.png"), frame.depth, K, hand, art.hand_faces, obj,
                                art.obj_faces, None if joints is None else joints[0],
                                title=os.path.basename(path))
