@@ -35,10 +35,10 @@ def frame_preview(path: str, depth_mm: np.ndarray, K: np.ndarray, hand_verts: np
                   joints: np.ndarray | None = None, title: str = "", tight_layout: bool = False) -> None:
     """Left: the depth image with projected hand (red) / object (blue) vertices and the joints;
     right: a 3D view of both meshes (camera frame, mm; y and z flipped so up is up). obj_verts
-    None: the hand alone (a hand-only model). The panels
-    sit at fixed positions; tight_layout=True fits them with matplotlib's tight layout instead,
-    which draws the figure once more to measure it (1.47-1.48x slower: benchmarks/inference.py
-    --preview; infer writes one picture per frame)."""
+    None: the hand alone (a hand-only model). The panels sit at fixed positions;
+    tight_layout=True fits them with matplotlib's tight layout instead, which draws the figure
+    once more to measure it (1.47-1.48x slower: benchmarks/inference.py --preview; infer writes
+    one picture per frame)."""
     fig = plt.figure(figsize=(11, 5))
     ax = fig.add_subplot(1, 2, 1)
     valid = depth_mm[np.isfinite(depth_mm) & (depth_mm > 0)]
@@ -78,8 +78,9 @@ def prediction_grid(path: str, samples: list[dict], max_rows: int = 6) -> None:
     """Predictions vs ground truth, one row per sample, cube frame.
 
     samples: dicts with 'vd' (G, G, G) occupancy, 'hand_pred', 'hand_gt' (Vh, 3), 'obj_pred',
-    'obj_gt' (Vo, 3) (or joints and corners), optional 'title'. Columns: hand over the input's front view (x-y), object
-    over it, and a side view (z-y) of both; prediction red / blue, ground truth green.
+    'obj_gt' (Vo, 3) (or joints and corners), optional 'title'. Columns: hand over the input's
+    front view (x-y), object over it, and a side view (z-y) of both; prediction red / blue,
+    ground truth green.
     """
     rows = samples[:max_rows]
     if not rows:

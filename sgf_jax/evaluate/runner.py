@@ -25,12 +25,6 @@ from sgf_jax.io.files import write_text_atomic
 log = logging.getLogger("sgf_jax.evaluate")
 
 
-def trained_stage(variables) -> str:
-    """'shape' for a checkpoint with every network, 'pose' for one of a train.stages=pose run
-    (PoseNet's variables only)."""
-    return "shape" if "voxelnet" in variables["params"] else "pose"
-
-
 def make_predict(model, stage: str = "shape"):
     """predict(variables, vd_pose (B,G,G,G,1), vd_shape (B,g,g,g,1)) -> model.infer's dict (cube frame)
     + 'voxel_probs' (B,g,g,g,2) (hand, object) read from VoxelNet's output in the same pass;
@@ -301,7 +295,7 @@ def run(config, workdir: str, settings: EvalSettings = EvalSettings(), step: int
 
     # the model as trained: its meshes come from the checkpoint, not from today's source / cache
     config, variables, assets, model = task_lib.restore_model(workdir, step, config)
-    stage = trained_stage(variables)
+    stage = task_lib.trained_stage(variables)
     if stage == "pose":
         log.info("the checkpoint holds PoseNet only (a train.stages=pose run): its joints and "
                  "corners are evaluated")

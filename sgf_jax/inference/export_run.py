@@ -39,7 +39,7 @@ def run(config, workdir: str, out_dir: str, step: int | None = None, platforms=(
     from sgf_jax.training import task as task_lib
 
     config, variables, assets, model = task_lib.restore_model(workdir, step, config)
-    if "voxelnet" not in variables["params"]:
+    if task_lib.trained_stage(variables) == "pose":
         raise ValueError(f"the checkpoint in {workdir} holds PoseNet only (a train.stages=pose "
                          f"run) and an artifact predicts meshes: train stage shape from it first "
                          f"(--config.train.stages=shape --config.train.init_from={workdir})")

@@ -381,6 +381,12 @@ def build_task(config: ml_collections.ConfigDict) -> HandObjectTask:
     return HandObjectTask(config)
 
 
+def trained_stage(variables) -> str:
+    """'shape' for variables of every network, 'pose' for a train.stages=pose run's (PoseNet's
+    only: HandObjectTask.init builds no more)."""
+    return "shape" if "voxelnet" in variables["params"] else "pose"
+
+
 def restore_model(workdir, step: int | None = None, config: ml_collections.ConfigDict | None = None):
     """(config, variables, assets, model) of WORKDIR's latest good checkpoint (or ``step``): the
     model is rebuilt from the checkpoint's own meshes (model_assets saved with it), so it is the
