@@ -46,9 +46,10 @@ def main(argv: list[str] | None = None) -> int:
     workdir = flags.get("workdir") or default_workdir(config.config_spec or config_lib.DEFAULT_CONFIG)
     try:
         result = loop.train_and_evaluate(config, workdir)
-    except (config_lib.ConfigError, FileNotFoundError) as err:
-        # a setting that does not build (stages, sections), a missing dataset or MANO file:
-        # one line naming it, as for the flags above; other errors keep their traceback
+    except (config_lib.ConfigError, FileNotFoundError, loop.WorkdirInUseError) as err:
+        # a setting that does not build (stages, sections), a missing dataset or MANO file, a
+        # workdir another run trains in: one line naming it, as for the flags above; other
+        # errors keep their traceback
         print(f"error: {err}", file=sys.stderr)
         return 2
     except loop.NonFiniteLossError as err:

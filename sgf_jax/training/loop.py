@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import signal
 import time
 from pathlib import Path
@@ -43,6 +44,48 @@ def _closing(it):
         close = getattr(it, "close", None)
         if close is not None:
             close()
+
+
+class WorkdirInUseError(RuntimeError):
+    """Another live training process holds the workdir (the same run launched twice)."""
+
+
+@contextlib.contextmanager
+def _workdir_lock(workdir: Path, is_main: bool):
+    """An exclusive flock on WORKDIR/.lock, held by process 0 for the run, so a second run in
+    the same workdir stops before it touches the checkpoints (its CheckpointManager would delete
+    the first run's unfinished saves, and both would write the same steps). The kernel releases it
+    when the process ends, however it ends: a killed or preempted run leaves no stale lock. On a
+    filesystem without flock (some Lustre mounts) it warns and goes on unlocked."""
+    import fcntl
+    import socket
+
+    fd, ok, holder = None, True, "its process id and host were not recorded"
+    if is_main:
+        fd = os.open(workdir / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            ok, holder = False, os.pread(fd, 200, 0).decode(errors="replace").strip() or holder
+            os.close(fd)
+            fd = None
+        except OSError as err:  # ENOLCK / EOPNOTSUPP: no file locks on this filesystem
+            log.warning("%s: file locks unavailable (%s); nothing stops a second run in this "
+                        "workdir", workdir, err)
+        else:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
+    if jax.process_count() > 1:  # every process stops if process 0 found the workdir in use
+        from jax.experimental import multihost_utils
+        ok = bool(multihost_utils.broadcast_one_to_all(np.int32(ok)))
+    if not ok:
+        raise WorkdirInUseError(f"{workdir} is in use by another training run ({holder}): wait "
+                                f"for it to end, or train in another --workdir")
+    try:
+        yield
+    finally:
+        if fd is not None:
+            os.close(fd)  # releases the lock
 
 
 class _StopFlag:
@@ -134,7 +177,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
                        ) -> dict[str, Any]:
     """Train every stage of ``config.train.stages`` in ``workdir`` (resuming from its latest
     checkpoint if any), then validate. Returns the final metrics dict ('status' says how it ended:
-    'done' or 'preempted'). Raises NonFiniteLossError on a NaN/inf loss."""
+    'done' or 'preempted'). Raises NonFiniteLossError on a NaN/inf loss, WorkdirInUseError when
+    another run holds the workdir, and ConfigError / FileNotFoundError before writing anything."""
     workdir = Path(workdir)
     runtime.enable_compilation_cache(config.train.compilation_cache)
     jax.config.update("jax_default_prng_impl", config.prng_impl)
@@ -150,6 +194,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     optim_cfg = config_lib.view(optim.OptimConfig, config.optim)
     if is_main:
         workdir.mkdir(parents=True, exist_ok=True)
+    with _workdir_lock(workdir, is_main):  # before the Checkpointer clears unfinished saves
+        return _train(config, workdir, task, dur, sharding, local_bs, optim_cfg, is_main)
+
+
+def _train(config, workdir: Path, task, dur: config_lib.Durations, sharding, local_bs: int,
+           optim_cfg, is_main: bool) -> dict[str, Any]:
+    """train_and_evaluate after its checks, holding the workdir's lock."""
     writer = MetricsWriter(workdir, enabled=is_main)
     ckpt = checkpointing.Checkpointer(workdir, keep=config.train.keep_checkpoints,
                                       async_save=config.train.async_checkpoint)

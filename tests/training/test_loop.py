@@ -113,6 +113,28 @@ def test_validating_every_4_steps_leaves_the_training_bitwise_alone(reference, t
         config_lib.durations(tiny_config(**{"train.eval_every": -1}))
 
 
+def test_a_second_run_in_a_workdir_in_use_stops_before_touching_it(reference, tmp_path, capsys):
+    """While one run holds WORKDIR/.lock (here: this process, as a live run would), another
+    refuses, naming the holder, and leaves the checkpoints, an unfinished save included, alone;
+    once the holder is gone the same command resumes. The stand-in script is the second run."""
+    workdir = tmp_path / "busy"
+    shutil.copytree(reference, workdir)
+    unfinished = workdir / "checkpoints" / f"13{checkpointing.TMP_MARKER}-1"
+    unfinished.mkdir()  # the live run's save in progress: a second Checkpointer would delete it
+    listing = lambda: sorted(p.name for p in (workdir / "checkpoints").iterdir())
+    before = listing()
+    with loop._workdir_lock(workdir, True):
+        assert (workdir / ".lock").read_text().startswith(f"pid {os.getpid()} on ")
+        proc = _script(workdir, **{"train.shape_steps": 8})
+        out, _ = proc.communicate(timeout=120)
+        assert proc.returncode == 1, out
+        assert "is in use by another training run (pid" in out and listing() == before, out
+        with pytest.raises(loop.WorkdirInUseError, match="wait for it to end"):
+            _run(workdir, **{"train.shape_steps": 8})
+    assert listing() == before
+    assert _run(workdir, **{"train.shape_steps": 8})["step"] == 13
+
+
 def test_one_device_and_four_fake_devices_give_the_same_losses(reference, tmp_path):
     proc = _script(tmp_path / "four", devices=4, **{"train.stages": "pose", "train.pose_steps": 3})
     out, _ = proc.communicate(timeout=120)
