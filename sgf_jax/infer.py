@@ -1,7 +1,8 @@
 """Meshes from depth frames with an exported model (python -m sgf_jax.infer).
 
     python -m sgf_jax.infer --model ARTIFACT_DIR --depth FRAME|DIR|'GLOB' \
-        --intrinsics fx,fy,cx,cy [--depth-format auto|ho3d|mm16|npy] [--center x,y,z] --out OUTDIR
+        --intrinsics fx,fy,cx,cy|ho3d|dexycb [--depth-format auto|ho3d|mm16|npy] [--center x,y,z] \
+        --out OUTDIR
 
 Writes OUTDIR/<frame>/hand.ply, object.ply, joints.json (mm, OpenCV camera frame) and preview.png,
 plus OUTDIR/summary.json. Without --center the crop center is estimated from the depth (the
@@ -21,7 +22,10 @@ def main(argv=None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", required=True, help="artifact directory written by python -m sgf_jax.export")
     p.add_argument("--depth", required=True, help="a depth frame, a folder of frames, or a quoted glob")
-    p.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels")
+    p.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels for every frame, or 'ho3d' / 'dexycb': "
+                                        "each frame's own from the dataset's files beside it "
+                                        "(HO-3D SEQ/meta/NNNN.pkl camMat; DexYCB "
+                                        "ROOT/calibration/intrinsics/SERIAL_640x480.yml)")
     p.add_argument("--depth-format", default="auto", help="auto (default), ho3d, mm16 or npy (mm)")
     p.add_argument("--center", help="x,y,z crop center in mm, camera frame (default: estimated from depth)")
     p.add_argument("--size", help="WxH every frame must have (default: the first frame's size)")

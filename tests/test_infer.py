@@ -197,3 +197,49 @@ def test_a_hand_only_model_writes_no_object_mesh(tmp_path):
     assert sorted(os.listdir(tmp_path / "out" / "f")) == ["hand.ply", "joints.json", "preview.png"]
     rec = json.load(open(tmp_path / "out" / "f" / "joints.json"))
     assert len(rec["hand_joints_mm"]) == len(rec["hand_joints_posenet_mm"]) == 21
+
+
+def test_each_frame_reads_its_own_intrinsics_from_ho3d_or_dexycb_files(model_dir, tmp_path):
+    """--intrinsics ho3d / dexycb: every frame's K from the dataset's files beside it (recorded in
+    joints.json); a frame whose file is missing fails alone, naming the file."""
+    import pickle
+
+    depth = synthetic_depth()
+    cams = {"SEQA": (F, W / 2), "SEQB": (1.5 * F, W / 2 + 4)}  # (focal, cx) per sequence
+    for seq, (f, cx) in cams.items():
+        os.makedirs(tmp_path / "ho3d" / seq / "depth")
+        os.makedirs(tmp_path / "ho3d" / seq / "meta")
+        images.write_ho3d_depth(tmp_path / "ho3d" / seq / "depth" / "0000.png", depth)
+        with open(tmp_path / "ho3d" / seq / "meta" / "0000.pkl", "wb") as fh:
+            pickle.dump({"camMat": np.array([[f, 0, cx], [0, f, H / 2], [0, 0, 1]])}, fh, protocol=2)
+    images.write_ho3d_depth(tmp_path / "ho3d" / "SEQB" / "depth" / "0001.png", depth)  # no meta
+    summary = predict.run(model_dir, str(tmp_path / "ho3d" / "*" / "depth" / "*.png"), "ho3d",
+                          str(tmp_path / "out_ho3d"), progress=False)
+    assert [os.path.relpath(p, tmp_path / "ho3d") for p in summary["ok"]] == [
+        "SEQA/depth/0000.png", "SEQB/depth/0000.png"]
+    (bad, why), = summary["failed"].items()
+    assert bad.endswith("SEQB/depth/0001.png") and "meta/0001.pkl" in why
+    recs = [json.load(open(tmp_path / "out_ho3d" / name / "joints.json"))
+            for name in ("0000", "0000_2")]
+    assert [r["intrinsics_px"] for r in recs] == [[f, f, cx, H / 2] for f, cx in cams.values()]
+    assert abs(recs[0]["center_mm"][2] - recs[1]["center_mm"][2]) < 1.0  # same depths ...
+    assert recs[0]["center_mm"][0] != pytest.approx(recs[1]["center_mm"][0], abs=1.0)  # ... other rays
+
+    root = tmp_path / "dex"
+    for serial, f in (("111", F), ("222", 2 * F)):
+        os.makedirs(root / "subj" / "seq" / serial)
+        images.write_uint16_depth(root / "subj" / "seq" / serial / "aligned_depth_to_color_000000.png",
+                                  depth)
+        os.makedirs(root / "calibration" / "intrinsics", exist_ok=True)
+        (root / "calibration" / "intrinsics" / f"{serial}_640x480.yml").write_text(
+            f"color:\n  fx: {f}\n  fy: {f}\n  ppx: {W / 2}\n  ppy: {H / 2}\n")
+    os.makedirs(root / "subj" / "seq" / "333")
+    images.write_uint16_depth(root / "subj" / "seq" / "333" / "aligned_depth_to_color_000000.png", depth)
+    summary = predict.run(model_dir, str(root / "subj" / "seq" / "*" / "*.png"), "dexycb",
+                          str(tmp_path / "out_dex"), progress=False)
+    (bad, why), = summary["failed"].items()
+    assert len(summary["ok"]) == 2 and bad.endswith("333/aligned_depth_to_color_000000.png")
+    assert "333_640x480.yml not found" in why
+    fxs = sorted(json.load(open(tmp_path / "out_dex" / n / "joints.json"))["intrinsics_px"][0]
+                 for n in ("aligned_depth_to_color_000000", "aligned_depth_to_color_000000_2"))
+    assert fxs == [F, 2 * F]

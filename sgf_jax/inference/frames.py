@@ -6,9 +6,12 @@ Depth is returned in millimetres (0 = missing). Formats: 'ho3d' (3-channel PNG, 
 """
 from __future__ import annotations
 
+import functools
 import glob
 import os
-from typing import NamedTuple
+import pickle
+from pathlib import Path
+from typing import Callable, NamedTuple
 
 import numpy as np
 from scipy import ndimage
@@ -43,6 +46,64 @@ def intrinsics_matrix(text: str | None) -> np.ndarray:
     if fx <= 0 or fy <= 0:
         raise ValueError(f"--intrinsics: focal lengths must be > 0, got fx={fx}, fy={fy}")
     return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float32)
+
+
+PER_FRAME_INTRINSICS = ("ho3d", "dexycb")
+
+
+def intrinsics_source(text: str | None) -> Callable[[str], np.ndarray]:
+    """--intrinsics -> a function from a frame's path to its K (3, 3) float32.
+
+    'fx,fy,cx,cy': the same K for every frame. 'ho3d' / 'dexycb': each frame's own, read from the
+    dataset's files beside it (FrameInputError naming the file when they are missing or bad):
+    HO-3D's ``SEQ/meta/NNNN.pkl`` 'camMat' for ``SEQ/depth/NNNN.png``; DexYCB's
+    ``ROOT/calibration/intrinsics/SERIAL_640x480.yml`` (the color camera's: its
+    ``aligned_depth_to_color`` frames are registered to it) for
+    ``ROOT/SUBJECT/SEQUENCE/SERIAL/aligned_depth_to_color_NNNNNN.png``.
+    """
+    if text == "ho3d":
+        return _ho3d_intrinsics
+    if text == "dexycb":
+        return lambda path: _dexycb_intrinsics(*_dexycb_root_serial(path))
+    K = intrinsics_matrix(text)
+    return lambda path: K
+
+
+def _ho3d_intrinsics(path: str) -> np.ndarray:
+    from sgf_jax.io.pickles import load_meta_pickle
+
+    p = Path(path)
+    meta_path = p.parent.parent / "meta" / (p.stem + ".pkl")
+    if p.parent.name != "depth" or not meta_path.is_file():
+        raise FrameInputError(f"{path}: --intrinsics ho3d reads SEQ/meta/{p.stem}.pkl beside "
+                              f"SEQ/depth/{p.name}; {meta_path} is not there")
+    try:
+        meta = load_meta_pickle(meta_path)
+    except (pickle.UnpicklingError, EOFError, ValueError, OSError) as e:  # refused or corrupt
+        raise FrameInputError(f"{meta_path}: {e}") from None
+    K = np.asarray(meta.get("camMat") if isinstance(meta, dict) else None, np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise FrameInputError(f"{meta_path}: no usable 'camMat' (a 3 x 3 camera matrix with "
+                              f"positive focal lengths) for --intrinsics ho3d")
+    return K.astype(np.float32)
+
+
+def _dexycb_root_serial(path: str) -> tuple[str, str]:
+    p = Path(path).resolve()
+    if len(p.parents) < 4:
+        raise FrameInputError(f"{path}: --intrinsics dexycb expects ROOT/SUBJECT/SEQUENCE/SERIAL/"
+                              f"{p.name}")
+    return str(p.parents[3]), p.parent.name
+
+
+@functools.lru_cache(maxsize=64)
+def _dexycb_intrinsics(root: str, serial: str) -> np.ndarray:
+    from sgf_jax.data.dexycb import read_intrinsics
+
+    try:
+        return read_intrinsics(root, serial)
+    except (OSError, ValueError) as e:  # missing or malformed calibration file
+        raise FrameInputError(f"--intrinsics dexycb for camera {serial}: {e}") from None
 
 
 def expand_inputs(spec: str) -> list[str]:

@@ -66,6 +66,7 @@ class _Frame:
     """A frame read and cropped, waiting for its model call."""
     path: str
     depth: np.ndarray
+    K: np.ndarray  # (3, 3) its intrinsics
     center: frames.Center
     grids: frames.Grids
     out_dir: str
@@ -88,7 +89,7 @@ def _prepare(art: artifact_lib.Artifact, path: str, K: np.ndarray, settings: Inf
                                    settings.min_points)
     except frames.FrameInputError as e:
         raise frames.FrameInputError(f"{path}: {e}") from None
-    return _Frame(path, depth, center, grids, out_dir)
+    return _Frame(path, depth, K, center, grids, out_dir)
 
 
 def _model_batch(art: artifact_lib.Artifact, batch: list[_Frame]) -> list[dict]:
@@ -102,7 +103,7 @@ def _model_batch(art: artifact_lib.Artifact, batch: list[_Frame]) -> list[dict]:
     return [{k: v[i:i + 1] for k, v in out.items()} for i in range(n)]
 
 
-def _write(art: artifact_lib.Artifact, frame: _Frame, K: np.ndarray, out: dict, settings: InferSettings) -> dict:
+def _write(art: artifact_lib.Artifact, frame: _Frame, out: dict, settings: InferSettings) -> dict:
     """A frame's outputs -> hand.ply, object.ply (not for a hand-only model), joints.json (and
     preview.png); returns the record."""
     path, out_dir = frame.path, frame.out_dir
@@ -117,6 +118,8 @@ def _write(art: artifact_lib.Artifact, frame: _Frame, K: np.ndarray, out: dict, 
         "units": "mm, camera frame (OpenCV: x right, y down, z forward)",
         "center_mm": frame.center.xyz.tolist(), "center_source": frame.center.how,
         "cube_mm": art.cube_mm, "crop_points": frame.grids.num_points,
+        "intrinsics_px": [float(frame.K[0, 0]), float(frame.K[1, 1]), float(frame.K[0, 2]),
+                          float(frame.K[1, 2])],  # fx, fy, cx, cy
         "joint_order": list(CANONICAL_NAMES),
     }
     for key in ("hand_joints", "hand_joints_posenet", "obj_corners"):  # mesh joints, PoseNet's
@@ -126,7 +129,7 @@ def _write(art: artifact_lib.Artifact, frame: _Frame, K: np.ndarray, out: dict, 
         json.dump(record, f, indent=1)
     if settings.preview:
         joints = out.get("hand_joints", out.get("hand_joints_posenet"))
-        pictures.frame_preview(os.path.join(out_dir, "preview.png"), frame.depth, K, hand, art.hand_faces, obj,
+        pictures.frame_preview(os.path.join(out_dir, "preview.png"), frame.depth, frame.K, hand, art.hand_faces, obj,
                                art.obj_faces, None if joints is None else joints[0],
                                title=os.path.basename(path))
     return record
@@ -136,7 +139,8 @@ def run(model_dir: str, depth: str, intrinsics: str, out_dir: str, settings: Inf
         progress: bool = True) -> dict:
     """All frames of `depth` (file, folder or glob) -> OUT/<frame name>/{hand.ply, object.ply,
     joints.json, preview.png}. Returns {'ok': [paths], 'failed': {path: reason}, 'out_dir'}."""
-    K = frames.intrinsics_matrix(intrinsics)
+    intrinsics_of = frames.intrinsics_source(intrinsics)
+    per_frame = intrinsics in frames.PER_FRAME_INTRINSICS
     paths = frames.expand_inputs(depth)
     art = artifact_lib.load(model_dir)
     os.makedirs(out_dir, exist_ok=True)
@@ -159,7 +163,7 @@ def run(model_dir: str, depth: str, intrinsics: str, out_dir: str, settings: Inf
             return
         for frame, out in zip(batch, outs):
             try:
-                record = _write(art, frame, K, out, settings)
+                record = _write(art, frame, out, settings)
                 how = how or record["center_source"]
                 done[frame.path] = True
             except (ValueError, OSError) as e:
@@ -168,11 +172,12 @@ def run(model_dir: str, depth: str, intrinsics: str, out_dir: str, settings: Inf
     batch: list[_Frame] = []
     for path in tqdm(paths, desc="frames", unit="frame", disable=not progress or len(paths) < 2):
         try:
-            frame = _prepare(art, path, K, settings, expected_hw, _frame_dir(out_dir, path, used))
+            frame = _prepare(art, path, intrinsics_of(path), settings, expected_hw,
+                             _frame_dir(out_dir, path, used))
         except (ValueError, OSError) as e:  # FrameInputError and friends: report, go on
             fail(path, e)
             continue
-        if expected_hw is None:  # one set of intrinsics: every frame must have the first one's size
+        if expected_hw is None and not per_frame:  # one K: every frame has the first one's size
             expected_hw = frame.depth.shape
         batch.append(frame)
         if len(batch) == settings.batch_size:
