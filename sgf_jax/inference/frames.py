@@ -41,7 +41,8 @@ def parse_floats(text: str, n: int, flag: str) -> np.ndarray:
 def intrinsics_matrix(text: str | None) -> np.ndarray:
     """'fx,fy,cx,cy' (pixels) -> K (3, 3) float32."""
     if not text:
-        raise ValueError("--intrinsics fx,fy,cx,cy (pixels) is required: depth cannot be back-projected without it")
+        raise ValueError("--intrinsics fx,fy,cx,cy (pixels) is required: depth cannot be back-projected "
+                         "without it ('ho3d' / 'dexycb': each frame's own, from the dataset's files)")
     fx, fy, cx, cy = parse_floats(text, 4, "--intrinsics fx,fy,cx,cy")
     if fx <= 0 or fy <= 0:
         raise ValueError(f"--intrinsics: focal lengths must be > 0, got fx={fx}, fy={fy}")
