@@ -301,7 +301,6 @@ class Durations:
     stages: tuple[tuple[str, int], ...]
     log_every: int
     checkpoint_every: int
-    eval_batches: int
     eval_every: int = 0  # validate every N global steps during training too (0: at the end only)
 
     @property
@@ -352,5 +351,4 @@ def durations(config: ConfigDict) -> Durations:
         raise ConfigError(f"train.eval_every must be >= 0 (0: validate at the end only), got "
                           f"{eval_every}")
     eval_every = _steps(eval_every, steps_per_epoch, unit, "train.eval_every") if eval_every else 0
-    return Durations(tuple(stages), int(t.log_every), int(t.checkpoint_every),
-                     int(config.eval.num_batches), eval_every)
+    return Durations(tuple(stages), int(t.log_every), int(t.checkpoint_every), eval_every)
