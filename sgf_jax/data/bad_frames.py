@@ -14,13 +14,14 @@ import logging
 
 import numpy as np
 
+from sgf_jax.io.files import DataFileError
 from sgf_jax.io.images import ImageFormatError
 from sgf_jax.io.pickles import PickleFormatError, UnsafePickleError
 
 log = logging.getLogger(__name__)
 
 
-class BadFrameError(ValueError):
+class BadFrameError(DataFileError):
     """A frame whose labels or files cannot be used; `reason` is a short counter key."""
 
     def __init__(self, message: str, reason: str):

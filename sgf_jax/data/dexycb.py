@@ -30,6 +30,7 @@ import yaml
 
 from sgf_jax.data.bad_frames import BadFrameError, BadFrames
 from sgf_jax.data.ycb import YCB_CLASSES, YcbObjects, YcbSettings
+from sgf_jax.io.files import DataFileError
 
 SUBJECTS = ("20200709-subject-01", "20200813-subject-02", "20200820-subject-03",
             "20200903-subject-04", "20200908-subject-05", "20200918-subject-06",
@@ -67,16 +68,18 @@ def _read_yaml(path: str) -> dict:
     try:
         with open(path) as f:
             out = yaml.safe_load(f)
-    except yaml.YAMLError as e:
-        raise ValueError(f"{path}: not valid YAML ({e})") from e
+    except yaml.YAMLError as e:  # its own text spans lines and repeats the path: one line here
+        mark = getattr(e, "problem_mark", None)
+        where = f", line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise DataFileError(f"{path}: not valid YAML ({getattr(e, 'problem', None) or e}{where})") from e
     if not isinstance(out, dict):
-        raise ValueError(f"{path}: expected a mapping, got {type(out).__name__}")
+        raise DataFileError(f"{path}: expected a mapping, got {type(out).__name__}")
     return out
 
 
 def _need(d: dict, key: str, path: str):
     if key not in d:
-        raise ValueError(f"{path}: key {key!r} missing (has {sorted(d)})")
+        raise DataFileError(f"{path}: key {key!r} missing (has {sorted(d)})")
     return d[key]
 
 
@@ -93,7 +96,7 @@ def read_betas(root: str, calib: str) -> np.ndarray:
     path = os.path.join(root, "calibration", f"mano_{calib}", "mano.yml")
     betas = np.asarray(_need(_read_yaml(path), "betas", path), np.float32)
     if betas.shape != (10,):
-        raise ValueError(f"{path}: betas has shape {betas.shape}, expected (10,)")
+        raise DataFileError(f"{path}: betas has shape {betas.shape}, expected (10,)")
     return betas
 
 
@@ -137,7 +140,7 @@ class DexYcbSource:
                 meta = _read_yaml(mpath)
                 side = _need(meta, "mano_sides", mpath)[0]
                 if side not in ("right", "left"):
-                    raise ValueError(f"{mpath}: mano_sides[0] = {side!r}, expected 'right' or 'left'")
+                    raise DataFileError(f"{mpath}: mano_sides[0] = {side!r}, expected 'right' or 'left'")
                 n = int(_need(meta, "num_frames", mpath))
                 if side == "left" and s.left_hands == "skip":
                     self.excluded += n * len(self.serials)
@@ -145,7 +148,7 @@ class DexYcbSource:
                 ycb_ids = _need(meta, "ycb_ids", mpath)
                 grasp = int(_need(meta, "ycb_grasp_ind", mpath))
                 if not 0 <= grasp < len(ycb_ids) or ycb_ids[grasp] not in YCB_CLASSES:
-                    raise ValueError(f"{mpath}: ycb_grasp_ind {grasp} / ycb_ids {ycb_ids} name no YCB class")
+                    raise DataFileError(f"{mpath}: ycb_grasp_ind {grasp} / ycb_ids {ycb_ids} name no YCB class")
                 self.sequences.append({
                     "dir": os.path.join(sdir, seq), "side": side, "grasp": grasp,
                     "obj_id": int(ycb_ids[grasp]), "obj_name": YCB_CLASSES[int(ycb_ids[grasp])],

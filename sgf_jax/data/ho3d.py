@@ -34,6 +34,7 @@ from sgf_jax.geometry.camera import gl_to_cv
 from sgf_jax.geometry.rotations import axis_angle_to_matrix
 from sgf_jax.hands.joints import ho3d_to_canonical
 from sgf_jax.io.images import read_ho3d_depth
+from sgf_jax.io.files import DataFileError
 from sgf_jax.io.pickles import PickleFormatError, load_meta_pickle
 
 TRAIN_KEYS = {"handPose": (48,), "handBeta": (10,), "handTrans": (3,), "handJoints3D": (21, 3),
@@ -79,10 +80,10 @@ def read_list(path: str) -> list[tuple[str, str]]:
                 continue
             parts = line.split("/")
             if len(parts) != 2 or not all(parts):
-                raise ValueError(f"{path}:{i}: expected 'SEQ/NNNN', got {line!r}")
+                raise DataFileError(f"{path}:{i}: expected 'SEQ/NNNN', got {line!r}")
             out.append((parts[0], parts[1]))
     if not out:
-        raise ValueError(f"{path}: lists no frames")
+        raise DataFileError(f"{path}: lists no frames")
     return out
 
 

@@ -18,6 +18,8 @@ import struct
 
 import numpy as np
 
+from sgf_jax.io.files import DataFileError
+
 MAGIC = b"SGF1"
 FORMAT = "sgf_jax.crop.v1"
 
@@ -124,7 +126,7 @@ def read_meta(path):
                                 f"meta.json is written last, so its absence also means an unfinished run)")
     meta = json.loads(meta_file.read_text())
     if meta.get("format") != FORMAT:
-        raise ValueError(f"{meta_file}: format {meta.get('format')!r}, expected {FORMAT!r}")
+        raise DataFileError(f"{meta_file}: format {meta.get('format')!r}, expected {FORMAT!r}")
     with np.load(path / "faces.npz", allow_pickle=False) as f:
         faces = {k: f[k] for k in ("hand_faces", "obj_faces")}
     files = [path / name for name in meta["shards"]]
@@ -132,5 +134,5 @@ def read_meta(path):
     if missing:
         raise FileNotFoundError(f"{path}: shard files listed in meta.json are missing: {missing[:3]}")
     if not files:
-        raise ValueError(f"{path}: meta.json lists no shards (0 records)")
+        raise DataFileError(f"{path}: meta.json lists no shards (0 records)")
     return meta, faces, files

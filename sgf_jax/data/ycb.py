@@ -16,6 +16,8 @@ import tempfile
 
 import numpy as np
 
+from sgf_jax.io.files import DataFileError
+
 YCB_CLASSES = {
     1: "002_master_chef_can", 2: "003_cracker_box", 3: "004_sugar_box", 4: "005_tomato_soup_can",
     5: "006_mustard_bottle", 6: "007_tuna_fish_can", 7: "008_pudding_box", 8: "009_gelatin_box",
@@ -79,10 +81,10 @@ class YcbObjects:
         try:
             mesh = trimesh.load(path, force="mesh", process=False, skip_materials=True)
         except Exception as e:  # trimesh raises many types on bad files
-            raise ValueError(f"{path}: cannot read the mesh ({type(e).__name__}: {e})") from e
+            raise DataFileError(f"{path}: cannot read the mesh ({type(e).__name__}: {e})") from e
         verts, faces = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
         if len(verts) == 0 or len(faces) == 0:
-            raise ValueError(f"{path}: mesh has {len(verts)} vertices and {len(faces)} faces")
+            raise DataFileError(f"{path}: mesh has {len(verts)} vertices and {len(faces)} faces")
         return verts * 1000.0, faces
 
     def corners_rest(self, name: str) -> np.ndarray:

@@ -24,6 +24,7 @@ import numpy as np
 from sgf_jax.geometry._xp import array_namespace
 from sgf_jax.geometry.rotations import axis_angle_to_matrix
 from sgf_jax.hands.joints import MANO_PARENTS, mano16_to_canonical
+from sgf_jax.io.files import DataFileError
 from sgf_jax.io.pickles import load_mano_pickle, to_numpy
 
 ENV_VAR = "SGF_JAX_MANO_DIR"
@@ -116,10 +117,10 @@ def find_mano_file(side: str = "right", mano_dir: str | None = None) -> str:
 
 def _array(raw: dict, key: str, path: str) -> np.ndarray:
     if key not in raw:
-        raise ValueError(f"{path}: MANO key {key!r} missing (expected shape {_EXPECTED_SHAPES[key]})")
+        raise DataFileError(f"{path}: MANO key {key!r} missing (expected shape {_EXPECTED_SHAPES[key]})")
     arr = to_numpy(raw[key])
     if arr.shape != _EXPECTED_SHAPES[key]:
-        raise ValueError(f"{path}: MANO key {key!r} has shape {arr.shape}, expected {_EXPECTED_SHAPES[key]}")
+        raise DataFileError(f"{path}: MANO key {key!r} has shape {arr.shape}, expected {_EXPECTED_SHAPES[key]}")
     return arr
 
 
@@ -131,7 +132,7 @@ def load_mano_arrays(path: str) -> ManoArrays:
     parents = a["kintree_table"][0].astype(np.int64)
     parents[0] = -1  # the file stores 2**32 - 1 for the root
     if not np.array_equal(parents, MANO_PARENTS):
-        raise ValueError(f"{path}: MANO kintree_table parents {parents.tolist()} differ from the "
+        raise DataFileError(f"{path}: MANO kintree_table parents {parents.tolist()} differ from the "
                          f"MANO tree {MANO_PARENTS.tolist()}")
     f32 = lambda k: np.ascontiguousarray(a[k], np.float32)
     return ManoArrays(

@@ -1,9 +1,16 @@
-"""Whole-file writes that a killed process cannot leave half done."""
+"""Whole-file writes that a killed process cannot leave half done; the error a bad data file
+raises."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
+
+
+class DataFileError(ValueError):
+    """A data file (a depth image, a pickle, a list, a YAML, a mesh) is missing, unreadable,
+    corrupt or holds the wrong fields; the message names the file. Not a setting's fault, so
+    callers that report bad settings let it through as it is."""
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:

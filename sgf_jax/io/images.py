@@ -15,12 +15,14 @@ from typing import Sequence
 import numpy as np
 from PIL import Image
 
+from sgf_jax.io.files import DataFileError
+
 HO3D_DEPTH_SCALE = 0.00012498664727900177  # metres per unit of (R + 256 G), HO-3D official
 HO3D_DEPTH_STEP_MM = HO3D_DEPTH_SCALE * 1000.0  # quantisation step, about 0.125 mm
 HO3D_MAX_DEPTH_MM = 65535 * HO3D_DEPTH_STEP_MM
 
 
-class ImageFormatError(ValueError):
+class ImageFormatError(DataFileError):
     """An image file is missing, unreadable, or not the expected format / size."""
 
 

@@ -20,6 +20,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from sgf_jax.io.files import DataFileError
+
 try:  # NumPy 2 moved the private modules; pickles name the NumPy 1 paths.
     from numpy._core import multiarray as _multiarray
 except ImportError:  # pragma: no cover - NumPy 1
@@ -30,7 +32,7 @@ class UnsafePickleError(pickle.UnpicklingError):
     """A pickle named a class outside the allow-list."""
 
 
-class PickleFormatError(ValueError):
+class PickleFormatError(DataFileError):
     """A pickle file is missing, truncated or corrupt."""
 
 

@@ -27,6 +27,7 @@ import ml_collections
 import numpy as np
 
 from sgf_jax.config import ConfigError, view
+from sgf_jax.io.files import DataFileError
 
 log = logging.getLogger("sgf_jax.train")
 
@@ -184,6 +185,8 @@ class HandObjectTask:
                 for split, kind in ((d.train_split, "train"), (d.val_split, "val")))
             for split, train in ((d.train_split, True), (d.val_split, False)):
                 data_configs(config, split, d.batch_size, train)
+        except DataFileError:  # a corrupt list, YAML, pickle or mesh: its message names the file
+            raise
         except ValueError as err:
             raise ConfigError(f"{err} (the data settings: data.*)") from err
         for split, src, needed in ((d.train_split, self.train_source, True),

@@ -253,6 +253,32 @@ def test_the_command_refuses_a_bad_setting_before_training(tmp_path, capsys, mon
     assert not (tmp_path / "run").exists()
 
 
+def test_a_corrupt_dataset_file_is_named_and_no_setting_blamed(tmp_path, capsys, monkeypatch):
+    """A dataset file that does not parse (HO-3D's train.txt, a DexYCB calibration YAML) stops the
+    command before any file is written, in one line naming the file, and does not send the user to
+    the data settings as a bad setting would."""
+    from sgf_jax import train
+
+    def past_the_checks(*_):
+        raise AssertionError("the corrupt file was not refused")
+    monkeypatch.setattr(loop, "write_text_atomic", past_the_checks)
+    ho3d, dexycb = tmp_path / "ho3d", tmp_path / "dexycb"
+    ho3d.mkdir()
+    (ho3d / "train.txt").write_text("ABF10/0000\nABF10 0001\n")
+    calib = dexycb / "calibration" / "intrinsics"
+    calib.mkdir(parents=True)
+    (calib / "836212060125_640x480.yml").write_text("color: [fx: 1\n")
+    for config, root, message in [
+            ("configs/ho3d_v3.py", ho3d, f"{ho3d / 'train.txt'}:2: expected 'SEQ/NNNN', got 'ABF10 0001'"),
+            ("configs/dexycb_s1.py", dexycb, f"{calib / '836212060125_640x480.yml'}: not valid YAML")]:
+        argv = [f"--config={config}", f"--workdir={tmp_path / 'run'}", f"--config.data.root={root}"]
+        assert train.main(argv) == 2
+        err = capsys.readouterr().err
+        assert f"error: {message}" in err and "Traceback" not in err, err
+        assert "data settings" not in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "run").exists()
+
+
 class _OtherHead(StandInTask):
     """The stand-in with a head layer of another width (as another model setting would give)."""
 
