@@ -1,6 +1,7 @@
 """Exported artifact: equal to the in-process function, any batch size, standalone loader, refusals."""
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -347,5 +348,6 @@ def test_a_config_that_changes_the_model_is_refused_in_one_line(spheres_run, tmp
     assert evaluate_main.main(["--workdir", str(run_dir), "--max-batches", "1", *other]) == 2
     err = capsys.readouterr().err
     assert err.count(f"error: the checkpoint in {run_dir} does not fit this config's model") == 2
-    assert "Traceback" not in err and "but the existing parameter it received has shape" in err
+    assert "Traceback" not in err  # flax's reason follows, naming the parameter (worded
+    assert re.search(r'[Ff]or parameter "\w+" in "/sgf/', err), err  # otherwise before flax 0.11)
     assert not (tmp_path / "art").exists() and not list(run_dir.glob("eval_*"))

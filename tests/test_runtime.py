@@ -21,9 +21,15 @@ def _flags_after_import(tmp_path, **env):
 
 
 def test_flag_added_after_a_cached_probe(tmp_path):
-    assert _flags_after_import(tmp_path) == " ".join(runtime.CPU_FLAGS)  # probes this jaxlib
+    flags = _flags_after_import(tmp_path)  # probes this jaxlib
     cache = json.loads((tmp_path / "xla_cpu_flags.json").read_text())
-    assert list(cache.values()) == [True]
+    assert len(cache) == 1
+    if list(cache.values())[0]:
+        assert flags == " ".join(runtime.CPU_FLAGS)
+    else:  # XLA:CPU's YNNPACK fusions, and the flag, came after jaxlib 0.6; 0.10 has them
+        import jaxlib
+        assert tuple(map(int, jaxlib.__version__.split(".")[:2])) < (0, 10), jaxlib.__version__
+        assert flags == ""
     # a cached "unsupported" answer is obeyed: nothing is added, no probe runs
     (tmp_path / "xla_cpu_flags.json").write_text(json.dumps({k: False for k in cache}))
     assert _flags_after_import(tmp_path) == ""
