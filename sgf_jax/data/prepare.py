@@ -91,7 +91,7 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
         info = dict(meta or {}, cube_mm=cfg.cube_mm, center=cfg.center, min_points=cfg.min_points,
                     skipped=skipped, skip_reasons=reasons, nan_frames=nan_frames, num_frames_read=n,
                     hand_model_name=getattr(source, "hand_model_name", "unknown"))
-        writer.close(info, source.hand_faces, source.obj_faces)
+        writer.close(info, source.hand_faces, source.obj_faces, sources.source_hand(source))
     close_grain_iterator(it)
     return shards.read_meta(out_dir)[0]
 

@@ -99,14 +99,22 @@ class ShardWriter:
             self._writer.close()
             self._writer = None
 
-    def close(self, meta: dict, hand_faces, obj_faces) -> None:
-        """Finish the last shard, write faces.npz and meta.json (written last: marks completion)."""
+    def close(self, meta: dict, hand_faces, obj_faces, hand=None) -> None:
+        """Finish the last shard, write faces.npz and meta.json (written last: marks completion).
+        ``hand``: the source's hand model (template_verts, joint_regressor, tip_vertex_ids), kept in
+        faces.npz so the network is built from the shards alone (no MANO file, the dataset's
+        fingertip vertices)."""
         self._close_writer()
         used = -(-self.count // self.per_shard) if self.count else 0
         for name in self.names[used:]:  # fewer records than planned (skipped frames)
             (self.out / name).unlink(missing_ok=True)
-        np.savez(self.out / "faces.npz", hand_faces=np.asarray(hand_faces, np.int32),
-                 obj_faces=np.asarray(obj_faces, np.int32))
+        arrays = {"hand_faces": np.asarray(hand_faces, np.int32),
+                  "obj_faces": np.asarray(obj_faces, np.int32)}
+        if hand is not None:
+            arrays.update(hand_template=np.asarray(hand.template_verts, np.float32),
+                          hand_joint_regressor=np.asarray(hand.joint_regressor, np.float32),
+                          hand_tip_ids=np.asarray(hand.tip_vertex_ids, np.int32))
+        np.savez(self.out / "faces.npz", **arrays)
         meta = dict(meta, format=FORMAT, num_records=self.count, shards=self.names[:used])
         (self.out / "meta.json").write_text(json.dumps(meta, indent=2))
 
@@ -118,7 +126,8 @@ class ShardWriter:
 
 
 def read_meta(path):
-    """-> (meta dict, faces {'hand_faces', 'obj_faces'}, [shard paths]); clear errors if incomplete."""
+    """-> (meta dict, faces {'hand_faces', 'obj_faces'[, 'hand_template', 'hand_joint_regressor',
+    'hand_tip_ids']}, [shard paths]); clear errors if incomplete."""
     path = pathlib.Path(path)
     meta_file = path / "meta.json"
     if not meta_file.exists():
@@ -128,7 +137,7 @@ def read_meta(path):
     if meta.get("format") != FORMAT:
         raise DataFileError(f"{meta_file}: format {meta.get('format')!r}, expected {FORMAT!r}")
     with np.load(path / "faces.npz", allow_pickle=False) as f:
-        faces = {k: f[k] for k in ("hand_faces", "obj_faces")}
+        faces = {k: f[k] for k in f.files}
     files = [path / name for name in meta["shards"]]
     missing = [str(f) for f in files if not f.exists()]
     if missing:

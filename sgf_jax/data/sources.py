@@ -16,7 +16,7 @@ from __future__ import annotations
 import importlib
 import json
 import pathlib
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -141,11 +141,27 @@ class SynthSource:
         return self.frames[index]
 
 
+class StoredHand(NamedTuple):
+    """The arrays of the hand model shards were made from, as prepare stored them: what the
+    network is built from (sgf_jax.training.task.model_assets), without the model's files."""
+    template_verts: np.ndarray  # (V, 3) float32 mm, the rest pose at shape 0
+    joint_regressor: np.ndarray  # (16, V) float32
+    tip_vertex_ids: np.ndarray  # (5,) int32, thumb..little
+
+
+def source_hand(source):
+    """The hand model of a source's frames (template_verts, joint_regressor, tip_vertex_ids), or
+    None (the spheres stand-in; shards written before prepare stored it)."""
+    return (getattr(source, "hand", None) or getattr(source, "mano", None)
+            or getattr(getattr(source, "frames", None), "hand", None))
+
+
 class ShardSource:
     """Crop records read back from ArrayRecord shards written by `python -m sgf_jax.data.prepare`.
 
     `path`: the shard directory (holding meta.json, faces.npz and *.array_record files).
-    `meta` gives the crop settings the shards were made with (cube_mm, center, source, split).
+    `meta` gives the crop settings the shards were made with (cube_mm, center, source, split);
+    `hand` the source's hand model arrays (a StoredHand) where prepare stored them.
     """
     kind = "crop"
 
@@ -158,6 +174,8 @@ class ShardSource:
             raise ValueError(f"ShardSource: {self.path} holds split {self.meta.get('split')!r}, "
                              f"asked for {split!r}")
         self.hand_faces, self.obj_faces = faces["hand_faces"], faces["obj_faces"]
+        self.hand = (StoredHand(faces["hand_template"], faces["hand_joint_regressor"],
+                                faces["hand_tip_ids"]) if "hand_template" in faces else None)
         self.hand_model_name = self.meta.get("hand_model_name", "unknown")
         self.cube_mm = float(self.meta["cube_mm"])
         self.object_names = _object_names(str(self.meta.get("source", "")))

@@ -191,6 +191,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     if task is None:
         from sgf_jax.training.task import build_task  # the real models, imported lazily
         task = build_task(config)
+    val_frames = len(getattr(task, "val_source", ()))  # validation is one pass over the split
+    if config.eval.num_batches > 0 and 0 < val_frames < config.eval.batch_size:
+        raise config_lib.ConfigError(
+            f"split {config.data.val_split!r}: {val_frames} frames, fewer than one validation "
+            f"batch (eval.batch_size={config.eval.batch_size}; or eval.num_batches=0)")
     optim_cfg = config_lib.view(optim.OptimConfig, config.optim)
     if is_main:
         workdir.mkdir(parents=True, exist_ok=True)
@@ -373,10 +378,15 @@ def validate(config, task, state: TrainState, sharding, stage: str, workdir: Pat
     per_example: dict[str, list[np.ndarray]] = {}
     val_batches = []
     first_pred = None
-    for _ in range(config.eval.num_batches):
+    for _ in range(config.eval.num_batches):  # at most one pass over the split
         try:
             local = next(val_iter)
         except StopIteration:
+            local = None
+        if jax.process_count() > 1:  # skipped frames can end one process's pass sooner: stop together
+            if not np.all(multihost_utils.process_allgather(np.int32(local is not None))):
+                break
+        if local is None:
             break
         val_batches.append(local)
         batch = sharding.global_batch(local)
@@ -391,6 +401,10 @@ def validate(config, task, state: TrainState, sharding, stage: str, workdir: Pat
                 multihost_utils.process_allgather(v, tiled=True)))
     if hasattr(val_iter, "close"):
         val_iter.close()
+    if not val_batches:
+        log.warning("validation after %d steps: the split %r gave no batch (every frame skipped?)",
+                    step, config.data.val_split)
+        return {}
     results = {k: float(np.mean(np.concatenate(v))) for k, v in per_example.items()}
     n = int(sum(len(a) for a in per_example[next(iter(per_example))])) if per_example else 0
     if ("baseline", stage) not in cache:  # the same numbers every time: computed once

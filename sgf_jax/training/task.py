@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 from pathlib import Path
 
 import jax
@@ -57,7 +58,10 @@ def model_config(config: ml_collections.ConfigDict):
 
 
 def source_kwargs(config: ml_collections.ConfigDict, split: str) -> dict:
-    """Constructor arguments of the configured data source for ``split``."""
+    """Constructor arguments of the configured data source for ``split`` (a split name:
+    data.train_split, data.val_split, an evaluation split). For data.source=shards, data.root is
+    the folder holding one shard folder per split, as ``python -m sgf_jax.data.prepare --split S
+    --out ROOT/S`` writes them."""
     d = config.data
     if d.source == "synth":
         from sgf_jax.data import synth
@@ -71,10 +75,10 @@ def source_kwargs(config: ml_collections.ConfigDict, split: str) -> dict:
                   "object_rotation": d.object_rotation}
         return {"synth_config": cfg_cls(**{k: v for k, v in wanted.items() if k in fields})}
     if d.source == "spheres":
-        return {"num_frames": d.num_train if split == "train" else d.num_val,
+        return {"num_frames": d.num_train if split == d.train_split else d.num_val,
                 "width": d.image_width, "height": d.image_height}
     if d.source == "shards":
-        return {"path": d.root}
+        return {"path": _shard_folder(d.root, split)}
     kwargs = {"root": d.root}
     if d.mano_path:
         kwargs["mano_path"] = d.mano_path
@@ -92,15 +96,30 @@ def source_kwargs(config: ml_collections.ConfigDict, split: str) -> dict:
     return kwargs
 
 
+def _shard_folder(root: str, split: str) -> str:
+    """ROOT/SPLIT, the shards of one split; errors say what data.root is for shards."""
+    what = ("for data.source=shards it is the folder holding one shard folder per split, "
+            "ROOT/SPLIT as `python -m sgf_jax.data.prepare --split SPLIT --out ROOT/SPLIT` writes")
+    if not root:
+        raise FileNotFoundError(f"shards: no root folder given (--config.data.root=DIR; {what})")
+    folder = os.path.join(root, split)
+    if not os.path.isdir(folder) and os.path.isfile(os.path.join(root, "meta.json")):
+        raise ConfigError(f"data.root={root} holds the shards of one split, not a folder per split "
+                          f"({what}; split {split!r} wanted)")
+    return folder
+
+
 def data_configs(config, split: str, batch: int, train: bool, workers: int | None = None):
     """(DataConfig, TransformConfig) of one split; ``batch`` is the global batch; ``workers``
-    grain worker processes (default data.workers)."""
+    grain worker processes (default data.workers). Training repeats the split forever, shuffled
+    and augmented; otherwise one pass in order (validation never counts a frame twice)."""
     from sgf_jax.data.pipeline import DataConfig
     from sgf_jax.data.transforms import TransformConfig
 
     d = config.data
     dcfg = DataConfig(source=d.source, split=split, source_kwargs=source_kwargs(config, split),
-                      batch_size=batch, shuffle=train, seed=config.seed, num_epochs=None,
+                      batch_size=batch, shuffle=train, seed=config.seed,
+                      num_epochs=None if train else 1,
                       num_workers=d.workers if workers is None else workers, drop_remainder=True)
     tcfg = TransformConfig(pose_grid=d.pose_grid, shape_grid=d.shape_grid, cube_mm=d.cube_mm,
                            augment=train and d.augment, on_empty=d.on_empty)
@@ -122,8 +141,8 @@ def _templates(source, hand_model: str):
     name = getattr(source, "hand_model_name", hand_model)
     if name in ("procedural", "mano") or name.startswith("mano"):
         from sgf_jax.hands import get_hand_model
-        hand = (getattr(source, "hand", None) or getattr(source, "mano", None)
-                or getattr(getattr(source, "frames", None), "hand", None) or get_hand_model(name))
+        from sgf_jax.data.sources import source_hand
+        hand = source_hand(source) or get_hand_model(name)
         tips = np.asarray(hand.tip_vertex_ids)
         regressor = joint_regressor_21(hand.joint_regressor, tips)
         return hand.template_verts, hand_faces, obj_template, obj_faces, regressor, tips
@@ -181,8 +200,8 @@ class HandObjectTask:
         d = config.data
         try:  # the data settings: the sources and transforms check their own (messages name them)
             self.train_source, self.val_source = (
-                sources.make_source(d.source, split, **source_kwargs(config, kind))
-                for split, kind in ((d.train_split, "train"), (d.val_split, "val")))
+                sources.make_source(d.source, split, **source_kwargs(config, split))
+                for split in (d.train_split, d.val_split))
             for split, train in ((d.train_split, True), (d.val_split, False)):
                 data_configs(config, split, d.batch_size, train)
         except DataFileError:  # a corrupt list, YAML, pickle or mesh: its message names the file

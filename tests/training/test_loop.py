@@ -232,6 +232,7 @@ def test_a_config_that_does_not_build_leaves_the_runs_config_json(reference, tmp
     ("data.source=synth data.image_width=-5", "SynthConfig: image -5 x 120 pixels"),
     ("data.source=synth data.object_rotation=fix", "SynthConfig.object_rotation: 'fix'"),
     ("data.source=synth data.num_train=0", "data source 'synth', split 'train': no frames"),
+    ("data.num_val=3", "split 'val': 3 frames, fewer than one validation batch (eval.batch_size=8"),
 ])
 def test_the_command_refuses_a_bad_setting_before_training(tmp_path, capsys, monkeypatch, override,
                                                            message):

@@ -102,3 +102,43 @@ def test_the_validation_chamfer_is_evaluates_object_chamfer():
              "obj_id": np.zeros(3, int)}, {"obj_verts": pred})
     np.testing.assert_allclose(np.asarray(task_lib._chamfer(pred, gt)).mean() * 100.0 / 10.0,
                                acc.summary()["obj_chamfer_cm"], rtol=1e-5)
+
+
+def test_a_run_trains_and_validates_on_prepared_shards(tmp_path):
+    """`data.source=shards` with data.root = the folder `prepare --out ROOT/SPLIT` fills: the task
+    reads ROOT/train and ROOT/val, builds the network from the hand model the shards carry (the
+    synthetic source's, to the bit: no hand-model file is opened), trains, and validates on one
+    pass of the 2 validation frames although 3 batches are asked for. A root that is one split's
+    folder, or none, is refused in words that say what data.root is for shards."""
+    import numpy as np
+    from sgf_jax.data import prepare
+    from sgf_jax.data.sources import make_source
+    from sgf_jax.training import loop
+
+    from tests.conftest import spheres_config
+
+    root = tmp_path / "shards"
+    synth_config = spheres_config("data.source=synth", "data.image_width=160",
+                                  "data.image_height=120")
+    for split, num in (("train", 4), ("val", 2)):
+        source = make_source("synth", split, **task_lib.source_kwargs(synth_config, split))
+        prepare.prepare(source, root / split, num=num, progress=False,
+                        meta={"source": "synth", "split": split})
+    config = spheres_config("data.source=shards", f"data.root={root}", "train.stages=pose",
+                            "train.pose_steps=1", "eval.num_batches=3")
+    task = task_lib.build_task(config)
+    synth = task_lib.build_task(synth_config)
+    assert sorted(task.model_assets) == sorted(synth.model_assets)  # joint regressor, tips too
+    for k, v in synth.model_assets.items():
+        np.testing.assert_array_equal(task.model_assets[k], v, err_msg=k)
+
+    result = loop.train_and_evaluate(config, tmp_path / "run", task=task)
+    assert result["status"] == "done" and result["num_examples"] == 2  # not 3 batches of 2
+    assert result["posenet_j_err_mm"] > 0
+
+    for bad, error, message in [
+            (root / "train", config_lib.ConfigError, "holds the shards of one split, not a folder "
+                                                     "per split"),
+            ("", FileNotFoundError, "shards: no root folder given")]:
+        with pytest.raises(error, match=message):
+            task_lib.build_task(spheres_config("data.source=shards", f"data.root={bad}"))
