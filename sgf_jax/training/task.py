@@ -103,10 +103,16 @@ def _shard_folder(root: str, split: str) -> str:
     if not root:
         raise FileNotFoundError(f"shards: no root folder given (--config.data.root=DIR; {what})")
     folder = os.path.join(root, split)
-    if not os.path.isdir(folder) and os.path.isfile(os.path.join(root, "meta.json")):
+    if os.path.isdir(folder):
+        return folder
+    if os.path.isfile(os.path.join(root, "meta.json")):
         raise ConfigError(f"data.root={root} holds the shards of one split, not a folder per split "
                           f"({what}; split {split!r} wanted)")
-    return folder
+    have = sorted(n for n in (os.listdir(root) if os.path.isdir(root) else ())
+                  if os.path.isfile(os.path.join(root, n, "meta.json")))
+    raise FileNotFoundError(f"shards: no folder {folder} for split {split!r}; {root} holds shards "
+                            f"of {have} (prepare --split {split} --out {folder}, or name the "
+                            f"splits there with data.train_split / data.val_split)")
 
 
 def data_configs(config, split: str, batch: int, train: bool, workers: int | None = None):

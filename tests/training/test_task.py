@@ -104,12 +104,13 @@ def test_the_validation_chamfer_is_evaluates_object_chamfer():
                                acc.summary()["obj_chamfer_cm"], rtol=1e-5)
 
 
-def test_a_run_trains_and_validates_on_prepared_shards(tmp_path):
+def test_a_run_trains_and_validates_on_prepared_shards(tmp_path, monkeypatch):
     """`data.source=shards` with data.root = the folder `prepare --out ROOT/SPLIT` fills: the task
     reads ROOT/train and ROOT/val, builds the network from the hand model the shards carry (the
     synthetic source's, to the bit: no hand-model file is opened), trains, and validates on one
     pass of the 2 validation frames although 3 batches are asked for. A root that is one split's
-    folder, or none, is refused in words that say what data.root is for shards."""
+    folder, none, or one without a folder for a split is refused in words that say what data.root
+    is for shards."""
     import numpy as np
     from sgf_jax.data import prepare
     from sgf_jax.data.sources import make_source
@@ -126,8 +127,14 @@ def test_a_run_trains_and_validates_on_prepared_shards(tmp_path):
                         meta={"source": "synth", "split": split})
     config = spheres_config("data.source=shards", f"data.root={root}", "train.stages=pose",
                             "train.pose_steps=1", "eval.num_batches=3")
-    task = task_lib.build_task(config)
     synth = task_lib.build_task(synth_config)
+    with monkeypatch.context() as m:
+        import sgf_jax.hands
+
+        def no_hand_model(*args, **kwargs):
+            raise AssertionError("the shards' hand model was built again")
+        m.setattr(sgf_jax.hands, "get_hand_model", no_hand_model)
+        task = task_lib.build_task(config)
     assert sorted(task.model_assets) == sorted(synth.model_assets)  # joint regressor, tips too
     for k, v in synth.model_assets.items():
         np.testing.assert_array_equal(task.model_assets[k], v, err_msg=k)
@@ -137,8 +144,10 @@ def test_a_run_trains_and_validates_on_prepared_shards(tmp_path):
     assert result["posenet_j_err_mm"] > 0
 
     for bad, error, message in [
-            (root / "train", config_lib.ConfigError, "holds the shards of one split, not a folder "
-                                                     "per split"),
-            ("", FileNotFoundError, "shards: no root folder given")]:
+            (f"data.root={root / 'train'}", config_lib.ConfigError,
+             "holds the shards of one split, not a folder per split"),
+            ("data.root=", FileNotFoundError, "shards: no root folder given"),
+            (f"data.root={root} data.val_split=valid", FileNotFoundError,
+             r"no folder .*valid for split 'valid'; .* holds shards of \['train', 'val'\]")]:
         with pytest.raises(error, match=message):
-            task_lib.build_task(spheres_config("data.source=shards", f"data.root={bad}"))
+            task_lib.build_task(spheres_config("data.source=shards", *bad.split()))
