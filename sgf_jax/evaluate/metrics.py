@@ -8,6 +8,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
+from scipy.integrate import trapezoid  # numpy's own is numpy >= 2 only
 from scipy.spatial import cKDTree
 
 
@@ -63,7 +64,7 @@ def pck_auc(errors: np.ndarray, val_min: float, val_max: float, steps: int,
         raise ValueError(f"errors must be (frames, keypoints), got shape {errors.shape}")
     valid = np.ones(errors.shape, bool) if valid is None else np.asarray(valid, bool)
     t = np.linspace(val_min, val_max, steps)
-    norm = np.trapezoid(np.ones_like(t), t)
+    norm = trapezoid(np.ones_like(t), t)
     means, medians, aucs, curves = [], [], [], []
     for k in range(errors.shape[1]):
         e = errors[valid[:, k], k]
@@ -73,7 +74,7 @@ def pck_auc(errors: np.ndarray, val_min: float, val_max: float, steps: int,
         means.append(e.mean())
         medians.append(np.median(e))
         curves.append(pck)
-        aucs.append(np.trapezoid(pck, t) / norm)
+        aucs.append(trapezoid(pck, t) / norm)
     if not means:
         raise ValueError("no valid keypoints to score")
     return PCKResult(float(np.mean(means)), float(np.mean(medians)), float(np.mean(aucs)),
