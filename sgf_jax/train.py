@@ -23,7 +23,7 @@ def default_workdir(spec: str) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     from sgf_jax import config as config_lib
-    from sgf_jax.io import DataFileError
+    from sgf_jax.io import DataFileError, UnsafePickleError
     from sgf_jax.training import loop, sharding
 
     argv = sys.argv[1:] if argv is None else argv
@@ -47,11 +47,11 @@ def main(argv: list[str] | None = None) -> int:
     workdir = flags.get("workdir") or default_workdir(config.config_spec or config_lib.DEFAULT_CONFIG)
     try:
         result = loop.train_and_evaluate(config, workdir)
-    except (config_lib.ConfigError, FileNotFoundError, DataFileError,
+    except (config_lib.ConfigError, FileNotFoundError, DataFileError, UnsafePickleError,
             loop.WorkdirInUseError) as err:
-        # a setting that does not build (stages, sections), a missing or corrupt dataset or MANO
-        # file, a workdir another run trains in: one line naming it, as for the flags above; other
-        # errors keep their traceback
+        # a setting that does not build (stages, sections), a missing, corrupt or refused dataset
+        # or MANO file, a workdir another run trains in: one line naming it, as for the flags
+        # above; other errors keep their traceback
         print(f"error: {err}", file=sys.stderr)
         return 2
     except loop.NonFiniteLossError as err:

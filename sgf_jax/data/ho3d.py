@@ -33,8 +33,8 @@ from sgf_jax.data.ycb import YCB_CLASSES, YcbObjects, YcbSettings, object_id
 from sgf_jax.geometry.camera import gl_to_cv
 from sgf_jax.geometry.rotations import axis_angle_to_matrix
 from sgf_jax.hands.joints import ho3d_to_canonical
-from sgf_jax.io.images import read_ho3d_depth
 from sgf_jax.io.files import DataFileError
+from sgf_jax.io.images import read_ho3d_depth
 from sgf_jax.io.pickles import PickleFormatError, load_meta_pickle
 
 TRAIN_KEYS = {"handPose": (48,), "handBeta": (10,), "handTrans": (3,), "handJoints3D": (21, 3),

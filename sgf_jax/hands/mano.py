@@ -132,8 +132,8 @@ def load_mano_arrays(path: str) -> ManoArrays:
     parents = a["kintree_table"][0].astype(np.int64)
     parents[0] = -1  # the file stores 2**32 - 1 for the root
     if not np.array_equal(parents, MANO_PARENTS):
-        raise DataFileError(f"{path}: MANO kintree_table parents {parents.tolist()} differ from the "
-                         f"MANO tree {MANO_PARENTS.tolist()}")
+        raise DataFileError(f"{path}: MANO kintree_table parents {parents.tolist()} differ from "
+                            f"the MANO tree {MANO_PARENTS.tolist()}")
     f32 = lambda k: np.ascontiguousarray(a[k], np.float32)
     return ManoArrays(
         v_template=f32("v_template"), shapedirs=f32("shapedirs"), posedirs=f32("posedirs"),

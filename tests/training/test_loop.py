@@ -255,10 +255,14 @@ def test_the_command_refuses_a_bad_setting_before_training(tmp_path, capsys, mon
 
 
 def test_a_corrupt_dataset_file_is_named_and_no_setting_blamed(tmp_path, capsys, monkeypatch):
-    """A dataset file that does not parse (HO-3D's train.txt, a DexYCB calibration YAML) stops the
-    command before any file is written, in one line naming the file, and does not send the user to
-    the data settings as a bad setting would."""
+    """A dataset file that does not parse (HO-3D's train.txt, a DexYCB calibration YAML) or a
+    pickle the allow-list refuses stops the command before any file is written, in one line naming
+    the file, and does not send the user to the data settings as a bad setting would."""
+    import os
+    import pickle
+
     from sgf_jax import train
+    from sgf_jax.data import fixtures
 
     def past_the_checks(*_):
         raise AssertionError("the corrupt file was not refused")
@@ -269,7 +273,16 @@ def test_a_corrupt_dataset_file_is_named_and_no_setting_blamed(tmp_path, capsys,
     calib = dexycb / "calibration" / "intrinsics"
     calib.mkdir(parents=True)
     (calib / "836212060125_640x480.yml").write_text("color: [fx: 1\n")
+    tampered = tmp_path / "tampered"
+    (tampered / "train" / "ABF10" / "meta").mkdir(parents=True)
+    (tampered / "train.txt").write_text("ABF10/0000\n")
+    (tmp_path / "YCB_Video_Models" / "models").mkdir(parents=True)  # beside the root: HO-3D's
+    meta = tampered / "train" / "ABF10" / "meta" / "0000.pkl"
+    meta.write_bytes(pickle.dumps({"objName": os.getcwd}))  # names a function: refused
+    monkeypatch.setenv("SGF_JAX_MANO_DIR", str(tmp_path / "mano"))
+    fixtures.write_fake_mano(str(tmp_path / "mano"))
     for config, root, message in [
+            ("configs/ho3d_v3.py", tampered, f"{meta}: "),
             ("configs/ho3d_v3.py", ho3d, f"{ho3d / 'train.txt'}:2: expected 'SEQ/NNNN', got 'ABF10 0001'"),
             ("configs/dexycb_s1.py", dexycb, f"{calib / '836212060125_640x480.yml'}: not valid YAML")]:
         argv = [f"--config={config}", f"--workdir={tmp_path / 'run'}", f"--config.data.root={root}"]
