@@ -146,8 +146,8 @@ def _templates(source, hand_model: str):
     obj_template, _ = icosphere(level)
     name = getattr(source, "hand_model_name", hand_model)
     if name in ("procedural", "mano") or name.startswith("mano"):
-        from sgf_jax.hands import get_hand_model
         from sgf_jax.data.sources import source_hand
+        from sgf_jax.hands import get_hand_model
         hand = source_hand(source) or get_hand_model(name)
         tips = np.asarray(hand.tip_vertex_ids)
         regressor = joint_regressor_21(hand.joint_regressor, tips)
