@@ -3,7 +3,11 @@
     python -m sgf_jax.data.show --source synth --index 0 --out /tmp/frame.png [--split train]
         [--grid 88] [--augment] [--seed 0] [--arg width=320 ...]
 
-Panels: the depth image with the projected joints, corners and mesh vertices and the crop window;
+    python -m sgf_jax.data.show --source shards --arg path=/tmp/shards/val --split val --index 0 \
+        --out /tmp/record.png     # a prepared shard's crop record
+
+Panels: the depth image with the projected joints, corners and mesh vertices and the crop window
+(for a shard's crop record, which keeps no depth image: its points in the cube frame);
 V_D max projections along z, y and x with the hand / object surface-voxel targets outlined, the
 ground-truth joints and the heatmap peaks (from the separable factors); the meshes in 3-D.
 """
@@ -20,7 +24,7 @@ import numpy as np  # noqa: E402
 
 from sgf_jax.data import sources  # noqa: E402
 from sgf_jax.data.prepare import _source_kwargs  # noqa: E402
-from sgf_jax.data.transforms import Transform, TransformConfig  # noqa: E402
+from sgf_jax.data.transforms import QUANT, Transform, TransformConfig  # noqa: E402
 from sgf_jax.geometry import camera, voxels  # noqa: E402
 
 BONES = [(0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (0, 9), (9, 10), (10, 11),
@@ -38,8 +42,26 @@ def _skeleton(ax, pts, color, lw=1.0):
             ax.plot([pts[a, 0], pts[b, 0]], [pts[a, 1], pts[b, 1]], color=color, lw=lw)
 
 
+def _crop_panel(fig, ax, crop: dict, example: dict):
+    """A shard's crop record (no depth image kept): its points in the cube frame, x-y, by z."""
+    p = crop["points_q"].astype(np.float32) / QUANT
+    sc = ax.scatter(p[:, 0], p[:, 1], s=0.5, c=p[:, 2], cmap="viridis")
+    fig.colorbar(sc, ax=ax, fraction=0.03, label="z (cube units)")
+    for key, color in (("hand_verts", "orange"), ("obj_verts", "cyan")):
+        ax.scatter(crop[key][:, 0], crop[key][:, 1], s=0.3, c=color, alpha=0.3)
+    _skeleton(ax, crop["joints"], "red")
+    ax.scatter(crop["joints"][:, 0], crop["joints"][:, 1], s=8, c="red", label="joints")
+    ax.scatter(crop["corners"][:, 0], crop["corners"][:, 1], s=12, c="white", marker="s",
+               edgecolors="k", label="corners")
+    ax.set_xlim(-1, 1), ax.set_ylim(1, -1), ax.set_aspect("equal")
+    ax.set_title(f"crop record: {len(p)} points (cube frame x-y), frame "
+                 f"{int(example['frame_id'])}, obj {int(example['obj_id'])}")
+    ax.legend(loc="lower right", fontsize=7)
+
+
 def draw(frame: dict, example: dict, cfg: TransformConfig, hand_faces, obj_faces, title: str = ""):
-    """-> a matplotlib Figure with the six panels."""
+    """-> a matplotlib Figure with the six panels; ``frame`` a source's frame, or a shard's crop
+    record (the first panel then shows its points instead of a depth image)."""
     G, g = cfg.pose_grid, cfg.g
     vd = voxels.unpack_bits(example["vd_pose"], G)
     vh = voxels.unpack_bits(example["vox_hand"], g)
@@ -47,6 +69,18 @@ def draw(frame: dict, example: dict, cfg: TransformConfig, hand_faces, obj_faces
     fig = plt.figure(figsize=(18, 10))
 
     ax = fig.add_subplot(2, 3, 1)
+    if "depth" in frame:
+        _depth_panel(fig, ax, frame, example)
+    else:
+        _crop_panel(fig, ax, frame, example)
+    _voxel_panels(fig, example, vd, vh, vo, G, g)
+    _mesh_panel(fig, example, vd, G, hand_faces, obj_faces)
+    _text_panel(fig, example, cfg, vd, vh, vo, G, g, title)
+    fig.tight_layout()
+    return fig
+
+
+def _depth_panel(fig, ax, frame: dict, example: dict):
     depth = np.where(np.isfinite(frame["depth"]) & (frame["depth"] > 0), frame["depth"], np.nan)
     im = ax.imshow(depth, cmap="viridis")
     fig.colorbar(im, ax=ax, fraction=0.03, label="depth mm")
@@ -67,6 +101,8 @@ def draw(frame: dict, example: dict, cfg: TransformConfig, hand_faces, obj_faces
                  f"obj {int(example['obj_id'])}")
     ax.legend(loc="lower right", fontsize=7)
 
+
+def _voxel_panels(fig, example, vd, vh, vo, G, g):
     joints_g = voxels.to_grid(example["joints"], G)
     corners_g = voxels.to_grid(example["corners"], G)
     peaks_h = heatmap_peaks(example["hm_hand_factors"], g) * (G / g)
@@ -91,6 +127,8 @@ def draw(frame: dict, example: dict, cfg: TransformConfig, hand_faces, obj_faces
         if i == 0:
             ax.legend(loc="lower right", fontsize=7)
 
+
+def _mesh_panel(fig, example, vd, G, hand_faces, obj_faces):
     ax = fig.add_subplot(2, 3, 5, projection="3d")
     hv, ov = example["hand_verts"], example["obj_verts"]
     ax.plot_trisurf(ov[:, 0], ov[:, 1], ov[:, 2], triangles=obj_faces, color="deepskyblue", alpha=0.4, lw=0)
@@ -107,6 +145,8 @@ def draw(frame: dict, example: dict, cfg: TransformConfig, hand_faces, obj_faces
     ax.view_init(elev=-70, azim=-90)  # looking roughly along +z (camera view), y down
     ax.set_title("GT meshes + V_D points (cube frame)")
 
+
+def _text_panel(fig, example, cfg, vd, vh, vo, G, g, title):
     ax = fig.add_subplot(2, 3, 6)
     ax.axis("off")
     jm = np.abs(voxels.to_grid(example["joints"], g) - heatmap_peaks(example["hm_hand_factors"], g)).max()
@@ -117,8 +157,6 @@ def draw(frame: dict, example: dict, cfg: TransformConfig, hand_faces, obj_faces
              f"max |joint - heatmap peak| = {jm:.2f} cells of {g} (<= 0.5 expected)",
              f"NaN depth pixels treated as missing: {int(example.get('_nan_pixels', 0))}"]
     ax.text(0, 1, "\n".join(lines), va="top", family="monospace", fontsize=10)
-    fig.tight_layout()
-    return fig
 
 
 def main(argv=None) -> int:
@@ -137,15 +175,18 @@ def main(argv=None) -> int:
         src = sources.make_source(args.source, args.split, **_source_kwargs(args.arg))
     except (ValueError, FileNotFoundError) as e:  # unknown source or split, missing folder
         raise SystemExit(f"error: {e}") from None
-    if src.kind != "frame":
-        raise SystemExit(f"--source {args.source}: show needs a frame source (depth image), got kind={src.kind!r}")
     if not 0 <= args.index < len(src):
         raise SystemExit(f"--index {args.index}: expected 0..{len(src) - 1}")
-    cfg = TransformConfig(pose_grid=args.grid, cube_mm=args.cube_mm, augment=args.augment)
+    cube_mm = args.cube_mm
+    if src.kind == "crop" and cube_mm != src.cube_mm:  # fixed when the shards were prepared
+        print(f"--cube-mm {cube_mm:g}: the shards were cropped at {src.cube_mm:g} mm; using that")
+        cube_mm = src.cube_mm
+    cfg = TransformConfig(pose_grid=args.grid, cube_mm=cube_mm, augment=args.augment)
     frame = src[args.index]
     if "_skipped" in frame:
         raise SystemExit(f"frame {args.index} was skipped by the source: {frame.get('_reason')}")
-    example = Transform(cfg, src.hand_faces, src.obj_faces)(frame, np.random.default_rng(args.seed))
+    example = Transform(cfg, src.hand_faces, src.obj_faces, src.kind)(
+        frame, np.random.default_rng(args.seed))
     fig = draw(frame, example, cfg, src.hand_faces, src.obj_faces,
                title=f"{args.source}/{args.split}[{args.index}]")
     fig.savefig(args.out, dpi=80)

@@ -27,6 +27,28 @@ def test_show_cli_writes_png(tmp_path):
     assert img.shape[0] > 400 and img.shape[1] > 800 and img.std() > 1  # a drawn figure, not blank
 
 
+def test_show_draws_a_shards_crop_record(tmp_path, capsys):
+    """A prepared shard keeps crop records, not depth images: the first panel shows the record's
+    points; the cube is the one the shards were cropped at, whatever --cube-mm says."""
+    from sgf_jax.data.sources import ShardSource
+
+    src = SpheresSource("train", num_frames=2, width=64, height=48)
+    shard = tmp_path / "train"
+    prepare.prepare(src, shard, cfg=TransformConfig(cube_mm=250.0, min_points=8), progress=False,
+                    meta={"split": "train"})
+    out = tmp_path / "record.png"
+    assert show.main(["--source", "shards", "--arg", f"path={shard}", "--index", "1",
+                      "--grid", "16", "--out", str(out)]) == 0
+    assert "the shards were cropped at 250 mm; using that" in capsys.readouterr().out
+    from PIL import Image
+    assert np.asarray(Image.open(out)).std() > 1
+    records = ShardSource("train", path=str(shard))
+    cfg = TransformConfig(pose_grid=16, cube_mm=250.0)
+    example = Transform(cfg, records.hand_faces, records.obj_faces, "crop")(records[1])
+    fig = show.draw(records[1], example, cfg, records.hand_faces, records.obj_faces)
+    assert fig.axes[0].get_title().startswith(f"crop record: {len(records[1]['points_q'])} points")
+
+
 def test_show_and_prepare_name_a_bad_source_or_folder_in_one_line(tmp_path):
     cases = [(["--source", "nope"], "error: data source 'nope': unknown; known: ["),
              (["--source", "ho3d_v3"], "error: HO-3D: no root folder given"),
