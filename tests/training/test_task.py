@@ -113,21 +113,20 @@ def test_a_run_trains_and_validates_on_prepared_shards(tmp_path, monkeypatch):
     is for shards."""
     import numpy as np
     from sgf_jax.data import prepare
-    from sgf_jax.data.sources import make_source
+    from sgf_jax.data.sources import SynthSource
+    from sgf_jax.data.synth import SynthConfig
     from sgf_jax.training import loop
 
     from tests.conftest import spheres_config
 
     root = tmp_path / "shards"
-    synth_config = spheres_config("data.source=synth", "data.image_width=160",
-                                  "data.image_height=120")
-    for split, num in (("train", 4), ("val", 2)):
-        source = make_source("synth", split, **task_lib.source_kwargs(synth_config, split))
-        prepare.prepare(source, root / split, num=num, progress=False,
+    frames = SynthConfig(width=160, height=120, sphere_level=2, sphere_method="project")
+    for split, num in (("train", 4), ("val", 2)):  # object spheres projected: no registration
+        prepare.prepare(SynthSource(split, frames), root / split, num=num, progress=False,
                         meta={"source": "synth", "split": split})
+    want = task_lib.model_assets(SynthSource("train", frames), "procedural")
     config = spheres_config("data.source=shards", f"data.root={root}", "train.stages=pose",
                             "train.pose_steps=1", "eval.num_batches=3")
-    synth = task_lib.build_task(synth_config)
     with monkeypatch.context() as m:
         import sgf_jax.hands
 
@@ -135,8 +134,8 @@ def test_a_run_trains_and_validates_on_prepared_shards(tmp_path, monkeypatch):
             raise AssertionError("the shards' hand model was built again")
         m.setattr(sgf_jax.hands, "get_hand_model", no_hand_model)
         task = task_lib.build_task(config)
-    assert sorted(task.model_assets) == sorted(synth.model_assets)  # joint regressor, tips too
-    for k, v in synth.model_assets.items():
+    assert sorted(task.model_assets) == sorted(want)  # the joint regressor and tips too
+    for k, v in want.items():
         np.testing.assert_array_equal(task.model_assets[k], v, err_msg=k)
 
     result = loop.train_and_evaluate(config, tmp_path / "run", task=task)
