@@ -106,8 +106,8 @@ def test_the_validation_chamfer_is_evaluates_object_chamfer():
 
 def test_a_run_trains_and_validates_on_prepared_shards(tmp_path, monkeypatch):
     """`data.source=shards` with data.root = the folder `prepare --out ROOT/SPLIT` fills: the task
-    reads ROOT/train and ROOT/val, builds the network from the hand model the shards carry (the
-    synthetic source's, to the bit: no hand-model file is opened), trains, and validates on one
+    reads ROOT/train and ROOT/val, builds the network from the hand model arrays the shards carry (the
+    synthetic source's, to the bit, with no hand model built again), trains, and validates on one
     pass of the 2 validation frames although 3 batches are asked for. A root that is one split's
     folder, none, or one without a folder for a split is refused in words that say what data.root
     is for shards."""
