@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import logging
 import pathlib
 from typing import Callable, NamedTuple
 
@@ -22,6 +23,8 @@ import numpy as np
 
 from sgf_jax.geometry import icosphere
 from sgf_jax.data import shards
+
+log = logging.getLogger(__name__)
 
 
 def _object_names(source_name: str) -> dict[int, str] | None:
@@ -177,6 +180,10 @@ class ShardSource:
         self.hand = (StoredHand(faces["hand_template"], faces["hand_joint_regressor"],
                                 faces["hand_tip_ids"]) if "hand_template" in faces else None)
         self.hand_model_name = self.meta.get("hand_model_name", "unknown")
+        if self.hand is None and self.hand_model_name.startswith("mano"):
+            log.warning("%s: written before prepare stored the hand model's arrays; the network "
+                        "is built from MANO's file with its default fingertip vertices, which may "
+                        "not be this dataset's (run prepare again to keep them)", self.path)
         self.cube_mm = float(self.meta["cube_mm"])
         self.object_names = _object_names(str(self.meta.get("source", "")))
         import grain.python as grain

@@ -82,6 +82,23 @@ def test_shard_source_errors(tmp_path, shard_dir):
         ShardSource("test", path=str(shard_dir[0]))
 
 
+def test_shards_without_the_hand_arrays_warn_for_mano(tmp_path, shard_dir, caplog):
+    """Shards of a MANO dataset written before prepare kept the hand model's arrays: the network
+    would take MANO's default fingertip vertices, so ShardSource says so; the spheres' stand-in
+    hand has no joints to get wrong, so its shards do not."""
+    import shutil
+    old = tmp_path / "old"
+    shutil.copytree(shard_dir[0], old)
+    with caplog.at_level("WARNING", logger="sgf_jax"):
+        assert ShardSource("train", path=str(old)).hand is None
+    assert "prepare stored" not in caplog.text
+    meta = json.loads((old / "meta.json").read_text())
+    (old / "meta.json").write_text(json.dumps(dict(meta, hand_model_name="mano")))
+    with caplog.at_level("WARNING", logger="sgf_jax"):
+        ShardSource("train", path=str(old))
+    assert f"{old}: written before prepare stored the hand model's arrays" in caplog.text
+
+
 def test_prepare_cli(tmp_path):
     out = tmp_path / "cli"
     rc = prepare.main(["--source", "spheres", "--split", "val", "--num", "3", "--out", str(out),
