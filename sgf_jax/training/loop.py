@@ -406,7 +406,7 @@ def validate(config, task, state: TrainState, sharding, stage: str, workdir: Pat
                     step, config.data.val_split)
         return {}
     results = {k: float(np.mean(np.concatenate(v))) for k, v in per_example.items()}
-    n = int(sum(len(a) for a in per_example[next(iter(per_example))])) if per_example else 0
+    n = sum(len(a) for a in next(iter(per_example.values())))  # batches came: every key has some
     if ("baseline", stage) not in cache:  # the same numbers every time: computed once
         cache["baseline", stage] = task.baseline(val_batches, stage)  # this process's examples
     baseline = cache["baseline", stage]
