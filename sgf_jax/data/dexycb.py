@@ -110,8 +110,8 @@ class DexYcbSource:
     def __init__(self, split: str = "train", root: str | None = None, **kwargs):
         if not root:  # None or the configs' '' default
             raise FileNotFoundError("DexYCB: no root folder given (--config.data.root=DIR; for "
-                                    "data.show / data.prepare --arg root=DIR): the folder holding "
-                                    "the subjects and calibration/")
+                                    "data.show, data.prepare --source: --arg root=DIR): the "
+                                    "folder holding the subjects and calibration/")
         from sgf_jax.hands.mano import mano_source_kwargs
         self.settings = s = DexYcbSettings(root=root, **mano_source_kwargs(kwargs))
         split = SPLIT_ALIASES.get(split, split)

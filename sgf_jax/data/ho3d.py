@@ -122,8 +122,8 @@ class Ho3dSource:
     def __init__(self, split: str = "train", root: str | None = None, **kwargs):
         if not root:  # None or the configs' '' default
             raise FileNotFoundError("HO-3D: no root folder given (--config.data.root=DIR; for "
-                                    "data.show / data.prepare --arg root=DIR): the folder holding "
-                                    "train/, evaluation/ and train.txt")
+                                    "data.show, data.prepare --source: --arg root=DIR): the "
+                                    "folder holding train/, evaluation/ and train.txt")
         from sgf_jax.hands.mano import mano_source_kwargs
         self.settings = s = Ho3dSettings(root=root, **mano_source_kwargs(kwargs))
         split = SPLIT_ALIASES.get(split, split)

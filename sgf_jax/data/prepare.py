@@ -1,7 +1,15 @@
 """Write ArrayRecord shards of crop records: `python -m sgf_jax.data.prepare`.
 
+    python -m sgf_jax.data.prepare --split train --out ROOT/train [--num 10000] \\
+        [--config configs/FILE.py[:variant]] [--config.KEY=VALUE ...] [--num-workers 2]
     python -m sgf_jax.data.prepare --source synth --split train --num 10000 --out /tmp/shards/train \\
         [--cube-mm 200] [--num-workers 2] [--records-per-shard 1000] [--arg width=320 ...]
+
+The first form writes the shards of a training config's data (default: the default run's,
+configs/synth.py:tiny): its source, the source's settings (image size, object sphere level, dataset
+settings) and data.cube_mm, so that `python -m sgf_jax.train --config SAME
+--config.data.source=shards --config.data.root=ROOT` trains on the frames the config would read.
+The second names a source and its constructor arguments directly.
 
 What is stored: the output of the augmentation-independent first stage of the transform chain
 (`transforms.crop_frame`: the points inside the cube as int16 cube-frame coordinates plus the
@@ -10,7 +18,9 @@ on the points and the meshes, so finished (voxelised) examples could not be augm
 would repeat the back-projection and carry 640 x 480 depth images (1.2 MB) instead of ~100 KB.
 The grids are not fixed at prepare time: the same shards serve the tiny (32/16) and paper (88/44)
 configs. Only cube_mm and the reference-point rule are baked in (recorded in meta.json and checked
-by the loader).
+by the loader). Frames whose crop holds fewer than --min-points points are skipped (counted in
+meta.json), raise, or are kept flagged (`--on-empty keep`, for evaluation shards: the loader then
+applies the reading config's data.on_empty to them, so training still skips them by default).
 """
 from __future__ import annotations
 
@@ -21,6 +31,7 @@ import sys
 import grain.python as grain
 from tqdm import tqdm
 
+from sgf_jax import config as config_lib
 from sgf_jax.data import shards, sources
 from sgf_jax.data.pipeline import close_grain_iterator
 from sgf_jax.data.transforms import EmptyCropError, TransformConfig, crop_frame, skip_marker
@@ -64,8 +75,8 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
             progress: bool = True) -> dict:
     """Crop the first `num` frames of `source` into shards under `out_dir`; -> the written meta.json dict.
 
-    Frames are written in index order; empty crops are skipped (counted in meta['skipped']) or raise,
-    by cfg.on_empty.
+    Frames are written in index order; empty crops are skipped (counted in meta['skipped']), raise,
+    or are written flagged `_few_points` (counted in meta['few_point_frames']), by cfg.on_empty.
     """
     if getattr(source, "kind", "frame") != "frame":
         raise ValueError(f"prepare: source {source!r} does not yield frames (kind={source.kind!r})")
@@ -76,7 +87,7 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
                                  num_epochs=1, seed=0)
     loader = grain.DataLoader(data_source=_Prefix(source, n), sampler=sampler, operations=[CropOp(cfg)],
                               worker_count=num_workers, shard_options=grain.NoSharding())
-    skipped, reasons, nan_frames = 0, [], 0
+    skipped, reasons, nan_frames, few = 0, [], 0, 0
     it = iter(loader)
     with shards.ShardWriter(out_dir, n, records_per_shard) as writer:
         bar = tqdm(it, total=n, desc=f"prepare {out_dir}", unit="frame", disable=not progress)
@@ -87,9 +98,11 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
                 bar.set_postfix(skipped=skipped)
                 continue
             nan_frames += int(record["_nan_pixels"]) > 0
+            few += int(record["_few_points"])
             writer.write(record)
         info = dict(meta or {}, cube_mm=cfg.cube_mm, center=cfg.center, min_points=cfg.min_points,
-                    skipped=skipped, skip_reasons=reasons, nan_frames=nan_frames, num_frames_read=n,
+                    on_empty=cfg.on_empty, skipped=skipped, skip_reasons=reasons,
+                    few_point_frames=few, nan_frames=nan_frames, num_frames_read=n,
                     hand_model_name=getattr(source, "hand_model_name", "unknown"))
         writer.close(info, source.hand_faces, source.obj_faces, sources.source_hand(source))
     close_grain_iterator(it)
@@ -98,19 +111,51 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
 
 def _parse_args(argv):
     p = argparse.ArgumentParser(prog="python -m sgf_jax.data.prepare", description=__doc__.split("\n")[0])
-    p.add_argument("--source", required=True, help=f"a frame source: {sorted(sources.SOURCES)} or a plugin")
+    p.add_argument("--config", default=None, metavar="FILE[:variant]",
+                   help="the shards of this training config's data (with --config.KEY=VALUE "
+                        f"overrides; the default without --source: {config_lib.DEFAULT_CONFIG})")
+    p.add_argument("--source", default=None, help=f"a frame source instead of a config: "
+                                                    f"{sorted(sources.SOURCES)} or a plugin")
     p.add_argument("--split", default="train")
     p.add_argument("--num", type=int, default=None, help="first N frames (default: all)")
     p.add_argument("--out", required=True, help="output directory (must not hold shards already)")
-    p.add_argument("--cube-mm", type=float, default=200.0)
+    p.add_argument("--cube-mm", type=float, default=None,
+                   help="with --source (default 200); a config gives data.cube_mm")
     p.add_argument("--center", default="auto", choices=["auto", "wrist_corners", "frame"])
     p.add_argument("--min-points", type=int, default=TransformConfig.min_points)
-    p.add_argument("--on-empty", default="skip", choices=["skip", "raise"])
+    p.add_argument("--on-empty", default="skip", choices=["skip", "raise", "keep"],
+                   help="a crop with fewer than --min-points points: skipped, an error, or kept "
+                        "flagged (evaluation shards: every frame; readers apply their data.on_empty)")
     p.add_argument("--num-workers", type=int, default=0)
     p.add_argument("--records-per-shard", type=int, default=1000)
     p.add_argument("--arg", action="append", default=[], metavar="KEY=VALUE",
-                   help="source constructor argument (Python literal or string), repeatable")
-    return p.parse_args(argv)
+                   help="with --source: a source constructor argument (Python literal or string), "
+                        "repeatable")
+    args, rest = p.parse_known_args(argv)
+    bad = [a for a in rest if not a.startswith("--config.")]
+    if bad:
+        p.error(f"unrecognized arguments: {' '.join(bad)}")
+    args.overrides = rest
+    if args.source is not None and (args.config is not None or rest):
+        p.error("--source names a source and its --arg settings; --config (and --config.KEY=VALUE) "
+                "take them from a training config: give one or the other")
+    if args.source is None and (args.arg or args.cube_mm is not None):
+        p.error("--arg and --cube-mm go with --source; with a config set --config.data.* "
+                "(e.g. --config.data.cube_mm=250)")
+    return args
+
+
+def config_source(config, split: str) -> tuple[str, dict, float]:
+    """(source name, constructor arguments, cube_mm) of a training config's ``split``: the frames
+    `python -m sgf_jax.train` with that config reads, so its shards train the same network."""
+    from sgf_jax.training import task
+
+    name = config.data.source
+    if name == "shards":
+        raise config_lib.ConfigError("data.source=shards: prepare reads a frame source (synth, "
+                                     "ho3d_v3, dexycb_s1, ...), not shards; set the config's "
+                                     "source, e.g. --config.data.source=synth")
+    return name, task.source_kwargs(config, split), float(config.data.cube_mm)
 
 
 def _source_kwargs(pairs):
@@ -128,19 +173,28 @@ def _source_kwargs(pairs):
 
 def main(argv=None) -> int:
     args = _parse_args(sys.argv[1:] if argv is None else argv)
-    kwargs = _source_kwargs(args.arg)
     try:
-        source = sources.make_source(args.source, args.split, **kwargs)
-    except (ValueError, FileNotFoundError) as e:  # unknown source or split, missing folder
+        if args.source is not None:
+            name, kwargs, cube_mm = args.source, _source_kwargs(args.arg), args.cube_mm or 200.0
+            described = {"source_kwargs": repr(kwargs)}
+        else:
+            spec = args.config or config_lib.DEFAULT_CONFIG
+            config = config_lib.apply_overrides(config_lib.load_config(spec), args.overrides)
+            name, kwargs, cube_mm = config_source(config, args.split)
+            described = {"config": spec, "config_overrides": list(args.overrides)}
+        source = sources.make_source(name, args.split, **kwargs)
+    except (ValueError, FileNotFoundError) as e:  # a bad config, source, split or folder
         raise SystemExit(f"error: {e}") from None
-    cfg = TransformConfig(cube_mm=args.cube_mm, center=args.center, min_points=args.min_points,
+    cfg = TransformConfig(cube_mm=cube_mm, center=args.center, min_points=args.min_points,
                           on_empty=args.on_empty)
     meta = prepare(source, args.out, args.num, cfg, num_workers=args.num_workers,
                    records_per_shard=args.records_per_shard,
-                   meta={"source": args.source, "split": args.split, "source_kwargs": repr(kwargs),
+                   meta={"source": name, "split": args.split, **described,
                          "source_repr": repr(source)})
+    kept = (f", {meta['few_point_frames']} kept with fewer than {args.min_points} points"
+            if meta.get("few_point_frames") else "")
     print(f"wrote {meta['num_records']} records in {len(meta['shards'])} shards to {args.out}; "
-          f"{meta['skipped']} frames skipped (too few points in the crop), "
+          f"{meta['skipped']} frames skipped (too few points in the crop){kept}, "
           f"{meta['nan_frames']} frames had NaN depth (treated as missing)")
     return 0
 

@@ -274,6 +274,11 @@ class Transform:
             return record
         try:
             crop = crop_frame(record, self.cfg) if self.kind == "frame" else record
+            if self.kind == "crop" and int(crop.get("_few_points", 0)) and self.cfg.on_empty != "keep":
+                # a shard prepared with --on-empty keep: this reader's on_empty decides, as for frames
+                raise EmptyCropError(f"frame {int(crop['frame_id'])}: {len(crop['points_q'])} points "
+                                     f"in its crop, fewer than the shards' min_points (kept by "
+                                     f"prepare --on-empty keep; data.on_empty={self.cfg.on_empty!r})")
         except EmptyCropError as e:
             if self.cfg.on_empty == "skip":
                 return skip_marker(record.get("frame_id"), str(e))

@@ -105,3 +105,67 @@ def test_prepare_cli(tmp_path):
                        "--min-points", "8", "--arg", "width=64", "--arg", "height=48"])
     assert rc == 0
     assert ShardSource("val", path=str(out)).meta["num_records"] == 3
+
+
+def test_prepare_from_a_config_writes_the_frames_that_config_trains_on(tmp_path):
+    """`prepare --config C --split S` crops the frames `python -m sgf_jax.train --config C` would
+    read (the task's source settings, data.cube_mm), records the config in meta.json, and refuses
+    a config of shards, a source beside a config, and an unknown key, in one line each."""
+    from sgf_jax import config as config_lib
+    from sgf_jax.data.transforms import crop_frame
+    from sgf_jax.training import task
+
+    overrides = ["--config.data.source=spheres", "--config.data.image_width=64",
+                 "--config.data.image_height=48", "--config.data.num_val=5",
+                 "--config.data.cube_mm=250"]
+    out = tmp_path / "root" / "val"
+    assert prepare.main(["--split", "val", "--out", str(out), "--min-points", "8", *overrides]) == 0
+    config = config_lib.apply_overrides(config_lib.load_config(), overrides)
+    frames = make_source("spheres", "val", **task.source_kwargs(config, "val"))
+    stored = ShardSource("val", path=str(out))
+    assert len(stored) == len(frames) == 5
+    assert stored.meta["config"] == config_lib.DEFAULT_CONFIG and stored.cube_mm == 250.0
+    assert stored.meta["config_overrides"] == overrides
+    want = crop_frame(frames[3], TransformConfig(cube_mm=250.0, min_points=8))
+    for k, v in want.items():
+        np.testing.assert_array_equal(stored[3][k], v, err_msg=k)
+
+    for args, message in [
+            (["--config.data.source=shards"], "error: data.source=shards: prepare reads a frame source"),
+            (["--config.data.nope=1"], "error: unknown config key 'data.nope'")]:
+        with pytest.raises(SystemExit) as exit_:
+            prepare.main(["--out", str(tmp_path / "no"), *args])
+        assert str(exit_.value.code).startswith(message), exit_.value.code
+    for args in (["--source", "spheres", "--config", "configs/synth.py"],
+                 ["--source", "spheres", "--config.data.cube_mm=250"], ["--cube-mm", "250"]):
+        with pytest.raises(SystemExit) as exit_:
+            prepare.main(["--out", str(tmp_path / "no"), *args])
+        assert exit_.value.code == 2  # argparse's usage error
+    assert not (tmp_path / "no").exists()
+
+
+def test_crops_kept_by_prepare_follow_the_readers_on_empty(tmp_path):
+    """`prepare --on-empty keep` writes every frame, the too-empty ones flagged and counted; a
+    reader then treats those as a frame source would under its own on_empty: skipped (training's
+    default), an error, or an example (evaluation shards: every frame gets a prediction)."""
+    from sgf_jax.data.transforms import EmptyCropError
+
+    src = SpheresSource("val", num_frames=3, width=64, height=48)
+    meta = prepare.prepare(src, tmp_path / "val", cfg=TransformConfig(min_points=10**6, on_empty="keep"),
+                           progress=False, meta={"split": "val"})
+    assert meta["num_records"] == 3 and meta["few_point_frames"] == 3 and meta["on_empty"] == "keep"
+    stored = ShardSource("val", path=str(tmp_path / "val"))
+    reader = lambda on_empty: Transform(TransformConfig(pose_grid=16, on_empty=on_empty),
+                                        stored.hand_faces, stored.obj_faces, kind="crop")
+    kept = reader("keep")(stored[1])
+    direct = Transform(TransformConfig(pose_grid=16, min_points=10**6, on_empty="keep"),
+                       src.hand_faces, src.obj_faces)(src[1])
+    for k in direct:
+        np.testing.assert_array_equal(kept[k], direct[k], err_msg=k)
+    assert "_skipped" in reader("skip")(stored[1])
+    with pytest.raises(EmptyCropError, match="kept by prepare --on-empty keep"):
+        reader("raise")(stored[1])
+    dcfg = pipeline.DataConfig(source="shards", split="val", source_kwargs={"path": str(tmp_path / "val")},
+                               batch_size=1, shuffle=False, num_epochs=1, shard_by_process=False)
+    with pipeline.make_iterator(dcfg, TransformConfig(pose_grid=16, on_empty="skip")) as it:
+        assert list(it) == [] and it.stats["skipped"] == 3
