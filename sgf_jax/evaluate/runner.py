@@ -306,6 +306,22 @@ def run(config, workdir: str, settings: EvalSettings = EvalSettings(), step: int
     predict = make_predict(model, stage)
     src = sources.make_source(config.data.source, settings.split, **task_lib.source_kwargs(config, settings.split))
     check_meshes(assets, src, f"{config.data.source}:{settings.split}")
+    # the dataset the frames come from (shards: the one they were prepared from)
+    dataset = (str(src.meta.get("source", "")) if config.data.source == "shards"
+               else config.data.source)
+    # the files the official tools read are keyed by the dataset's own frame names / image ids,
+    # which only the dataset's source knows: refused before the evaluation, not after it
+    if settings.ho3d_submission and getattr(src, "items", None) is None:
+        raise ValueError(f"--ho3d-submission needs the HO-3D source itself (its evaluation.txt "
+                         f"frame names), got data.source={config.data.source!r}"
+                         + (f" (shards of {dataset!r}): evaluate with --config.data.source="
+                            f"{dataset or 'ho3d_v3'} --config.data.root=HO3D_ROOT"
+                            if config.data.source == "shards" else ""))
+    if settings.dexycb_results and getattr(src, "mapping", None) is None:
+        raise ValueError(f"--dexycb-results needs the DexYCB source itself (the toolkit's image ids), "
+                         f"got data.source={config.data.source!r}"
+                         + (f" (shards of {dataset!r}): evaluate with --config.data.source=dexycb_s1 "
+                            f"--config.data.root=DEXYCB_ROOT" if config.data.source == "shards" else ""))
     dcfg, tcfg = task_lib.data_configs(config, settings.split, settings.batch_size, train=False)
     dcfg = dataclasses.replace(dcfg, num_epochs=1, drop_remainder=False, shuffle=False)
     if settings.ho3d_submission and tcfg.on_empty != "keep":
@@ -331,7 +347,7 @@ def run(config, workdir: str, settings: EvalSettings = EvalSettings(), step: int
     if it.stats["few_point_frames"]:
         log.warning("%d frames had fewer than %d points in their crop and were predicted from the "
                     "points there were", it.stats["few_point_frames"], tcfg.min_points)
-    if config.data.source.startswith("dexycb") and kept:
+    if dataset.startswith("dexycb") and kept:
         from sgf_jax.evaluate import dexycb
         ids = sorted(kept)
         summary["dexycb_s1"] = dexycb.dexycb_scores(np.stack([kept[i][2] for i in ids]),
@@ -341,16 +357,13 @@ def run(config, workdir: str, settings: EvalSettings = EvalSettings(), step: int
             dexycb.write_results(settings.dexycb_results, ids, np.stack([joints[i] for i in ids]))
             summary["dexycb_results"] = os.path.abspath(settings.dexycb_results)
     elif settings.dexycb_results:
-        raise ValueError(f"--dexycb-results needs a DexYCB source, got {config.data.source!r}")
+        raise ValueError("--dexycb-results: no frame was predicted (an empty split?)")
     tag = settings.split.replace("/", "_")
     write_text_atomic(os.path.join(workdir, f"eval_{tag}.json"), json.dumps(json_safe(summary), indent=2))
     if samples:
         pictures.prediction_grid(os.path.join(workdir, f"eval_{tag}.png"), samples, settings.picture_rows)
     if settings.ho3d_submission:
-        items = getattr(src, "items", None)
-        if items is None:
-            raise ValueError(f"--ho3d-submission needs an HO-3D source, got {config.data.source!r}")
-        frame_names = [f"{seq}/{name}" for seq, name in items]
+        frame_names = [f"{seq}/{name}" for seq, name in src.items]
         preds = {frame_names[i]: ho3d.to_submission_frame(kept[i][0], kept[i][1]) for i in kept}
         paths = ho3d.write_submission(settings.ho3d_submission, frame_names, preds)
         summary["ho3d_submission"] = list(paths)

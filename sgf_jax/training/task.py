@@ -115,6 +115,25 @@ def _shard_folder(root: str, split: str) -> str:
                             f"splits there with data.train_split / data.val_split)")
 
 
+def _check_shard_meshes(config, train_source, val_source) -> None:
+    """Shards carry their own meshes: the train and validation splits must agree (an error), and
+    an object sphere level other than data.sphere_level is said (the network follows the shards)."""
+    d = config.data
+    for key, part in (("hand_faces", "hand"), ("obj_faces", "object")):
+        a, b = (np.asarray(getattr(s, key)) for s in (train_source, val_source))
+        if a.shape != b.shape or not np.array_equal(a, b):
+            raise ConfigError(f"data.root={d.root}: the {part} meshes of {d.train_split!r} "
+                              f"({len(a)} faces) and {d.val_split!r} ({len(b)} faces) differ; "
+                              f"prepare both splits from one config")
+    faces = len(train_source.obj_faces)
+    level = {80: 1, 320: 2, 1280: 3, 5120: 4, 20480: 5}.get(faces)
+    if level is not None and level != d.sphere_level:
+        log.warning("data.root=%s: the shards' object spheres are level %d (%d vertices), "
+                    "data.sphere_level is %d: the object graph follows the shards (prepare "
+                    "--config CONFIG writes the shards of a config's own data settings)",
+                    d.root, level, 10 * 4 ** level + 2, d.sphere_level)
+
+
 def data_configs(config, split: str, batch: int, train: bool, workers: int | None = None):
     """(DataConfig, TransformConfig) of one split; ``batch`` is the global batch; ``workers``
     grain worker processes (default data.workers). Training repeats the split forever, shuffled
@@ -219,6 +238,8 @@ class HandObjectTask:
             if needed and len(src) == 0:
                 raise ConfigError(f"data source {d.source!r}, split {split!r}: no frames "
                                   f"(data.num_train / data.num_val, or the dataset's frame list)")
+        if d.source == "shards":
+            _check_shard_meshes(config, self.train_source, self.val_source)
         self.model_assets = model_assets(self.train_source, d.hand_model)
         self._set_model(config)
 

@@ -104,13 +104,14 @@ def test_the_validation_chamfer_is_evaluates_object_chamfer():
                                acc.summary()["obj_chamfer_cm"], rtol=1e-5)
 
 
-def test_a_run_trains_and_validates_on_prepared_shards(tmp_path, monkeypatch):
+def test_a_run_trains_and_validates_on_prepared_shards(tmp_path, monkeypatch, caplog):
     """`data.source=shards` with data.root = the folder `prepare --out ROOT/SPLIT` fills: the task
     reads ROOT/train and ROOT/val, builds the network from the hand model arrays the shards carry (the
     synthetic source's, to the bit, with no hand model built again), trains, and validates on one
     pass of the 2 validation frames although 3 batches are asked for. A root that is one split's
     folder, none, or one without a folder for a split is refused in words that say what data.root
-    is for shards."""
+    is for shards; so are splits with different meshes, and the evaluation files that need the
+    dataset's own frame ids."""
     import numpy as np
     from sgf_jax.data import prepare
     from sgf_jax.data.sources import SynthSource
@@ -150,3 +151,25 @@ def test_a_run_trains_and_validates_on_prepared_shards(tmp_path, monkeypatch):
              r"no folder .*valid for split 'valid'; .* holds shards of \['train', 'val'\]")]:
         with pytest.raises(error, match=message):
             task_lib.build_task(spheres_config("data.source=shards", *bad.split()))
+
+    # the official tools' files need the dataset's own frame names / image ids: refused at once
+    from sgf_jax.evaluate import runner
+    with pytest.raises(ValueError, match=r"--dexycb-results needs the DexYCB source itself .* "
+                                         r"\(shards of 'synth'\)"):
+        runner.run(config, str(tmp_path / "run"), runner.EvalSettings(
+            split="val", dexycb_results=str(tmp_path / "results.txt")))
+    assert not (tmp_path / "run" / "eval_val.json").exists()
+
+    # shards carry their meshes: splits of two object sphere levels are refused; one level other
+    # than data.sphere_level is said (the network follows the shards)
+    other = tmp_path / "other"
+    prepare.prepare(SynthSource("val", SynthConfig(width=160, height=120, sphere_level=1,
+                                                   sphere_method="project")),
+                    other / "val", num=1, progress=False, meta={"source": "synth", "split": "val"})
+    (other / "train").symlink_to(root / "train")
+    with pytest.raises(config_lib.ConfigError, match="the object meshes of 'train' .* and 'val' .* differ"):
+        task_lib.build_task(spheres_config("data.source=shards", f"data.root={other}"))
+    with caplog.at_level("WARNING", logger="sgf_jax"):
+        task_lib.build_task(spheres_config("data.source=shards", f"data.root={root}",
+                                           "data.sphere_level=3"))
+    assert "the shards' object spheres are level 2 (162 vertices), data.sphere_level is 3" in caplog.text
