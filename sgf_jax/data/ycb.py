@@ -104,11 +104,10 @@ class YcbObjects:
         h.update(f"level={self.settings.level};iters={self.settings.iters}".encode())
         return os.path.join(self.cache_dir, f"ycb_{name}_{h.hexdigest()[:16]}.npz")
 
-    def prepare(self, names) -> None:
-        """Register every name not yet cached, all in one batch, and write the cache files."""
-        names = sorted(set(names) - set(self._approx))
+    def _read_cached(self, names) -> list[str]:
+        """Load the cached approximations of ``names``; -> the names not cached."""
         todo = []
-        for n in names:
+        for n in sorted(set(names) - set(self._approx)):
             path = self._cache_path(n)
             if os.path.isfile(path):
                 with np.load(path) as z:
@@ -116,15 +115,26 @@ class YcbObjects:
                 if verts.shape == (10 * 4 ** self.settings.level + 2, 3):  # icosphere vertex count
                     self._approx[n] = verts
                     continue
-            todo.append((n, path))
-        if not todo:
+            todo.append(n)
+        return todo
+
+    def prepare(self, names) -> None:
+        """Register every name not yet cached, all in one batch, and write the cache files; other
+        processes that need them meanwhile (the ranks of a node) wait and read them."""
+        if not self._read_cached(names):
             return
+        from sgf_jax.io.files import cache_lock
         from sgf_jax.objects.approximation import register
-        meshes = [self.load_mesh(n) for n, _ in todo]
-        fits = register(meshes, level=self.settings.level, iters=self.settings.iters,
-                        names=[n for n, _ in todo])
-        for (n, _), fit in zip(todo, fits):
-            self.store(n, fit.verts, chamfer_mm=fit.chamfer_mm, p95_mm=fit.p95_mm)
+        os.makedirs(self.cache_dir, exist_ok=True)
+        with cache_lock(os.path.join(self.cache_dir, ".register.lock"),
+                        f"registering YCB objects {sorted(names)}"):
+            todo = self._read_cached(names)
+            if not todo:
+                return
+            meshes = [self.load_mesh(n) for n in todo]
+            fits = register(meshes, level=self.settings.level, iters=self.settings.iters, names=todo)
+            for n, fit in zip(todo, fits):
+                self.store(n, fit.verts, chamfer_mm=fit.chamfer_mm, p95_mm=fit.p95_mm)
 
     def store(self, name: str, verts, **quality) -> str:
         """Cache `verts` (V, 3) mm as `name`'s approximation (as `prepare` does) -> the cache path.

@@ -1,10 +1,17 @@
-"""Whole-file writes that a killed process cannot leave half done; the error a bad data file
-raises."""
+"""Whole-file writes that a killed process cannot leave half done; a lock for the computations
+that fill a cache; the error a bad data file raises."""
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import os
+import threading
 from pathlib import Path
+
+log = logging.getLogger("sgf_jax.io")
+_THREAD_LOCKS: dict[str, threading.Lock] = {}
+_THREAD_LOCKS_GUARD = threading.Lock()
 
 
 class DataFileError(ValueError):
@@ -17,7 +24,7 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file in the same folder and one rename:
     readers see the old file or the new one, never part of it."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.{threading.get_ident()}")
     try:
         with open(tmp, "w") as f:
             f.write(text)
@@ -26,3 +33,35 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def cache_lock(path: str | os.PathLike, what: str):
+    """Hold ``path`` (a lock file, created if missing) exclusively while a cache entry is computed
+    and written: the threads of this process and other processes (grain workers, the ranks of a
+    node sharing one cache) wait, then find the entry written, so it is computed once. The caller
+    looks the entry up again inside the block. ``what`` names the work in the log line a waiting
+    process writes. Where the folder is read-only or the filesystem has no locks, nothing is
+    locked (the cache files themselves are written atomically, so the worst case is repeated
+    work)."""
+    import fcntl
+
+    path = Path(path)
+    with _THREAD_LOCKS_GUARD:
+        thread_lock = _THREAD_LOCKS.setdefault(str(path.resolve()), threading.Lock())
+    with thread_lock:
+        fd = None
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                log.info("waiting for another process: %s (lock %s)", what, path)
+                fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError as err:  # a read-only folder; ENOLCK / EOPNOTSUPP: no locks on this filesystem
+            log.warning("%s: cannot lock (%s); %s is not locked", path, err, what)
+        try:
+            yield
+        finally:
+            if fd is not None:
+                os.close(fd)  # releases the lock

@@ -23,6 +23,7 @@ import concurrent.futures
 import dataclasses
 import functools
 import os
+import tempfile
 from typing import NamedTuple, Sequence
 
 import jax
@@ -33,6 +34,7 @@ from scipy.spatial import cKDTree
 
 from sgf_jax.geometry.graph import unique_edges
 from sgf_jax.geometry.icosphere import icosphere
+from sgf_jax.io.files import cache_lock
 
 
 @dataclasses.dataclass(frozen=True)
@@ -582,19 +584,28 @@ def approximate_cached_many(meshes: dict, level: int = 4, iters: int = 2000, cac
     root = pathlib.Path(cache_dir).expanduser() if cache_dir else cache_root() / "objects"
     paths = {n: root / f"{n}-{cache_key(v, f, s)}.npz" for n, (v, f) in meshes.items()}
     out = {}
-    for n, p in paths.items():
-        if p.exists():
-            with np.load(p) as z:
-                out[n] = Approximation(z["verts"], float(z["scale"]), z["translation"],
-                                       float(z["chamfer_mm"]), float(z["p95_mm"]))
-    todo = [n for n in meshes if n not in out]
-    if todo:
-        res = register([meshes[n] for n in todo], level, iters, s.seed, names=todo, settings=s,
-                       progress=progress)
+
+    def read_cached():
+        for n, p in paths.items():
+            if n not in out and p.exists():
+                with np.load(p) as z:
+                    out[n] = Approximation(z["verts"], float(z["scale"]), z["translation"],
+                                           float(z["chamfer_mm"]), float(z["p95_mm"]))
+        return [n for n in meshes if n not in out]
+
+    if read_cached():
         root.mkdir(parents=True, exist_ok=True)
-        for n, r in zip(todo, res):
-            out[n] = r
-            tmp = paths[n].with_name(f".{paths[n].stem}.{os.getpid()}.npz")
-            np.savez(tmp, **r._asdict())
-            os.replace(tmp, paths[n])
+        # one registration per entry: threads (grain's prefetch) and processes (workers, ranks)
+        # that miss the same entries wait here and read what the first one wrote
+        with cache_lock(root / ".register.lock", f"registering {len(meshes)} object meshes"):
+            todo = read_cached()
+            if todo:
+                res = register([meshes[n] for n in todo], level, iters, s.seed, names=todo,
+                               settings=s, progress=progress)
+                for n, r in zip(todo, res):
+                    out[n] = r
+                    fd, tmp = tempfile.mkstemp(dir=root, prefix=f".{n}-", suffix=".npz")
+                    os.close(fd)
+                    np.savez(tmp, **r._asdict())
+                    os.replace(tmp, paths[n])  # atomic: readers see the whole file or none
     return {n: out[n] for n in meshes}

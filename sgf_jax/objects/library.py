@@ -13,6 +13,7 @@ Ground truth in sphere topology: `sphere_vertices(name, level)`.
 import dataclasses
 import functools
 import itertools
+import threading
 import warnings
 
 import numpy as np
@@ -337,6 +338,7 @@ def _registered(names, level, iters, progress=False):
 
 
 _SPHERE_CACHE = {}
+_SPHERE_LOCK = threading.Lock()
 
 
 def sphere_vertices(names, level=4, iters=2000, method="register"):
@@ -354,16 +356,17 @@ def sphere_vertices(names, level=4, iters=2000, method="register"):
     if method not in ("register", "project"):
         raise ValueError(f"sphere method {method!r}: expected 'register' or 'project'")
     names = [OBJECT_NAMES[int(n)] if isinstance(n, (int, np.integer)) else n for n in names]
-    todo = [n for n in names if (n, level, iters, method) not in _SPHERE_CACHE]
-    if todo:
-        verts = _registered(todo, level, iters) if method == "register" else None
-        if verts is None:
-            if method == "register":
-                warnings.warn("sgf_jax.objects.approximation unavailable: using the INTERIM "
-                              "ray-projection sphere mapping for object ground truth")
-            verts = [_project_sphere(get_object(n), level) for n in todo]
-        for n, v in zip(todo, verts):
-            _SPHERE_CACHE[(n, level, iters, method)] = v
+    with _SPHERE_LOCK:  # the loader's threads ask at once: the first computes, the rest wait
+        todo = [n for n in names if (n, level, iters, method) not in _SPHERE_CACHE]
+        if todo:
+            verts = _registered(todo, level, iters) if method == "register" else None
+            if verts is None:
+                if method == "register":
+                    warnings.warn("sgf_jax.objects.approximation unavailable: using the INTERIM "
+                                  "ray-projection sphere mapping for object ground truth")
+                verts = [_project_sphere(get_object(n), level) for n in todo]
+            for n, v in zip(todo, verts):
+                _SPHERE_CACHE[(n, level, iters, method)] = v
     return [_SPHERE_CACHE[(n, level, iters, method)] for n in names]
 
 

@@ -197,3 +197,36 @@ def test_kdtree_search_runs_in_a_forked_child(monkeypatch):
         os.kill(pid, signal.SIGKILL)
     os.waitpid(pid, 0)
     assert answer == b"1", "the forked child's search hung or differed"
+
+
+def test_threads_that_miss_the_cache_at_once_register_once(tmp_path, monkeypatch):
+    """grain's loader reads frames from several threads (and workers from several processes): the
+    first to miss a cached shape registers it, the others wait and read its file; no temporary
+    file is left behind."""
+    import threading
+    import time
+
+    calls = []
+
+    def fake_register(meshes, level, iters, seed=0, names=None, settings=None, progress=False):
+        calls.append(list(names))
+        time.sleep(0.2)  # long enough for every thread to arrive meanwhile
+        return [ap.Approximation(np.full((12, 3), i, np.float32), 1.0, np.zeros(3, np.float32),
+                                 0.5, 1.0) for i in range(len(meshes))]
+
+    monkeypatch.setattr(ap, "register", fake_register)
+    box = trimesh.creation.box((40.0, 50.0, 60.0))
+    meshes = {"a": (box.vertices, box.faces), "b": (box.vertices * 2, box.faces)}
+    results = [None] * 8
+
+    def ask(i):
+        results[i] = ap.approximate_cached_many(meshes, level=0, iters=3, cache_dir=tmp_path)
+    threads = [threading.Thread(target=ask, args=(i,)) for i in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert calls == [["a", "b"]]
+    for r in results:
+        np.testing.assert_array_equal(r["b"].verts, 1.0)
+    assert sorted(p.name.split("-")[0] for p in tmp_path.iterdir()) == [".register.lock", "a", "b"]
