@@ -8,7 +8,9 @@
     measured in the same run (geometry.voxelize at G and at g, np.packbits, every face sampled on
     its own barycentric grid: the obvious numpy implementation);
 (c) the loader end to end from shards (batching included), 0 workers;
-(d) the same with --workers grain worker processes: wall examples/s of the whole machine.
+(d) the same with --workers grain worker processes: wall examples/s of the whole machine;
+(e) `prepare.prepare` (generate, crop, write shards) with grain's default 16 reader threads vs the
+    0 it uses.
 Medians over `repeats` passes over the frames, wall time and this process's CPU time (examples
 per CPU-second = per core; on a loaded shared machine the wall figure mostly measures the queue). Multiply by cores for a node's rate (workers scale
 close to linearly: each example is independent).
@@ -109,6 +111,17 @@ def main(argv=None):
             w.close(dict(meta, num_records=args.loader_records), src.hand_faces, src.obj_faces)
         gen_ms = per_example_ms(lambda i: src[i], n, max(1, args.repeats // 2))
         row("(a0) synthetic frame generation alone (render)", gen_ms)
+        prep = {}
+        for threads in (16, 0):  # grain's default reader-thread count, and prepare's 0
+            times = []
+            for r in range(max(1, args.repeats // 2)):
+                t0, c0 = time.perf_counter(), time.process_time()
+                prepare.prepare(src, f"{tmp}/prep{threads}-{r}", num=n, cfg=crop_cfg,
+                                progress=False, meta={"split": "train"}, read_threads=threads)
+                times.append(((time.perf_counter() - t0) / n * 1e3, (time.process_time() - c0) / n * 1e3))
+            prep[threads] = tuple(statistics.median(t[k] for t in times) for k in (0, 1))
+        row("(e) prepare, baseline: grain's 16 reader threads", prep[16])
+        row("    prepare as shipped: 0 reader threads", prep[0], prep[16])
         for G in [int(x) for x in args.grids.split(",")]:
             cfg = T.TransformConfig(pose_grid=G, augment=True)
             tf = T.Transform(cfg, src.hand_faces, src.obj_faces)

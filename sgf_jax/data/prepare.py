@@ -72,11 +72,14 @@ class CropOp(grain.MapTransform):
 
 def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = TransformConfig(on_empty="skip"),
             num_workers: int = 0, records_per_shard: int = 1000, meta: dict | None = None,
-            progress: bool = True) -> dict:
+            progress: bool = True, read_threads: int = 0) -> dict:
     """Crop the first `num` frames of `source` into shards under `out_dir`; -> the written meta.json dict.
 
     Frames are written in index order; empty crops are skipped (counted in meta['skipped']), raise,
     or are written flagged `_few_points` (counted in meta['few_point_frames']), by cfg.on_empty.
+    ``read_threads``: grain's reader threads per process; 0 (as the training pipeline's
+    DataConfig.read_threads) reads in the worker itself: this chain is CPU-bound, threads only
+    contend for the GIL (benchmarks/data.py (e)).
     """
     if getattr(source, "kind", "frame") != "frame":
         raise ValueError(f"prepare: source {source!r} does not yield frames (kind={source.kind!r})")
@@ -85,8 +88,10 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
         raise ValueError(f"prepare: --num {num}: expected 1..{len(source)} (the source's length)")
     sampler = grain.IndexSampler(num_records=n, shard_options=grain.NoSharding(), shuffle=False,
                                  num_epochs=1, seed=0)
+    read = grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=64 if read_threads else 0)
     loader = grain.DataLoader(data_source=_Prefix(source, n), sampler=sampler, operations=[CropOp(cfg)],
-                              worker_count=num_workers, shard_options=grain.NoSharding())
+                              worker_count=num_workers, shard_options=grain.NoSharding(),
+                              read_options=read)
     skipped, reasons, nan_frames, few = 0, [], 0, 0
     it = iter(loader)
     with shards.ShardWriter(out_dir, n, records_per_shard) as writer:
@@ -175,7 +180,7 @@ def main(argv=None) -> int:
     args = _parse_args(sys.argv[1:] if argv is None else argv)
     try:
         if args.source is not None:
-            name, kwargs, cube_mm = args.source, _source_kwargs(args.arg), args.cube_mm or 200.0
+            name, kwargs, cube_mm = args.source, _source_kwargs(args.arg), 200.0 if args.cube_mm is None else args.cube_mm
             described = {"source_kwargs": repr(kwargs)}
         else:
             spec = args.config or config_lib.DEFAULT_CONFIG

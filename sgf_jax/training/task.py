@@ -115,6 +115,9 @@ def _shard_folder(root: str, split: str) -> str:
                             f"splits there with data.train_split / data.val_split)")
 
 
+ICOSPHERE_LEVELS = {80: 1, 320: 2, 1280: 3, 5120: 4, 20480: 5}  # faces -> subdivision level
+
+
 def _check_shard_meshes(config, train_source, val_source) -> None:
     """Shards carry their own meshes: the train and validation splits must agree (an error), and
     an object sphere level other than data.sphere_level is said (the network follows the shards)."""
@@ -125,8 +128,7 @@ def _check_shard_meshes(config, train_source, val_source) -> None:
             raise ConfigError(f"data.root={d.root}: the {part} meshes of {d.train_split!r} "
                               f"({len(a)} faces) and {d.val_split!r} ({len(b)} faces) differ; "
                               f"prepare both splits from one config")
-    faces = len(train_source.obj_faces)
-    level = {80: 1, 320: 2, 1280: 3, 5120: 4, 20480: 5}.get(faces)
+    level = ICOSPHERE_LEVELS.get(len(train_source.obj_faces))
     if level is not None and level != d.sphere_level:
         log.warning("data.root=%s: the shards' object spheres are level %d (%d vertices), "
                     "data.sphere_level is %d: the object graph follows the shards (prepare "
@@ -159,7 +161,7 @@ def _templates(source, hand_model: str):
 
     hand_faces = np.asarray(source.hand_faces, np.int32)
     obj_faces = np.asarray(source.obj_faces, np.int32)
-    level = {80: 1, 320: 2, 1280: 3, 5120: 4, 20480: 5}.get(len(obj_faces))
+    level = ICOSPHERE_LEVELS.get(len(obj_faces))
     if level is None:
         raise ValueError(f"object faces ({len(obj_faces)}) are not an icosphere's")
     obj_template, _ = icosphere(level)
