@@ -115,12 +115,15 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
 
 
 def _parse_args(argv):
-    p = argparse.ArgumentParser(prog="python -m sgf_jax.data.prepare", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m sgf_jax.data.prepare",
+                                description=__doc__.split("\nWhat is stored")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default=None, metavar="FILE[:variant]",
                    help="the shards of this training config's data (with --config.KEY=VALUE "
                         f"overrides; the default without --source: {config_lib.DEFAULT_CONFIG})")
+    frame_sources = sorted(set(sources.SOURCES) - {"shards"} | set(sources.PLUGINS))
     p.add_argument("--source", default=None, help=f"a frame source instead of a config: "
-                                                    f"{sorted(sources.SOURCES)} or a plugin")
+                                                    f"{frame_sources} or a registered plugin")
     p.add_argument("--split", default="train")
     p.add_argument("--num", type=int, default=None, help="first N frames (default: all)")
     p.add_argument("--out", required=True, help="output directory (must not hold shards already)")
