@@ -25,14 +25,12 @@ applies the reading config's data.on_empty to them, so training still skips them
 from __future__ import annotations
 
 import argparse
-import ast
 import sys
 
 import grain.python as grain
 from tqdm import tqdm
 
-from sgf_jax import config as config_lib
-from sgf_jax.data import shards, sources
+from sgf_jax.data import cli, shards, sources
 from sgf_jax.data.pipeline import close_grain_iterator
 from sgf_jax.data.transforms import EmptyCropError, TransformConfig, crop_frame, skip_marker
 
@@ -118,17 +116,10 @@ def _parse_args(argv):
     p = argparse.ArgumentParser(prog="python -m sgf_jax.data.prepare",
                                 description=__doc__.split("\nWhat is stored")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", default=None, metavar="FILE[:variant]",
-                   help="the shards of this training config's data (with --config.KEY=VALUE "
-                        f"overrides; the default without --source: {config_lib.DEFAULT_CONFIG})")
-    frame_sources = sorted(set(sources.SOURCES) - {"shards"} | set(sources.PLUGINS))
-    p.add_argument("--source", default=None, help=f"a frame source instead of a config: "
-                                                    f"{frame_sources} or a registered plugin")
+    cli.add_source_arguments(p, "the shards of this training config's data")
     p.add_argument("--split", default="train")
     p.add_argument("--num", type=int, default=None, help="first N frames (default: all)")
     p.add_argument("--out", required=True, help="output directory (must not hold shards already)")
-    p.add_argument("--cube-mm", type=float, default=None,
-                   help="with --source (default 200); a config gives data.cube_mm")
     p.add_argument("--center", default="auto", choices=["auto", "wrist_corners", "frame"])
     p.add_argument("--min-points", type=int, default=TransformConfig.min_points)
     p.add_argument("--on-empty", default="skip", choices=["skip", "raise", "keep"],
@@ -136,69 +127,18 @@ def _parse_args(argv):
                         "flagged (evaluation shards: every frame; readers apply their data.on_empty)")
     p.add_argument("--num-workers", type=int, default=0)
     p.add_argument("--records-per-shard", type=int, default=1000)
-    p.add_argument("--arg", action="append", default=[], metavar="KEY=VALUE",
-                   help="with --source: a source constructor argument (Python literal or string), "
-                        "repeatable")
-    args, rest = p.parse_known_args(argv)
-    bad = [a for a in rest if not a.startswith("--config.")]
-    if bad:
-        p.error(f"unrecognized arguments: {' '.join(bad)}")
-    args.overrides = rest
-    if args.source is not None and (args.config is not None or rest):
-        p.error("--source names a source and its --arg settings; --config (and --config.KEY=VALUE) "
-                "take them from a training config: give one or the other")
-    if args.source is None and (args.arg or args.cube_mm is not None):
-        p.error("--arg and --cube-mm go with --source; with a config set --config.data.* "
-                "(e.g. --config.data.cube_mm=250)")
-    return args
-
-
-def config_source(config, split: str) -> tuple[str, dict, float]:
-    """(source name, constructor arguments, cube_mm) of a training config's ``split``: the frames
-    `python -m sgf_jax.train` with that config reads, so its shards train the same network."""
-    from sgf_jax.training import task
-
-    name = config.data.source
-    if name == "shards":
-        raise config_lib.ConfigError("data.source=shards: prepare reads a frame source (synth, "
-                                     "ho3d_v3, dexycb_s1, ...), not shards; set the config's "
-                                     "source, e.g. --config.data.source=synth")
-    return name, task.source_kwargs(config, split), float(config.data.cube_mm)
-
-
-def _source_kwargs(pairs):
-    out = {}
-    for pair in pairs:
-        if "=" not in pair:
-            raise SystemExit(f"--arg {pair!r}: expected KEY=VALUE")
-        k, v = pair.split("=", 1)
-        try:
-            out[k] = ast.literal_eval(v)
-        except (ValueError, SyntaxError):
-            out[k] = v
-    return out
+    return cli.parse(p, argv)
 
 
 def main(argv=None) -> int:
     args = _parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        if args.source is not None:
-            name, kwargs, cube_mm = args.source, _source_kwargs(args.arg), 200.0 if args.cube_mm is None else args.cube_mm
-            described = {"source_kwargs": repr(kwargs)}
-        else:
-            spec = args.config or config_lib.DEFAULT_CONFIG
-            config = config_lib.apply_overrides(config_lib.load_config(spec), args.overrides)
-            name, kwargs, cube_mm = config_source(config, args.split)
-            described = {"config": spec, "config_overrides": list(args.overrides)}
-        source = sources.make_source(name, args.split, **kwargs)
-    except (ValueError, FileNotFoundError) as e:  # a bad config, source, split or folder
-        raise SystemExit(f"error: {e}") from None
-    cfg = TransformConfig(cube_mm=cube_mm, center=args.center, min_points=args.min_points,
+    chosen = cli.open_source(args, args.split, frames_only=True)
+    cfg = TransformConfig(cube_mm=chosen.cube_mm, center=args.center, min_points=args.min_points,
                           on_empty=args.on_empty)
-    meta = prepare(source, args.out, args.num, cfg, num_workers=args.num_workers,
+    meta = prepare(chosen.source, args.out, args.num, cfg, num_workers=args.num_workers,
                    records_per_shard=args.records_per_shard,
-                   meta={"source": name, "split": args.split, **described,
-                         "source_repr": repr(source)})
+                   meta={"source": chosen.name, "split": args.split, **chosen.described,
+                         "source_repr": repr(chosen.source)})
     kept = (f", {meta['few_point_frames']} kept with fewer than {args.min_points} points"
             if meta.get("few_point_frames") else "")
     print(f"wrote {meta['num_records']} records in {len(meta['shards'])} shards to {args.out}; "

@@ -1,15 +1,18 @@
 """Draw one frame and its example, to see that the data is right: `python -m sgf_jax.data.show`.
 
-    python -m sgf_jax.data.show --source synth --index 0 --out /tmp/frame.png [--split train]
-        [--grid 88] [--augment] [--seed 0] [--arg width=320 ...]
-
-    python -m sgf_jax.data.show --source shards --arg path=/tmp/shards/val --split val --index 0 \
+    python -m sgf_jax.data.show --index 0 --out /tmp/frame.png [--split train] [--augment]
+        [--config configs/FILE.py[:variant]] [--config.KEY=VALUE ...] [--grid 88] [--seed 0]
+    python -m sgf_jax.data.show --source synth --index 0 --out /tmp/frame.png [--arg width=320 ...]
+    python -m sgf_jax.data.show --source shards --arg path=/tmp/shards/val --split val --index 0 \\
         --out /tmp/record.png     # a prepared shard's crop record
 
-Panels: the depth image with the projected joints, corners and mesh vertices and the crop window
-(for a shard's crop record, which keeps no depth image: its points in the cube frame);
-V_D max projections along z, y and x with the hand / object surface-voxel targets outlined, the
-ground-truth joints and the heatmap peaks (from the separable factors); the meshes in 3-D.
+The first form draws a frame of a training config's data (default: the default run's,
+configs/synth.py:tiny), at its PoseNet grid and cube; the others name a source (grid 88, cube 200
+mm unless given). Panels: the depth image with the projected joints, corners and mesh vertices
+and the crop window (for a shard's crop record, which keeps no depth image: its points in the cube
+frame); V_D max projections along z, y and x with the hand / object surface-voxel targets
+outlined, the ground-truth joints and the heatmap peaks (from the separable factors); the meshes
+in 3-D.
 """
 from __future__ import annotations
 
@@ -22,8 +25,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sgf_jax.data import sources  # noqa: E402
-from sgf_jax.data.prepare import _source_kwargs  # noqa: E402
+from sgf_jax.data import cli  # noqa: E402
 from sgf_jax.data.transforms import QUANT, Transform, TransformConfig  # noqa: E402
 from sgf_jax.geometry import camera, voxels  # noqa: E402
 
@@ -160,35 +162,36 @@ def _text_panel(fig, example, cfg, vd, vh, vo, G, g, title):
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m sgf_jax.data.show", description=__doc__.split("\n")[0])
-    p.add_argument("--source", default="synth")
+    p = argparse.ArgumentParser(prog="python -m sgf_jax.data.show",
+                                description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    cli.add_source_arguments(p, "a frame of this training config's data")
     p.add_argument("--split", default="train")
     p.add_argument("--index", type=int, default=0)
     p.add_argument("--out", required=True, help="PNG path")
-    p.add_argument("--grid", type=int, default=88, help="PoseNet grid G (shape grid G / 2)")
-    p.add_argument("--cube-mm", type=float, default=200.0)
+    p.add_argument("--grid", type=int, default=None,
+                   help="PoseNet grid G, shape grid G / 2 (default: the config's, or 88 with --source)")
     p.add_argument("--augment", action="store_true", help="apply the training augmentation (rng from --seed)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--arg", action="append", default=[], metavar="KEY=VALUE", help="source argument")
-    args = p.parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        src = sources.make_source(args.source, args.split, **_source_kwargs(args.arg))
-    except (ValueError, FileNotFoundError) as e:  # unknown source or split, missing folder
-        raise SystemExit(f"error: {e}") from None
+    args = cli.parse(p, sys.argv[1:] if argv is None else argv)
+    chosen = cli.open_source(args, args.split)
+    src = chosen.source
     if not 0 <= args.index < len(src):
         raise SystemExit(f"--index {args.index}: expected 0..{len(src) - 1}")
-    cube_mm = args.cube_mm
+    cube_mm = chosen.cube_mm
     if src.kind == "crop" and cube_mm != src.cube_mm:  # fixed when the shards were prepared
-        print(f"--cube-mm {cube_mm:g}: the shards were cropped at {src.cube_mm:g} mm; using that")
+        if args.cube_mm is not None or chosen.config is not None:
+            print(f"cube {cube_mm:g} mm: the shards were cropped at {src.cube_mm:g} mm; using that")
         cube_mm = src.cube_mm
-    cfg = TransformConfig(pose_grid=args.grid, cube_mm=cube_mm, augment=args.augment)
+    grid = args.grid or (chosen.config.data.pose_grid if chosen.config is not None else 88)
+    cfg = TransformConfig(pose_grid=grid, cube_mm=cube_mm, augment=args.augment)
     frame = src[args.index]
     if "_skipped" in frame:
         raise SystemExit(f"frame {args.index} was skipped by the source: {frame.get('_reason')}")
     example = Transform(cfg, src.hand_faces, src.obj_faces, src.kind)(
         frame, np.random.default_rng(args.seed))
     fig = draw(frame, example, cfg, src.hand_faces, src.obj_faces,
-               title=f"{args.source}/{args.split}[{args.index}]")
+               title=f"{chosen.name}/{args.split}[{args.index}]")
     fig.savefig(args.out, dpi=80)
     print(f"wrote {args.out}")
     return 0

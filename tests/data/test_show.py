@@ -27,6 +27,31 @@ def test_show_cli_writes_png(tmp_path):
     assert img.shape[0] > 400 and img.shape[1] > 800 and img.std() > 1  # a drawn figure, not blank
 
 
+def test_show_draws_a_frame_of_a_config_at_its_grid_and_cube(tmp_path, monkeypatch):
+    """Without --source, show draws the default config's data (with --config.KEY=VALUE on top) as
+    that config trains on it: its source and settings, its PoseNet grid and its cube."""
+    from sgf_jax import config as config_lib
+    from sgf_jax.data.sources import make_source
+    from sgf_jax.training import task
+
+    seen = {}
+    real_draw = show.draw
+
+    def draw(frame, example, cfg, *rest, **kw):
+        seen.update(frame=frame, cfg=cfg)
+        return real_draw(frame, example, cfg, *rest, **kw)
+    monkeypatch.setattr(show, "draw", draw)
+    overrides = ["--config.data.source=spheres", "--config.data.image_width=64",
+                 "--config.data.image_height=48", "--config.data.pose_grid=16",
+                 "--config.data.cube_mm=240"]
+    assert show.main(["--index", "2", "--out", str(tmp_path / "f.png"), *overrides]) == 0
+    config = config_lib.apply_overrides(config_lib.load_config(), overrides)
+    want = make_source("spheres", "train", **task.source_kwargs(config, "train"))[2]
+    assert seen["cfg"].pose_grid == 16 and seen["cfg"].cube_mm == 240.0
+    np.testing.assert_array_equal(seen["frame"]["depth"], want["depth"])
+    assert (tmp_path / "f.png").stat().st_size > 10_000
+
+
 def test_show_draws_a_shards_crop_record(tmp_path, capsys):
     """A prepared shard keeps crop records, not depth images: the first panel shows the record's
     points; the cube is the one the shards were cropped at, whatever --cube-mm says."""
@@ -38,7 +63,7 @@ def test_show_draws_a_shards_crop_record(tmp_path, capsys):
                     meta={"split": "train"})
     out = tmp_path / "record.png"
     assert show.main(["--source", "shards", "--arg", f"path={shard}", "--index", "1",
-                      "--grid", "16", "--out", str(out)]) == 0
+                      "--grid", "16", "--cube-mm", "200", "--out", str(out)]) == 0
     assert "the shards were cropped at 250 mm; using that" in capsys.readouterr().out
     from PIL import Image
     assert np.asarray(Image.open(out)).std() > 1
