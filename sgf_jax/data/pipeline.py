@@ -18,6 +18,7 @@ of its rows were used, plus the counters) makes a restored iterator yield the sa
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import logging
 from typing import Any, Mapping
@@ -294,6 +295,7 @@ class BatchIterator:
         """Stop the worker processes and free their shared-memory buffers (also on `with` exit)."""
         close_grain_iterator(self._it)
         self._it = None  # collected now, not during interpreter shutdown (grain's __del__ is noisy then)
+        release_shared_memory()
 
     def __enter__(self):
         return self
@@ -308,10 +310,28 @@ class BatchIterator:
 
 
 def close_grain_iterator(it) -> None:
-    """Stop a grain DataLoaderIterator's workers and threads and release its shared memory."""
+    """Stop a grain DataLoaderIterator's workers and threads and release its shared memory (then
+    drop the iterator and call `release_shared_memory`)."""
     inner = getattr(it, "_iterator", None)
     if inner is not None and hasattr(inner, "close"):
         inner.close()
+
+
+def release_shared_memory() -> None:
+    """Free the worker outputs a closed grain iterator still holds in shared memory, now: grain's
+    iterators keep the last ones in reference cycles (freed by the cyclic GC, maybe only at exit,
+    after multiprocessing's resource tracker has reported them as leaked: "There appear to be 38
+    leaked shared_memory objects" after a one-pass read with 2 workers), and its main process
+    unlinks segments in a background thread (`SharedMemoryArray.enable_async_del`), whose
+    pending requests are waited for here."""
+    gc.collect()
+    try:  # grain's private deletion pool (one thread, in order): a no-op behind the pending ones
+        from grain._src.python.ipc.shared_memory_array import SharedMemoryArray
+        pool = getattr(SharedMemoryArray, "_del_thread_pool", None)
+    except ImportError:
+        pool = None
+    if pool is not None:
+        pool.apply(int)
 
 
 def make_loader(cfg: DataConfig, tcfg: TransformConfig, source=None, shard=None) -> Loader:

@@ -28,10 +28,11 @@ import argparse
 import sys
 
 import grain.python as grain
+import numpy as np
 from tqdm import tqdm
 
 from sgf_jax.data import cli, shards, sources
-from sgf_jax.data.pipeline import close_grain_iterator
+from sgf_jax.data.pipeline import close_grain_iterator, release_shared_memory
 from sgf_jax.data.transforms import EmptyCropError, TransformConfig, crop_frame, skip_marker
 
 
@@ -95,6 +96,10 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
     with shards.ShardWriter(out_dir, n, records_per_shard) as writer:
         bar = tqdm(it, total=n, desc=f"prepare {out_dir}", unit="frame", disable=not progress)
         for record in bar:
+            # a worker's record arrives in shared memory (grain's SharedMemoryArray): plain copies
+            # release each segment at once, so none is left to leak at exit (as pipeline's reader)
+            record = {k: np.array(v) if isinstance(v, np.ndarray) and type(v) is not np.ndarray
+                      else v for k, v in record.items()}
             if "_skipped" in record:
                 skipped += 1
                 reasons = (reasons + [str(record.get("_reason"))])[-5:]
@@ -109,6 +114,8 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
                     hand_model_name=getattr(source, "hand_model_name", "unknown"))
         writer.close(info, source.hand_faces, source.obj_faces, sources.source_hand(source))
     close_grain_iterator(it)
+    del it, loader, bar
+    release_shared_memory()  # the workers' last records, not left for the exit to report
     return shards.read_meta(out_dir)[0]
 
 

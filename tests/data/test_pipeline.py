@@ -74,6 +74,36 @@ def test_same_examples_with_0_and_2_workers():
     assert not np.array_equal(ref[0]["frame_id"], ref[3]["frame_id"])  # reshuffled per epoch
 
 
+_ONE_PASS_WITH_WORKERS = """
+from sgf_jax.data import pipeline, prepare
+from sgf_jax.data.sources import SpheresSource
+from sgf_jax.data.transforms import TransformConfig
+if __name__ == "__main__":
+    tcfg = TransformConfig(pose_grid=16, min_points=8)
+    src = SpheresSource("val", num_frames=20, width=64, height=48)
+    prepare.prepare(src, {out!r}, cfg=tcfg, num_workers=2, progress=False, meta={{"split": "val"}})
+    cfg = pipeline.DataConfig(source="shards", split="val", source_kwargs={{"path": {out!r}}},
+                              batch_size=2, shuffle=False, num_epochs=1, num_workers=2,
+                              shard_by_process=False)
+    with pipeline.make_iterator(cfg, tcfg) as it:
+        print("batches", sum(1 for _ in it))
+"""
+
+
+def test_reads_to_the_end_with_workers_leave_no_shared_memory_at_exit(tmp_path):
+    """A one-pass read with workers (validation, evaluation, prepare) read to its end and closed:
+    the process exits without multiprocessing's resource tracker finding shared memory to report
+    (grain keeps the workers' last outputs in reference cycles; 12 and 38 segments were reported
+    before the iterators' close collected them)."""
+    import subprocess
+    import sys
+    res = subprocess.run([sys.executable, "-c", _ONE_PASS_WITH_WORKERS.format(out=str(tmp_path / "val"))],
+                         capture_output=True, text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert res.returncode == 0, res.stderr
+    assert "batches 10" in res.stdout
+    assert "leaked shared_memory" not in res.stderr, res.stderr
+
+
 def test_restored_iterator_yields_same_next_batch():
     with pipeline.make_iterator(_cfg(), TCFG) as it:
         next(it)
