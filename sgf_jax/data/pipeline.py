@@ -295,7 +295,8 @@ class BatchIterator:
         """Stop the worker processes and free their shared-memory buffers (also on `with` exit)."""
         close_grain_iterator(self._it)
         self._it = None  # collected now, not during interpreter shutdown (grain's __del__ is noisy then)
-        release_shared_memory()
+        if self.loader.cfg.num_workers:  # in-process reads put nothing in shared memory
+            release_shared_memory()
 
     def __enter__(self):
         return self

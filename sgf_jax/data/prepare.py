@@ -115,7 +115,8 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
         writer.close(info, source.hand_faces, source.obj_faces, sources.source_hand(source))
     close_grain_iterator(it)
     del it, loader, bar
-    release_shared_memory()  # the workers' last records, not left for the exit to report
+    if num_workers:
+        release_shared_memory()  # the workers' last records, not left for the exit to report
     return shards.read_meta(out_dir)[0]
 
 
