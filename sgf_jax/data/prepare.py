@@ -96,8 +96,8 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
     with shards.ShardWriter(out_dir, n, records_per_shard) as writer:
         bar = tqdm(it, total=n, desc=f"prepare {out_dir}", unit="frame", disable=not progress)
         for record in bar:
-            # a worker's record arrives in shared memory (grain's SharedMemoryArray): plain copies
-            # release each segment at once, so none is left to leak at exit (as pipeline's reader)
+            # a worker's record arrives in shared memory (grain's SharedMemoryArray): plain copies,
+            # so none of it outlives this loop (release_shared_memory below frees the rest)
             record = {k: np.array(v) if isinstance(v, np.ndarray) and type(v) is not np.ndarray
                       else v for k, v in record.items()}
             if "_skipped" in record:

@@ -80,13 +80,13 @@ from sgf_jax.data.sources import SpheresSource
 from sgf_jax.data.transforms import TransformConfig
 if __name__ == "__main__":
     tcfg = TransformConfig(pose_grid=16, min_points=8)
-    src = SpheresSource("val", num_frames=20, width=64, height=48)
-    prepare.prepare(src, {out!r}, cfg=tcfg, num_workers=2, progress=False, meta={{"split": "val"}})
-    cfg = pipeline.DataConfig(source="shards", split="val", source_kwargs={{"path": {out!r}}},
-                              batch_size=2, shuffle=False, num_epochs=1, num_workers=2,
-                              shard_by_process=False)
+    kwargs = {{"num_frames": 20, "width": 64, "height": 48}}
+    cfg = pipeline.DataConfig(source="spheres", split="val", source_kwargs=kwargs, batch_size=2,
+                              shuffle=False, num_epochs=1, num_workers=2, shard_by_process=False)
     with pipeline.make_iterator(cfg, tcfg) as it:
         print("batches", sum(1 for _ in it))
+    prepare.prepare(SpheresSource("val", **kwargs), {out!r}, cfg=tcfg, num_workers=2,
+                    progress=False, meta={{"split": "val"}})  # last: nothing runs after it
 """
 
 
