@@ -95,7 +95,7 @@ def base(pose_grid: int = 88, shape_grid: int = 44) -> ml_collections.ConfigDict
     c.train.init_from_modules = ()  # () = every module both models share
 
     c.eval = ml_collections.ConfigDict()
-    c.eval.split = "val (unseen objects)"
+    c.eval.split = "val (unseen objects)"  # the validation log line's label (dataset configs set theirs)
     c.eval.batch_size = 32
     c.eval.num_batches = 32
     c.eval.baseline_batches = 8

@@ -18,6 +18,7 @@ def get_config(variant: str = "full"):
     c.data.hand_model = "mano"
     c.data.train_split = "train"
     c.data.val_split = "val"
+    c.eval.split = "val (S1: an unseen subject)"  # the validation log line's label
     c.data.num_train = 407_088
     c.data.image_height = 480
     c.data.image_width = 640

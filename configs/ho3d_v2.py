@@ -20,6 +20,7 @@ def get_config(variant: str = "full"):
     c.data.hand_model = "mano"
     c.data.train_split = "train"
     c.data.val_split = "valid"
+    c.eval.split = "valid (held-out training sequences)"  # the validation log line's label
     c.data.num_train = 66_034
     c.data.image_height = 480
     c.data.image_width = 640
