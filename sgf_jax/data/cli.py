@@ -27,14 +27,15 @@ class Chosen(NamedTuple):
     described: dict
 
 
-def add_source_arguments(p: argparse.ArgumentParser, what: str) -> None:
-    """--config, --source, --arg and --cube-mm on ``p``; ``what`` ends the --config help."""
+def add_source_arguments(p: argparse.ArgumentParser, what: str, frames_only: bool = False) -> None:
+    """--config, --source, --arg and --cube-mm on ``p``; ``what`` ends the --config help;
+    ``frames_only``: the command reads frames, so 'shards' is not offered."""
     p.add_argument("--config", default=None, metavar="FILE[:variant]",
                    help=f"{what} (with --config.KEY=VALUE overrides; the default without "
                         f"--source: {config_lib.DEFAULT_CONFIG})")
-    frame_sources = sorted(set(sources.SOURCES) | set(sources.PLUGINS))
+    names = sorted(set(sources.SOURCES) - ({"shards"} if frames_only else set()) | set(sources.PLUGINS))
     p.add_argument("--source", default=None, help=f"a source instead of a config: "
-                                                    f"{frame_sources} or a registered plugin")
+                                                    f"{names} or a registered plugin")
     p.add_argument("--arg", action="append", default=[], metavar="KEY=VALUE",
                    help="with --source: a source constructor argument (Python literal or string), "
                         "repeatable")
@@ -73,9 +74,13 @@ def source_kwargs(pairs) -> dict:
     return out
 
 
+_NOT_FRAMES = ("{what}: prepare reads a frame source (synth, ho3d_v3, dexycb_s1, ...), not crop "
+               "records (e.g. --source synth, or --config.data.source=synth)")
+
+
 def open_source(args: argparse.Namespace, split: str, frames_only: bool = False) -> Chosen:
     """The chosen source of ``split``; a bad config, source, split or folder exits with one line.
-    ``frames_only``: a config whose data.source is shards is refused (prepare reads frames)."""
+    ``frames_only``: a source of crop records (shards) is refused, named as it was chosen."""
     try:
         if args.source is not None:
             name, kwargs, config = args.source, source_kwargs(args.arg), None
@@ -86,13 +91,13 @@ def open_source(args: argparse.Namespace, split: str, frames_only: bool = False)
             spec = args.config or config_lib.DEFAULT_CONFIG
             config = config_lib.apply_overrides(config_lib.load_config(spec), args.overrides)
             name = config.data.source
-            if frames_only and name == "shards":
-                raise config_lib.ConfigError(
-                    "data.source=shards: prepare reads a frame source (synth, ho3d_v3, dexycb_s1, "
-                    "...), not shards; set the config's source, e.g. --config.data.source=synth")
+            if frames_only and name == "shards":  # before data.root is looked at
+                raise config_lib.ConfigError(_NOT_FRAMES.format(what="data.source=shards"))
             kwargs, cube_mm = task.source_kwargs(config, split), float(config.data.cube_mm)
             described = {"config": spec, "config_overrides": list(args.overrides)}
         source = sources.make_source(name, split, **kwargs)
+        if frames_only and getattr(source, "kind", "frame") != "frame":
+            raise ValueError(_NOT_FRAMES.format(what=f"--source {name}"))
     except (ValueError, FileNotFoundError) as e:  # ConfigError is a ValueError
         raise SystemExit(f"error: {e}") from None
     return Chosen(source, name, cube_mm, config, described)

@@ -124,7 +124,7 @@ def _parse_args(argv):
     p = argparse.ArgumentParser(prog="python -m sgf_jax.data.prepare",
                                 description=__doc__.split("\nWhat is stored")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    cli.add_source_arguments(p, "the shards of this training config's data")
+    cli.add_source_arguments(p, "the shards of this training config's data", frames_only=True)
     p.add_argument("--split", default="train")
     p.add_argument("--num", type=int, default=None, help="first N frames (default: all)")
     p.add_argument("--out", required=True, help="output directory (must not hold shards already)")

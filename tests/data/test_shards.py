@@ -132,7 +132,9 @@ def test_prepare_from_a_config_writes_the_frames_that_config_trains_on(tmp_path)
 
     for args, message in [
             (["--config.data.source=shards"], "error: data.source=shards: prepare reads a frame source"),
-            (["--config.data.nope=1"], "error: unknown config key 'data.nope'")]:
+            (["--config.data.nope=1"], "error: unknown config key 'data.nope'"),
+            (["--source", "shards", "--arg", f"path={out}", "--split", "val"],
+             "error: --source shards: prepare reads a frame source")]:
         with pytest.raises(SystemExit) as exit_:
             prepare.main(["--out", str(tmp_path / "no"), *args])
         assert str(exit_.value.code).startswith(message), exit_.value.code
