@@ -90,6 +90,10 @@ def base(pose_grid: int = 88, shape_grid: int = 44) -> ml_collections.ConfigDict
     c.train.eval_every = 5_000  # also validate every N steps while training (0: only at the end)
     c.train.keep_checkpoints = 3
     c.train.async_checkpoint = False
+    # resuming from a checkpoint whose data position this run cannot take up (another process
+    # count, data.workers, seed, split or source): 'stop' (naming what differs) | 'restart'
+    # (restore the model and optimizer, start the data stream at its beginning)
+    c.train.on_data_mismatch = "stop"
     c.train.compilation_cache = "default"  # $SGF_JAX_CACHE/xla (unset: ~/.cache/sgf_jax/xla); '' = off; or a folder
     c.train.init_from = ""  # another run's workdir: start from its checkpointed modules
     c.train.init_from_modules = ()  # () = every module both models share

@@ -13,6 +13,8 @@
 #
 # Preemption / time limit: SLURM sends SIGTERM (here 120 s before the end, --signal); the run saves
 # a checkpoint and exits 0; resubmitting the same command with the same workdir resumes exactly.
+# Resubmitted with another --nodes (a data position per process), it stops saying so; add
+# --config.train.on_data_mismatch=restart to go on from the checkpoint with a fresh data stream.
 #SBATCH --job-name=sgf_jax
 #SBATCH --nodes=1
 #SBATCH --ntasks-per-node=1

@@ -9,7 +9,9 @@
 # GPU), PYTHON (the interpreter, flags allowed). Flags after the config reach every task as given.
 # tests/test_launch.py runs this script under a stand-in srun.
 #
-# SIGTERM (sent 120 s before the time limit) -> checkpoint + clean exit; resubmit to resume.
+# SIGTERM (sent 120 s before the time limit) -> checkpoint + clean exit; resubmit to resume (with
+# another --nodes it stops saying so: --config.train.on_data_mismatch=restart goes on from the
+# checkpoint with a fresh data stream).
 #SBATCH --job-name=sgf_jax
 #SBATCH --nodes=1
 #SBATCH --ntasks-per-node=8

@@ -21,6 +21,7 @@ import dataclasses
 import gc
 import json
 import logging
+import re
 from typing import Any, Mapping
 
 import grain.python as grain
@@ -199,6 +200,8 @@ class Loader:
 
 # BatchIterator.stats: examples delivered, frames skipped, frames with NaN depth and their NaN
 # pixels, frames kept (on_empty='keep') with fewer than min_points points in the crop
+_REPR_FIELD = re.compile(r"(\w+)=([^,()]+)")  # 'name=value' in a repr such as grain's IndexSampler's
+
 NEW_STATS = {"examples": 0, "skipped": 0, "nan_frames": 0, "nan_pixels": 0, "few_point_frames": 0}
 
 
@@ -281,6 +284,29 @@ class BatchIterator:
         else:
             grain_state, row = self._it.get_state(), 0
         return json.dumps({"grain": grain_state.decode(), "row": int(row), "stats": self.stats}).encode()
+
+    def state_mismatch(self, saved: bytes | str) -> list[str]:
+        """What differs between a saved state (get_state's bytes, e.g. a checkpoint's) and this
+        iterator such that set_state cannot resume it (grain would refuse it): the worker count,
+        the sampler (the split's size, shuffling, seed, this process's shard) or the source. []
+        when it can resume it, or when `saved` is not such a state (set_state reports that)."""
+        try:
+            old = json.loads(json.loads(saved)["grain"])
+        except (ValueError, KeyError, TypeError):
+            return []
+        if not isinstance(old, dict):
+            return []
+        new = json.loads(self._it.get_state())
+        out = []
+        if old.get("worker_count") != new.get("worker_count"):
+            out.append(f"worker processes: saved {old.get('worker_count')}, this run {new.get('worker_count')}")
+        if old.get("sampler") != new.get("sampler"):
+            a, b = (dict(_REPR_FIELD.findall(str(x.get("sampler")))) for x in (old, new))
+            fields = [f"{k} {a.get(k)} -> {b.get(k)}" for k in dict.fromkeys([*a, *b]) if a.get(k) != b.get(k)]
+            out.append("sampler: " + (", ".join(fields) or f"{old.get('sampler')} -> {new.get('sampler')}"))
+        if old.get("data_source") != new.get("data_source"):
+            out.append(f"source: saved {old.get('data_source')}, this run {new.get('data_source')}")
+        return out
 
     def set_state(self, state: bytes) -> None:
         s = json.loads(state.decode() if isinstance(state, (bytes, bytearray)) else state)

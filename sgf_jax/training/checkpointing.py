@@ -30,6 +30,7 @@ log = logging.getLogger(__name__)
 
 TMP_MARKER = ".orbax-checkpoint-tmp"
 ITEMS = ("state", "data", "meta", "assets")
+_DATA_FILE = re.compile(r"process_(\d+)-of-(\d+)\.json")  # grain's handler: a file per process
 
 
 class IncompatibleCheckpointError(ConfigError):
@@ -107,6 +108,30 @@ class Checkpointer:
     def read_meta(self, step: int) -> dict:
         out = self.manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
         return dict(out["meta"])
+
+    def data_mismatch(self, step: int, data_iter: Any) -> list[str]:
+        """Why ``step``'s saved data-iterator position cannot resume ``data_iter`` (this run's):
+        it was saved by another number of processes (grain keeps a position per process), or what
+        the iterator's ``state_mismatch`` finds (BatchIterator: the worker count, the sampler, the
+        source). [] when it can, or when the step has no data item that reads (restore reports
+        a damaged one)."""
+        directory = self.directory / str(step) / "data"
+        try:
+            names = [p.name for p in directory.iterdir()]
+        except OSError:
+            return []
+        counts = sorted({int(m[2]) for name in names if (m := _DATA_FILE.fullmatch(name))})
+        if not counts:
+            return []
+        n, i = jax.process_count(), jax.process_index()
+        if counts != [n]:
+            return [f"processes: saved by {' and '.join(map(str, counts))}, this run has {n}"]
+        check = getattr(data_iter, "state_mismatch", None)
+        try:
+            saved = (directory / f"process_{i}-of-{n}.json").read_bytes()
+        except OSError:
+            return []
+        return list(check(saved)) if check is not None else []
 
     def check_shapes(self, step: int, expected: dict[str, Any]) -> None:
         """Raise IncompatibleCheckpointError when ``step``'s state items (``{'params': ...,

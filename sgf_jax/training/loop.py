@@ -196,6 +196,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
         raise config_lib.ConfigError(
             f"split {config.data.val_split!r}: {val_frames} frames, fewer than one validation "
             f"batch (eval.batch_size={config.eval.batch_size}; or eval.num_batches=0)")
+    if config.train.on_data_mismatch not in ("stop", "restart"):
+        raise config_lib.ConfigError(f"train.on_data_mismatch={config.train.on_data_mismatch!r}: "
+                                     f"expected 'stop' or 'restart'")
     optim_cfg = config_lib.view(optim.OptimConfig, config.optim)
     if is_main:
         workdir.mkdir(parents=True, exist_ok=True)
@@ -237,7 +240,23 @@ def _train(config, workdir: Path, task, dur: config_lib.Durations, sharding, loc
                                        variables_shape, sharding)
             ckpt.check_shapes(step_no, {"params": abstract.params, "batch_stats":
                                         abstract.batch_stats, "opt_state": abstract.opt_state})
-            return meta["stage"], ckpt.restore(step_no, abstract, train_iter)
+            data_iter = train_iter
+            differs = ckpt.data_mismatch(step_no, train_iter)
+            if differs and config.train.on_data_mismatch != "restart":
+                raise checkpointing.IncompatibleCheckpointError(
+                    f"checkpoint step {step_no} in {ckpt.directory}: its data position cannot "
+                    f"resume this run's data stream ({'; '.join(differs)}). Resume with the "
+                    f"run's process count and data settings (its config.json), or add "
+                    f"--config.train.on_data_mismatch=restart to restore the model and "
+                    f"optimizer of step {step_no} and start the data stream at its beginning "
+                    f"(the run's first examples again, unless --config.seed changes too)")
+            if differs:
+                if is_main:
+                    log.warning("checkpoint step %d: restoring the model and optimizer only; the "
+                                "data stream starts at its beginning (train.on_data_mismatch="
+                                "restart: %s)", step_no, "; ".join(differs))
+                data_iter = None
+            return meta["stage"], ckpt.restore(step_no, abstract, data_iter)
         found = ckpt.restore_latest_good(restore)
         if found is None:
             raise RuntimeError(f"{ckpt.directory} has checkpoints {ckpt.steps()} but none restores; "

@@ -42,3 +42,42 @@ def test_saved_state_restores_exactly(tmp_path, host_copy):
 def test_host_copy_is_the_one_process_default(tmp_path):
     assert jax.process_count() == 1
     assert checkpointing.Checkpointer(tmp_path).host_copy is True
+
+
+def test_a_data_position_other_settings_cannot_take_up_is_named(tmp_path):
+    """A checkpoint's data item holds each process's grain position: data_mismatch names what a
+    run with other settings could not resume from it (the worker count, the seed, the split's
+    size and source, the process count), and nothing when the settings are the run's."""
+    import shutil
+
+    from sgf_jax.data import pipeline
+    from sgf_jax.data.transforms import TransformConfig
+
+    tcfg = TransformConfig(pose_grid=16, min_points=8)
+
+    def loader(**kw):
+        return pipeline.make_loader(pipeline.DataConfig(**{
+            "source": "spheres", "split": "train", "batch_size": 4, "seed": 3,
+            "source_kwargs": {"num_frames": 12, "width": 64, "height": 48}, **kw}), tcfg)
+
+    it = iter(loader())
+    next(it)
+    ck = checkpointing.Checkpointer(tmp_path)
+    ck.save(1, {"step": np.int32(1)}, it, {"stage": "pose", "step": 1, "config": {}})
+    ck.wait()
+    it.close()
+
+    def differs(**kw):
+        with iter(loader(**kw)) as other:
+            return ck.data_mismatch(1, other)
+
+    assert differs() == []
+    assert differs(seed=4) == ["sampler: seed 3 -> 4"]
+    assert differs(num_workers=2) == ["worker processes: saved 0, this run 2"]
+    more = differs(source_kwargs={"num_frames": 16, "width": 64, "height": 48})
+    assert more[0] == "sampler: num_records 12 -> 16" and more[1].startswith("source: saved SpheresSource(")
+    data = tmp_path / "checkpoints" / "1" / "data"
+    shutil.move(data / "process_0-of-1.json", data / "process_0-of-2.json")  # as 2 processes save
+    (data / "process_1-of-2.json").write_text("{}")
+    assert differs() == ["processes: saved by 2, this run has 1"]
+    ck.close()

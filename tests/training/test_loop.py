@@ -413,3 +413,29 @@ def test_a_slurm_job_needs_no_address_flags(tmp_path):
     assert [p.returncode for p in procs] == [0, 0], outs
     assert "devices: 2 x cpu over 2 process(es); global batch 4 (2 per process)" in outs[0]
     assert checkpointing.Checkpointer(tmp_path).steps() == [1]
+
+
+def test_resuming_on_another_process_count_stops_or_restarts_the_data_stream(tmp_path):
+    """The newest checkpoint saved by 2 processes (a data position per process), an older one by
+    1: a 1-process resume stops in one line naming both counts and the way on, moving and
+    renaming nothing (it used to take the newest for damaged, rename it '.damaged' and resume
+    from the older one); with train.on_data_mismatch=restart it restores the newest's model and
+    optimizer and trains on from there."""
+    _run(tmp_path, **{"train.stages": "pose", "train.pose_steps": 4, "train.checkpoint_every": 2,
+                      "eval.num_batches": 0})
+    data = tmp_path / "checkpoints" / "4" / "data"
+    shutil.move(data / "process_0-of-1.json", data / "process_0-of-2.json")  # as 2 processes save
+    shutil.copy(data / "process_0-of-2.json", data / "process_1-of-2.json")
+    more = {"train.stages": "pose", "train.pose_steps": 5, "train.checkpoint_every": 5,
+            "eval.num_batches": 0}
+    with pytest.raises(checkpointing.IncompatibleCheckpointError,
+                       match=r"step 4 .*\(processes: saved by 2, this run has 1\).*"
+                             r"--config\.train\.on_data_mismatch=restart"):
+        _run(tmp_path, **more)
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["2", "4"]
+    losses = _losses(tmp_path)
+    result = _run(tmp_path, **more, **{"train.on_data_mismatch": "restart"})
+    assert result["step"] == 5 and checkpointing.Checkpointer(tmp_path).steps() == [2, 4, 5]
+    assert sorted(_losses(tmp_path)) == [1, 2, 3, 4, 5] and _losses(tmp_path)[4] == losses[4]
+    with pytest.raises(config_lib.ConfigError, match="train.on_data_mismatch='again'"):
+        _run(tmp_path, **{"train.on_data_mismatch": "again"})
