@@ -14,6 +14,10 @@ from sgf_jax.inference import artifact, exporter
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "inference"))
 import tiny_model  # noqa: E402
 
+# conftest.spheres_run (a ~50 s training run) and this module's exported artifact: built once,
+# in one worker of `pytest -n`
+pytestmark = pytest.mark.xdist_group("spheres_run")
+
 G = 8
 
 

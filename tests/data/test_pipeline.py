@@ -14,6 +14,10 @@ from sgf_jax.data.sources import SpheresSource
 from sgf_jax.data.transforms import TransformConfig
 from sgf_jax.geometry import heatmaps, voxels
 
+# these tests count /dev/shm segments, so under `pytest -n` they run one after another in one worker
+# (no other test starts grain workers)
+pytestmark = pytest.mark.xdist_group("grain_workers")
+
 TCFG = TransformConfig(pose_grid=16, augment=True, min_points=8)
 
 

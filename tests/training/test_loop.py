@@ -23,6 +23,9 @@ from sgf_jax.training import checkpointing, loop
 from sgf_jax.training.metrics import read_metrics
 from tests.training.standin import GRID, StandInTask, tiny_config
 
+# the module's reference run: trained once, in one worker of `pytest -n`
+pytestmark = pytest.mark.xdist_group("test_loop")
+
 REPO = Path(__file__).resolve().parents[2]
 SCRIPT = str(REPO / "tests" / "training" / "standin.py")
 # 5 pose steps + 7 shape steps; checkpoints at 3, 5 (stage end), 6, 9, 12; a line per step.

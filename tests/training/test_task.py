@@ -34,6 +34,7 @@ def test_bad_model_setting_names_the_dataclass():
         task_lib.model_config(config)
 
 
+@pytest.mark.xdist_group("spheres_run")  # conftest.spheres_run: trained once, beside tests/test_export.py
 def test_both_stages_train_and_validate_on_spheres(spheres_run):
     config, work, result = spheres_run  # conftest: 2 pose steps, 1 shape step, at grid 16 / 8
     assert result["status"] == "done" and result["step"] == 3
