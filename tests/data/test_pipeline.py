@@ -42,7 +42,10 @@ def _examples(batches):
 
 
 def _shm_segments() -> set[str]:
-    return set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
+    """multiprocessing.shared_memory's segments (grain's batches): 'psm_*', not the 'sem.*'
+    semaphores that any multiprocessing program on the machine keeps there."""
+    names = os.listdir("/dev/shm") if os.path.isdir("/dev/shm") else []
+    return {n for n in names if n.startswith("psm_")}
 
 
 def _left_in_shm(before: set[str], wait_s: float = 15.0) -> set[str]:
