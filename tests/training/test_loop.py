@@ -146,6 +146,10 @@ def test_one_device_and_four_fake_devices_give_the_same_losses(reference, tmp_pa
     four, one = _losses(tmp_path / "four"), _losses(reference)
     np.testing.assert_allclose([four[s] for s in (1, 2, 3)], [one[s] for s in (1, 2, 3)],
                                rtol=LOSS_RTOL)
+    # resumed on 1 device (the same process count): the 4-device checkpoint's state goes on
+    assert _run(tmp_path / "four", **{"train.stages": "pose", "train.pose_steps": 5})["step"] == 5
+    resumed = _losses(tmp_path / "four")
+    np.testing.assert_allclose([resumed[s] for s in (4, 5)], [one[s] for s in (4, 5)], rtol=LOSS_RTOL)
 
 
 def test_killed_then_preempted_run_resumes_bitwise(reference, tmp_path):
