@@ -24,7 +24,7 @@ def default_workdir(spec: str) -> str:
 def main(argv: list[str] | None = None) -> int:
     from sgf_jax import config as config_lib
     from sgf_jax.io import DataFileError, UnsafePickleError
-    from sgf_jax.training import loop, sharding
+    from sgf_jax.training import checkpointing, loop, sharding
 
     argv = sys.argv[1:] if argv is None else argv
     if any(a in ("-h", "--help") for a in argv):
@@ -54,8 +54,8 @@ def main(argv: list[str] | None = None) -> int:
         # above; other errors keep their traceback
         print(f"error: {err}", file=sys.stderr)
         return 2
-    except loop.NonFiniteLossError as err:
-        print(f"error: {err}", file=sys.stderr)
+    except (loop.NonFiniteLossError, checkpointing.CheckpointWriteError) as err:
+        print(f"error: {err}", file=sys.stderr)  # the run's last good checkpoint is kept
         return 1
     return 0 if result["status"] in ("done", "preempted") else 1
 

@@ -11,7 +11,9 @@ its template meshes), so that a checkpoint rebuilds its model without the datase
 
 from __future__ import annotations
 
+import errno
 import logging
+import os
 import re
 import shutil
 import warnings
@@ -36,6 +38,14 @@ _DATA_FILE = re.compile(r"process_(\d+)-of-(\d+)\.json")  # grain's handler: a f
 class IncompatibleCheckpointError(ConfigError):
     """A checkpoint whose variables or optimizer state are not those this config builds (other
     model or optimizer settings): not damage, so no older step is tried and nothing is moved."""
+
+
+class CheckpointWriteError(RuntimeError):
+    """A checkpoint that could not be written (a full disk or quota, permissions): the run stops;
+    the complete steps before it are kept and the same command resumes from the newest."""
+
+
+_FULL = ("No space left on device", "Disk quota exceeded", "File too large")
 
 
 def _handlers() -> dict:
@@ -100,10 +110,36 @@ class Checkpointer:
             args["data"] = grain.checkpoint.CheckpointSave(data_iter)
         if assets:
             args["assets"] = ocp.args.StandardSave({k: np.asarray(v) for k, v in assets.items()})
-        self.manager.save(step, args=ocp.args.Composite(**args), force=True)
+        try:
+            self.manager.save(step, args=ocp.args.Composite(**args), force=True)
+        except Exception as err:  # noqa: BLE001 - orbax / tensorstore raise ValueError, OSError, ...
+            raise self._write_failed(step, err) from err
+
+    def _write_failed(self, step: int | None, err: Exception) -> CheckpointWriteError:
+        text = str(err).strip()
+        full = next((f for f in _FULL if f in text), None) or (
+            os.strerror(err.errno) if getattr(err, "errno", None) in (errno.ENOSPC, errno.EDQUOT,
+                                                                      errno.EFBIG) else None)
+        # tensorstore's messages run to several hundred characters of paths: the OS's reason
+        reason = full or (text.splitlines()[0][:300] if text else type(err).__name__)
+        try:
+            complete = sorted(int(p.name) for p in self.directory.iterdir()
+                              if p.name.isdigit() and int(p.name) != step)
+        except OSError:
+            complete = []
+        what = f"checkpoint step {step}" if step is not None else "a checkpoint"
+        then = (f"the same command resumes from step {complete[-1]} (the newest complete one)"
+                if complete else "the same command starts afresh (no step is complete)")
+        fix = "free space there (or lower train.keep_checkpoints), then" if full else \
+            "once the folder can be written,"
+        return CheckpointWriteError(f"{what} could not be written in {self.directory}: {reason}. "
+                                    f"Training stopped; {fix} {then}")
 
     def wait(self) -> None:
-        self.manager.wait_until_finished()
+        try:
+            self.manager.wait_until_finished()
+        except Exception as err:  # noqa: BLE001 - an async save's failure surfaces here
+            raise self._write_failed(None, err) from err
 
     def read_meta(self, step: int) -> dict:
         out = self.manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
@@ -205,7 +241,7 @@ class Checkpointer:
         return found
 
     def close(self) -> None:
-        self.manager.wait_until_finished()
+        self.wait()
         self.manager.close()
 
 

@@ -139,7 +139,8 @@ def tiny_config(**overrides):
 
 
 def main(argv):
-    """Subprocess entry: flags like python -m sgf_jax.train plus --nan_index, --dump."""
+    """Subprocess entry: flags like python -m sgf_jax.train plus --nan_index, --dump, --signals,
+    --file_size_limit (bytes: RLIMIT_FSIZE, so that larger checkpoint files fail to write)."""
     import json
 
     from sgf_jax.training import loop, sharding
@@ -152,11 +153,21 @@ def main(argv):
     config = tiny_config(**dict(o[len("--config."):].split("=", 1) for o in overrides))
     signals = {int(k): v for k, v in (s.split(":") for s in flags.get("signals", "").split(",") if s)}
     task = StandInTask(config, nan_index=int(flags.get("nan_index", -1)), signals=signals)
+    if "file_size_limit" in flags:  # writes past it fail (EFBIG), as on a full disk
+        import resource
+        import signal
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        limit = int(flags["file_size_limit"])
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    from sgf_jax.training import checkpointing
     try:
         result = loop.train_and_evaluate(config, flags["workdir"], task=task)
     except loop.NonFiniteLossError as err:
         print("NONFINITE:", err, flush=True)
         return 3
+    except checkpointing.CheckpointWriteError as err:
+        print("CHECKPOINT_WRITE:", err, flush=True)
+        return 4
     if "dump" in flags and jax.process_index() == 0:
         from sgf_jax.training import checkpointing
         _, variables = checkpointing.restore_for_inference(flags["workdir"])

@@ -446,3 +446,22 @@ def test_resuming_on_another_process_count_stops_or_restarts_the_data_stream(tmp
     assert sorted(_losses(tmp_path)) == [1, 2, 3, 4, 5] and _losses(tmp_path)[4] == losses[4]
     with pytest.raises(config_lib.ConfigError, match="train.on_data_mismatch='again'"):
         _run(tmp_path, **{"train.on_data_mismatch": "again"})
+
+
+def test_a_checkpoint_that_cannot_be_written_stops_the_run_keeping_the_last_good_one(tmp_path):
+    """A save that fails (here a real EFBIG: a file-size limit below the checkpoint's files, as
+    a full disk or quota fails) stops the run with one message naming the step, the OS's reason
+    and the step to resume from; the same command with room resumes from it."""
+    _run(tmp_path, **{"train.stages": "pose", "train.pose_steps": 2, "train.checkpoint_every": 2,
+                      "eval.num_batches": 0})
+    more = {"train.stages": "pose", "train.pose_steps": 4, "train.checkpoint_every": 1,
+            "eval.num_batches": 0}
+    proc = _script(tmp_path, "--file_size_limit=4096", **more)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 4, out
+    line = next(x for x in out.splitlines() if x.startswith("CHECKPOINT_WRITE:"))
+    assert (f"checkpoint step 3 could not be written in {tmp_path / 'checkpoints'}: File too large. "
+            "Training stopped; free space there (or lower train.keep_checkpoints), then the same "
+            "command resumes from step 2 (the newest complete one)") in line, line
+    assert checkpointing.Checkpointer(tmp_path).steps() == [2]
+    assert _run(tmp_path, **more)["step"] == 4 and sorted(_losses(tmp_path)) == [1, 2, 3, 4]
