@@ -11,6 +11,7 @@ XLA:CPU's per-step buffers most of their page faults (sgf_jax/runtime.py; SGF_JA
 
 from __future__ import annotations
 
+import errno
 import sys
 
 
@@ -56,6 +57,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except (loop.NonFiniteLossError, checkpointing.CheckpointWriteError) as err:
         print(f"error: {err}", file=sys.stderr)  # the run's last good checkpoint is kept
+        return 1
+    except OSError as err:
+        if err.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+            raise
+        print(f"error: writing in {workdir} ({err.filename or 'a file'}): {err.strerror}. The "
+              f"complete checkpoints are kept: free space there, then the same command resumes "
+              f"from the newest", file=sys.stderr)
         return 1
     return 0 if result["status"] in ("done", "preempted") else 1
 

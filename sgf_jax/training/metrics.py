@@ -49,8 +49,13 @@ class MetricsWriter:
             return
         record = {"step": int(step), "split": split, "time": round(time.time(), 3)}
         record.update({k: _scalar(v) for k, v in metrics.items()})
-        with self.path.open("a") as f:
-            f.write(json.dumps(record) + "\n")
+        try:
+            with self.path.open("a") as f:
+                f.write(json.dumps(record) + "\n")
+        except OSError as err:  # a full disk: a write's error names no file
+            if err.filename is None:
+                raise OSError(err.errno, err.strerror, str(self.path)) from err
+            raise
         if self._tb is not None:
             for k, v in record.items():
                 if k not in ("step", "time", "split") and isinstance(v, (int, float)):

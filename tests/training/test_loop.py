@@ -465,3 +465,32 @@ def test_a_checkpoint_that_cannot_be_written_stops_the_run_keeping_the_last_good
             "command resumes from step 2 (the newest complete one)") in line, line
     assert checkpointing.Checkpointer(tmp_path).steps() == [2]
     assert _run(tmp_path, **more)["step"] == 4 and sorted(_losses(tmp_path)) == [1, 2, 3, 4]
+
+
+def test_a_full_disk_while_writing_the_metrics_is_one_line_naming_the_file(tmp_path, monkeypatch, capsys):
+    """metrics.jsonl's write on a full disk (a real EFBIG under a file-size limit, in a child
+    process) names the file; the train command prints such an error in one line, exit status 1."""
+    import errno
+
+    from sgf_jax import train
+    code = ("import resource, signal, sys\n"
+            "from sgf_jax.training.metrics import MetricsWriter\n"
+            "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
+            "w = MetricsWriter(sys.argv[1])\n"
+            "resource.setrlimit(resource.RLIMIT_FSIZE, (512, 512))\n"
+            "try:\n"
+            "    for step in range(100):\n"
+            "        w.write(step, {'loss': 0.5})\n"
+            "except OSError as err:\n"
+            "    print('ERRNO', err.errno, err.filename)\n")
+    res = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True,
+                         cwd=REPO, timeout=120)
+    assert f"ERRNO {errno.EFBIG} {tmp_path / 'metrics.jsonl'}" in res.stdout, res.stdout + res.stderr
+
+    def full(config, workdir):
+        raise OSError(errno.ENOSPC, "No space left on device", str(Path(workdir) / "metrics.jsonl"))
+    monkeypatch.setattr(loop, "train_and_evaluate", full)
+    assert train.main([f"--workdir={tmp_path}"]) == 1
+    err = capsys.readouterr().err
+    assert (f"error: writing in {tmp_path} ({tmp_path / 'metrics.jsonl'}): No space left on device. "
+            "The complete checkpoints are kept") in err and "Traceback" not in err
