@@ -61,9 +61,10 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as err:
         if err.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
             raise
-        print(f"error: writing in {workdir} ({err.filename or 'a file'}): {err.strerror}. The "
-              f"complete checkpoints are kept: free space there, then the same command resumes "
-              f"from the newest", file=sys.stderr)
+        steps = checkpointing.complete_steps(checkpointing.checkpoint_dir(workdir))
+        then = f"resumes from step {steps[-1]}" if steps else "starts afresh (no checkpoint yet)"
+        print(f"error: writing in {workdir} ({err.filename or 'a file'}): {err.strerror}. Free "
+              f"space there, then the same command {then}", file=sys.stderr)
         return 1
     return 0 if result["status"] in ("done", "preempted") else 1
 

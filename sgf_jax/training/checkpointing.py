@@ -64,6 +64,15 @@ def checkpoint_dir(workdir: str | Path) -> Path:
     return Path(workdir).resolve() / "checkpoints"
 
 
+def complete_steps(directory: Path) -> list[int]:
+    """The steps whose checkpoint directories are complete (orbax renames a step's temporary
+    directory to its number once it is), oldest first; [] when there are none."""
+    try:
+        return sorted(int(p.name) for p in Path(directory).iterdir() if p.name.isdigit())
+    except OSError:
+        return []
+
+
 def unfinished(directory: Path) -> list[Path]:
     """Temporary directories of saves that never finished (killed mid-write)."""
     if not directory.is_dir():
@@ -122,11 +131,7 @@ class Checkpointer:
                                                                       errno.EFBIG) else None)
         # tensorstore's messages run to several hundred characters of paths: the OS's reason
         reason = full or (text.splitlines()[0][:300] if text else type(err).__name__)
-        try:
-            complete = sorted(int(p.name) for p in self.directory.iterdir()
-                              if p.name.isdigit() and int(p.name) != step)
-        except OSError:
-            complete = []
+        complete = [s for s in complete_steps(self.directory) if s != step]
         what = f"checkpoint step {step}" if step is not None else "a checkpoint"
         then = (f"the same command resumes from step {complete[-1]} (the newest complete one)"
                 if complete else "the same command starts afresh (no step is complete)")
