@@ -11,7 +11,6 @@ XLA:CPU's per-step buffers most of their page faults (sgf_jax/runtime.py; SGF_JA
 
 from __future__ import annotations
 
-import errno
 import sys
 
 
@@ -59,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)  # the run's last good checkpoint is kept
         return 1
     except OSError as err:
-        if err.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+        if err.errno not in checkpointing.DISK_FULL_ERRNOS:
             raise
         steps = checkpointing.complete_steps(checkpointing.checkpoint_dir(workdir))
         then = f"resumes from step {steps[-1]}" if steps else "starts afresh (no checkpoint yet)"

@@ -45,7 +45,10 @@ class CheckpointWriteError(RuntimeError):
     the complete steps before it are kept and the same command resumes from the newest."""
 
 
-_FULL = ("No space left on device", "Disk quota exceeded", "File too large")
+# A full disk, a quota, a file-size limit: the errors a write meets when there is no room, and
+# the words tensorstore's messages carry for them
+DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+_FULL = tuple(os.strerror(e) for e in DISK_FULL_ERRNOS)
 
 
 def _handlers() -> dict:
@@ -127,8 +130,7 @@ class Checkpointer:
     def _write_failed(self, step: int | None, err: Exception) -> CheckpointWriteError:
         text = str(err).strip()
         full = next((f for f in _FULL if f in text), None) or (
-            os.strerror(err.errno) if getattr(err, "errno", None) in (errno.ENOSPC, errno.EDQUOT,
-                                                                      errno.EFBIG) else None)
+            os.strerror(err.errno) if getattr(err, "errno", None) in DISK_FULL_ERRNOS else None)
         # tensorstore's messages run to several hundred characters of paths: the OS's reason
         reason = full or (text.splitlines()[0][:300] if text else type(err).__name__)
         complete = [s for s in complete_steps(self.directory) if s != step]
