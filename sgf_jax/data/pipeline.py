@@ -198,10 +198,10 @@ class Loader:
         return BatchIterator(self)
 
 
-# BatchIterator.stats: examples delivered, frames skipped, frames with NaN depth and their NaN
-# pixels, frames kept (on_empty='keep') with fewer than min_points points in the crop
 _REPR_FIELD = re.compile(r"(\w+)=([^,()]+)")  # 'name=value' in a repr such as grain's IndexSampler's
 
+# BatchIterator.stats: examples delivered, frames skipped, frames with NaN depth and their NaN
+# pixels, frames kept (on_empty='keep') with fewer than min_points points in the crop
 NEW_STATS = {"examples": 0, "skipped": 0, "nan_frames": 0, "nan_pixels": 0, "few_point_frames": 0}
 
 

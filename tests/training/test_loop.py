@@ -76,7 +76,7 @@ def reference(tmp_path_factory):
 def test_reference_run_writes_metrics_checkpoints_and_validation(reference):
     steps = sorted(_losses(reference))
     assert steps == list(range(1, 13))
-    assert checkpointing.complete_steps(Path(reference) / "checkpoints") == [6, 9, 12]  # keep the last 3
+    assert checkpointing.complete_steps(reference / "checkpoints") == [6, 9, 12]  # keep the last 3
     val = [r for r in read_metrics(reference) if r["split"] == "val"][0]
     assert np.isfinite(val["err"]) and np.isfinite(val["baseline_err"]) and val["num_examples"] == 8
     config, variables, assets = checkpointing.restore_model(reference)
@@ -160,7 +160,7 @@ def test_killed_then_preempted_run_resumes_bitwise(reference, tmp_path):
     proc = _script(workdir, "--signals=8:KILL")
     out, _ = proc.communicate(timeout=120)
     assert proc.returncode == -9, out
-    assert checkpointing.complete_steps(Path(workdir) / "checkpoints")[-1] == 6
+    assert checkpointing.complete_steps(workdir / "checkpoints")[-1] == 6
     # Resumed from 6; SIGTERM during the fetch for step 10 -> saves step 10 and exits cleanly.
     proc = _script(workdir, "--signals=9:TERM")
     out, _ = proc.communicate(timeout=120)
@@ -362,7 +362,7 @@ def test_nan_in_a_batch_stops_cleanly_keeping_the_last_good_checkpoint(tmp_path)
         loop.train_and_evaluate(config, tmp_path, task=StandInTask(config, nan_index=nan_index))
     msg = str(err.value)
     assert "at step 8" in msg and "last good checkpoint: step 6" in msg
-    assert checkpointing.complete_steps(Path(tmp_path) / "checkpoints") == [3, 5, 6]
+    assert checkpointing.complete_steps(tmp_path / "checkpoints") == [3, 5, 6]
     assert read_metrics(tmp_path)[-1]["nonfinite"] == 1
 
 
@@ -389,7 +389,7 @@ def test_two_processes_on_loopback_train_two_steps(tmp_path):
     outs = [p.communicate(timeout=120)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     assert "devices: 2 x cpu over 2 process(es); global batch 4 (2 per process)" in outs[0]
-    assert checkpointing.complete_steps(Path(tmp_path) / "checkpoints") == [2]
+    assert checkpointing.complete_steps(tmp_path / "checkpoints") == [2]
     assert sorted(_losses(tmp_path)) == [1, 2]
     # validated after step 1 (train.eval_every) and at the end, both processes together
     assert [r["step"] for r in read_metrics(tmp_path) if r["split"] == "val"] == [1, 2]
@@ -421,7 +421,7 @@ def test_a_slurm_job_needs_no_address_flags(tmp_path):
     outs = [p.communicate(timeout=120)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     assert "devices: 2 x cpu over 2 process(es); global batch 4 (2 per process)" in outs[0]
-    assert checkpointing.complete_steps(Path(tmp_path) / "checkpoints") == [1]
+    assert checkpointing.complete_steps(tmp_path / "checkpoints") == [1]
 
 
 def test_resuming_on_another_process_count_stops_or_restarts_the_data_stream(tmp_path):
@@ -444,7 +444,7 @@ def test_resuming_on_another_process_count_stops_or_restarts_the_data_stream(tmp
     assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["2", "4"]
     losses = _losses(tmp_path)
     result = _run(tmp_path, **more, **{"train.on_data_mismatch": "restart"})
-    assert result["step"] == 5 and checkpointing.complete_steps(Path(tmp_path) / "checkpoints") == [2, 4, 5]
+    assert result["step"] == 5 and checkpointing.complete_steps(tmp_path / "checkpoints") == [2, 4, 5]
     assert sorted(_losses(tmp_path)) == [1, 2, 3, 4, 5] and _losses(tmp_path)[4] == losses[4]
     with pytest.raises(config_lib.ConfigError, match="train.on_data_mismatch='again'"):
         _run(tmp_path, **{"train.on_data_mismatch": "again"})
