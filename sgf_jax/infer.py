@@ -6,7 +6,8 @@
 
 Writes OUTDIR/<frame>/hand.ply, object.ply, joints.json (mm, OpenCV camera frame) and preview.png,
 plus OUTDIR/summary.json. Without --center the crop center is estimated from the depth (the
-method is written to joints.json). Exit status: 0 all frames ok, 1 some failed, 2 nothing ran.
+method is written to joints.json). Exit status: 0 all frames ok, 1 some failed (or a full disk
+stopped the run: the frames written are kept, the others are listed), 2 nothing ran.
 The compiled model is kept in XLA's persistent cache (--compilation-cache, by default training's
 $SGF_JAX_CACHE/xla, ~/.cache/sgf_jax/xla when that is unset), so a later run on the same machine
 starts without its compile.
@@ -14,6 +15,7 @@ starts without its compile.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 
@@ -66,7 +68,14 @@ def main(argv=None) -> int:
     if summary["ok"] and center is None:
         print(f"crop center: {summary['center_source']}")
     print(f"{len(summary['ok'])} frame(s) written to {a.out}, {len(summary['failed'])} failed")
-    return 1 if summary["failed"] else 0
+    if "stopped" in summary:
+        print(f"error: stopped, the disk is full ({summary['stopped']}); "
+              f"{len(summary['not_attempted'])} frame(s) not attempted. The frames written are "
+              f"kept: free space in {a.out} (or pick another --out) and run again", file=sys.stderr)
+    if "summary_not_written" in summary:
+        print(f"error: {os.path.join(a.out, 'summary.json')} not written: "
+              f"{summary['summary_not_written']}", file=sys.stderr)
+    return 1 if summary["failed"] or "stopped" in summary or "summary_not_written" in summary else 0
 
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ def default_workdir(spec: str) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     from sgf_jax import config as config_lib
-    from sgf_jax.io import DataFileError, UnsafePickleError
+    from sgf_jax.io import DataFileError, UnsafePickleError, is_disk_full
     from sgf_jax.training import checkpointing, loop, sharding
 
     argv = sys.argv[1:] if argv is None else argv
@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)  # the run's last good checkpoint is kept
         return 1
     except OSError as err:
-        if err.errno not in checkpointing.DISK_FULL_ERRNOS:
+        if not is_disk_full(err):
             raise
         steps = checkpointing.complete_steps(checkpointing.checkpoint_dir(workdir))
         then = f"resumes from step {steps[-1]}" if steps else "starts afresh (no checkpoint yet)"

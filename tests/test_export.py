@@ -355,3 +355,57 @@ def test_a_config_that_changes_the_model_is_refused_in_one_line(spheres_run, tmp
     assert "Traceback" not in err  # flax's reason follows, naming the parameter (worded
     assert re.search(r'[Ff]or parameter "\w+" in "/sgf/', err), err  # otherwise before flax 0.11)
     assert not (tmp_path / "art").exists() and not list(run_dir.glob("eval_*"))
+
+
+def test_evaluate_prints_its_metrics_when_an_output_cannot_be_written(spheres_run, tmp_path, capsys):
+    """An output of `python -m sgf_jax.evaluate` that cannot be written (here a folder in the way
+    of eval_val.png, a real OSError like a full disk's) is named in one line, exit status 1; the
+    metrics are still printed and eval_val.json is still written, listing it."""
+    import shutil
+
+    from sgf_jax.evaluate import __main__ as evaluate_main
+
+    _, run_dir, _ = spheres_run
+    work = tmp_path / "run"
+    shutil.copytree(run_dir, work)
+    (work / "eval_val.png").mkdir()
+    assert evaluate_main.main(["--workdir", str(work), "--max-batches", "1"]) == 1
+    out, err = capsys.readouterr()
+    assert "hand V err" in out and json.loads(out.strip().splitlines()[-1])["num_frames"] == 2
+    assert f"error: could not write {work / 'eval_val.png'}: Is a directory" in err, err[-2000:]
+    assert "Traceback" not in err
+    saved = json.load(open(work / "eval_val.json"))
+    assert saved["not_written"] == {str(work / "eval_val.png"): "Is a directory"}
+    assert saved["num_frames"] == 2 and sorted(os.listdir(work / "eval_val.png")) == []
+    assert not [n for n in os.listdir(work) if n.startswith(".eval_val")]  # no temporary left
+
+
+def test_an_export_that_cannot_be_written_leaves_the_artifact_there_as_it_was(exported, tmp_path):
+    """A real write error (EFBIG under RLIMIT_FSIZE in a child process, as a full disk gives
+    ENOSPC): ArtifactWriteError names the folder, the reason and the room needed; the artifact
+    already there is unchanged and loads, and no staging folder is left."""
+    import shutil
+
+    out = tmp_path / "art"
+    shutil.copytree(exported[0], out)
+    before = {n: (out / n).read_bytes() for n in os.listdir(out)}
+    child = ("import resource, signal, sys\n"
+             "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"  # the write fails instead of killing
+             f"sys.path.insert(0, {os.path.join(os.path.dirname(__file__), 'inference')!r})\n"
+             "import tiny_model\n"
+             "from sgf_jax.inference import exporter\n"
+             f"infer, variables, hf, of = tiny_model.make({G}, seed=1)\n"
+             f"spec = exporter.ArtifactSpec({G}, {G // 2}, 200.0, hf, of)\n"
+             "resource.setrlimit(resource.RLIMIT_FSIZE, (1024, 1024))\n"
+             "try:\n"
+             f"    exporter.export_artifact({str(out)!r}, infer, variables, spec)\n"
+             "except exporter.ArtifactWriteError as e:\n"
+             "    print(e)\n"
+             "    sys.exit(3)\n")
+    r = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, timeout=300,
+                       cwd=os.path.dirname(os.path.dirname(__file__)))
+    assert r.returncode == 3, r.stderr[-2000:]
+    assert re.match(rf"the artifact could not be written in {re.escape(str(out))}: File too large "
+                    rf"\(function\.jax\); it takes about \d+(\.\d)? [KM]iB\. Nothing in .* was changed", r.stdout), r.stdout
+    assert {n: (out / n).read_bytes() for n in os.listdir(out)} == before  # no .export-* folder either
+    assert artifact.load(str(out)).manifest == exported[3]

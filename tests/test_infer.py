@@ -243,3 +243,41 @@ def test_each_frame_reads_its_own_intrinsics_from_ho3d_or_dexycb_files(model_dir
     fxs = sorted(json.load(open(tmp_path / "out_dex" / n / "joints.json"))["intrinsics_px"][0]
                  for n in ("aligned_depth_to_color_000000", "aligned_depth_to_color_000000_2"))
     assert fxs == [F, 2 * F]
+
+
+def test_a_full_disk_stops_the_run_and_leaves_no_partial_file(model_dir, tmp_path):
+    """A real write error (EFBIG under RLIMIT_FSIZE, as a full disk or quota gives ENOSPC /
+    EDQUOT) while writing the first frame's preview: no partial file is left, the files written
+    before it are whole, the run stops there (the rest would fail the same way) and says which
+    frames were not attempted, exit status 1."""
+    import subprocess
+
+    import trimesh
+
+    src = tmp_path / "frames"
+    src.mkdir()
+    for name in ("a", "b", "c", "d"):
+        np.save(src / f"{name}.npy", synthetic_depth())
+    args = ["--model", model_dir, "--depth", str(src), "--intrinsics", INTRINSICS, "--batch-size", "2",
+            "--compilation-cache", ""]
+    # the sizes of a frame's files without its preview: the limit lets them through, not the PNG
+    assert infer.main(args + ["--out", str(tmp_path / "probe"), "--no-preview"]) == 0
+    limit = max(os.path.getsize(tmp_path / "probe" / "a" / f) for f in os.listdir(tmp_path / "probe" / "a")) + 1024
+    out = tmp_path / "out"
+    child = ("import resource, signal, sys\n"
+             "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"  # the write fails instead of killing
+             f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit}))\n"
+             "from sgf_jax import infer\n"
+             f"sys.exit(infer.main({args + ['--out', str(out)]!r}))\n")
+    r = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, timeout=300,
+                       cwd=os.path.dirname(os.path.dirname(__file__)))
+    assert r.returncode == 1, r.stderr[-2000:]
+    assert "error: stopped, the disk is full" in r.stderr and "preview.png" in r.stderr, r.stderr[-2000:]
+    assert "3 frame(s) not attempted" in r.stderr, r.stderr[-2000:]
+    assert sorted(os.listdir(out / "a")) == ["hand.ply", "joints.json", "object.ply"]  # no partial PNG
+    assert trimesh.load(out / "a" / "hand.ply", process=False).vertices.shape == (6, 3)
+    assert json.load(open(out / "a" / "joints.json")) == json.load(open(tmp_path / "probe" / "a" / "joints.json"))
+    assert sorted(os.listdir(out)) == ["a", "summary.json"]
+    summary = json.load(open(out / "summary.json"))
+    assert [os.path.basename(p) for p in summary["not_attempted"]] == ["b.npy", "c.npy", "d.npy"]
+    assert "File too large" in summary["failed"][str(src / "a.npy")]

@@ -28,6 +28,7 @@ import numpy as np  # noqa: E402
 from sgf_jax.data import cli  # noqa: E402
 from sgf_jax.data.transforms import QUANT, Transform, TransformConfig  # noqa: E402
 from sgf_jax.geometry import camera, voxels  # noqa: E402
+from sgf_jax.io.files import savefig_atomic  # noqa: E402
 
 BONES = [(0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (0, 9), (9, 10), (10, 11),
          (11, 12), (0, 13), (13, 14), (14, 15), (15, 16), (0, 17), (17, 18), (18, 19), (19, 20)]
@@ -192,7 +193,7 @@ def main(argv=None) -> int:
         frame, np.random.default_rng(args.seed))
     fig = draw(frame, example, cfg, src.hand_faces, src.obj_faces,
                title=f"{chosen.name}/{args.split}[{args.index}]")
-    fig.savefig(args.out, dpi=80)
+    savefig_atomic(fig, args.out, dpi=80)
     print(f"wrote {args.out}")
     return 0
 

@@ -9,6 +9,8 @@ Restores the latest checkpoint, predicts over the split and prints the paper's m
 --ho3d-submission OUT (HO-3D evaluation split) writes OUT/pred.json and OUT/pred.zip; on DexYCB the
 S1 scores (absolute / root-relative / Procrustes MPJPE in mm, AUC) are added and --dexycb-results
 FILE writes the dex-ycb-toolkit results file (one line per image id, 63 numbers in mm).
+Exit status: 0; 1 when an output file could not be written (a full disk: the metrics are still
+printed, each such file is named, the others are written); 2 when nothing was evaluated.
 """
 from __future__ import annotations
 
@@ -57,7 +59,9 @@ def main(argv=None) -> int:
             print(f"DexYCB S1 {name:<14} MPJPE {r['mpjpe']:8.2f} mm   AUC {r['auc']:.3f}")
     print(json.dumps(runner.json_safe({k: v for k, v in summary.items()
                                        if k != "obj_v_err_cm_per_object"})))
-    return 0
+    for path, reason in summary.get("not_written", {}).items():  # the numbers above are complete
+        print(f"error: could not write {path}: {reason}", file=sys.stderr)
+    return 1 if summary.get("not_written") else 0
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ from typing import Iterable
 import numpy as np
 
 from sgf_jax.evaluate import metrics
+from sgf_jax.io.files import atomic_write
 
 AUC_RANGE_MM = (0.0, 50.0, 100)
 
@@ -39,7 +40,7 @@ def write_results(path: str, image_ids: Iterable[int], joints_mm: np.ndarray) ->
     joints = np.asarray(joints_mm, np.float64).reshape(len(ids), -1)
     if joints.shape[1] != 63:
         raise ValueError(f"expected 21 x 3 joints per image, got {joints.shape[1]} numbers")
-    with open(path, "w") as f:
+    with atomic_write(path, "w") as f:
         for i, j in zip(ids, joints):
             f.write(f"{i:d}," + ",".join(f"{v:.4f}" for v in j) + "\n")
 

@@ -15,6 +15,7 @@ import numpy as np
 
 from sgf_jax.evaluate import metrics
 from sgf_jax.hands.joints import CANONICAL_TO_HO3D
+from sgf_jax.io.files import atomic_write, write_text_atomic
 
 OPENGL_FROM_OPENCV = np.diag([1.0, -1.0, -1.0])
 
@@ -146,10 +147,10 @@ def write_submission(out_dir: str, frame_names: Sequence[str], predictions: dict
         verts_list.append(verts.tolist())
     os.makedirs(out_dir, exist_ok=True)
     json_path, zip_path = os.path.join(out_dir, "pred.json"), os.path.join(out_dir, "pred.zip")
-    with open(json_path, "w") as f:
-        json.dump([xyz_list, verts_list], f)
-    with zipfile.ZipFile(zip_path, "w", zipfile.ZIP_DEFLATED) as z:
-        z.write(json_path, "pred.json")
+    text = json.dumps([xyz_list, verts_list])
+    write_text_atomic(json_path, text)
+    with atomic_write(zip_path, "wb") as f, zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr("pred.json", text)
     return json_path, zip_path
 
 
@@ -184,6 +185,5 @@ def score_dirs(pred_dir: str, gt_dir: str, out_dir: str, set_name: str = "evalua
         raise ValueError(f"per-frame arrays of unequal shapes in {pred_path} or {gt_dir}: {e}") from None
     scores = ho3d_scores(*arrays)
     os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, "scores.txt"), "w") as f:
-        f.write(format_scores(scores))
+    write_text_atomic(os.path.join(out_dir, "scores.txt"), format_scores(scores))
     return scores

@@ -12,6 +12,7 @@ import numpy as np  # noqa: E402
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
 
 from sgf_jax.geometry import camera  # noqa: E402
+from sgf_jax.io.files import savefig_atomic  # noqa: E402
 
 HAND_COLOR, OBJ_COLOR, GT_COLOR = "tab:red", "tab:blue", "tab:green"
 # Canonical order (SPEC 9): wrist, then 4 joints per finger thumb..little.
@@ -70,8 +71,7 @@ def frame_preview(path: str, depth_mm: np.ndarray, K: np.ndarray, hand_verts: np
         fig.tight_layout()
     else:
         fig.subplots_adjust(left=0.01, right=0.99, bottom=0.02, top=0.9, wspace=0.02)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    savefig_atomic(fig, path, dpi=90)
 
 
 def prediction_grid(path: str, samples: list[dict], max_rows: int = 6) -> None:
@@ -109,5 +109,4 @@ def prediction_grid(path: str, samples: list[dict], max_rows: int = 6) -> None:
             ax.set_title(f"{s.get('title', '')} {name}".strip(), fontsize=8)
     fig.suptitle("prediction (red / blue) vs ground truth (green), cube frame", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    savefig_atomic(fig, path, dpi=80)

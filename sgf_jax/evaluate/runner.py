@@ -12,7 +12,7 @@ import json
 import logging
 import os
 from collections import defaultdict
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import jax
 import jax.numpy as jnp
@@ -288,7 +288,9 @@ def check_meshes(assets: dict, src, where: str) -> None:
 
 def run(config, workdir: str, settings: EvalSettings = EvalSettings(), step: int | None = None) -> dict:
     """Restore WORKDIR's latest checkpoint (or `step`), evaluate `settings.split`, write
-    WORKDIR/eval_<split>.json and eval_<split>.png; returns the metrics dict."""
+    WORKDIR/eval_<split>.json and eval_<split>.png (and the submission / results files asked
+    for); returns the metrics dict, with 'not_written' {path: reason} for the files that could not
+    be written (a full disk), if any."""
     from sgf_jax.data import pipeline, sources
     from sgf_jax.evaluate import ho3d, pictures
     from sgf_jax.training import task as task_lib
@@ -347,6 +349,19 @@ def run(config, workdir: str, settings: EvalSettings = EvalSettings(), step: int
     if it.stats["few_point_frames"]:
         log.warning("%d frames had fewer than %d points in their crop and were predicted from the "
                     "points there were", it.stats["few_point_frames"], tcfg.min_points)
+    # The outputs, each written whole or not at all (a full disk, a read-only folder): one that
+    # cannot be written is listed in summary['not_written'] (path -> the OS's reason) and the
+    # others are still written, so the evaluation's numbers are not lost with it.
+    not_written: dict[str, str] = {}
+
+    def output(path: str, write: Callable[[], Any]) -> bool:
+        try:
+            write()
+            return True
+        except OSError as err:
+            not_written[os.path.abspath(path)] = err.strerror or str(err)
+            return False
+
     if dataset.startswith("dexycb") and kept:
         from sgf_jax.evaluate import dexycb
         ids = sorted(kept)
@@ -354,17 +369,26 @@ def run(config, workdir: str, settings: EvalSettings = EvalSettings(), step: int
                                                      np.stack([kept[i][0] for i in ids]))
         if settings.dexycb_results:
             joints = dexycb_image_joints(src, kept)
-            dexycb.write_results(settings.dexycb_results, ids, np.stack([joints[i] for i in ids]))
-            summary["dexycb_results"] = os.path.abspath(settings.dexycb_results)
+            if output(settings.dexycb_results, lambda: dexycb.write_results(
+                    settings.dexycb_results, ids, np.stack([joints[i] for i in ids]))):
+                summary["dexycb_results"] = os.path.abspath(settings.dexycb_results)
     elif settings.dexycb_results:
         raise ValueError("--dexycb-results: no frame was predicted (an empty split?)")
-    tag = settings.split.replace("/", "_")
-    write_text_atomic(os.path.join(workdir, f"eval_{tag}.json"), json.dumps(json_safe(summary), indent=2))
-    if samples:
-        pictures.prediction_grid(os.path.join(workdir, f"eval_{tag}.png"), samples, settings.picture_rows)
     if settings.ho3d_submission:
         frame_names = [f"{seq}/{name}" for seq, name in src.items]
         preds = {frame_names[i]: ho3d.to_submission_frame(kept[i][0], kept[i][1]) for i in kept}
-        paths = ho3d.write_submission(settings.ho3d_submission, frame_names, preds)
-        summary["ho3d_submission"] = list(paths)
+        paths = []
+        if output(settings.ho3d_submission, lambda: paths.extend(
+                ho3d.write_submission(settings.ho3d_submission, frame_names, preds))):
+            summary["ho3d_submission"] = paths
+    tag = settings.split.replace("/", "_")
+    if samples:
+        picture = os.path.join(workdir, f"eval_{tag}.png")
+        output(picture, lambda: pictures.prediction_grid(picture, samples, settings.picture_rows))
+    if not_written:
+        summary["not_written"] = dict(not_written)
+    table = os.path.join(workdir, f"eval_{tag}.json")
+    output(table, lambda: write_text_atomic(table, json.dumps(json_safe(summary), indent=2)))
+    if not_written:
+        summary["not_written"] = not_written  # with the JSON's own, when it too was not written
     return summary

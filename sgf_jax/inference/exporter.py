@@ -11,6 +11,7 @@ cpu_kernels.cc, sgf_artifact_kernels.py), which the loader uses where it can bui
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import glob
 import json
@@ -31,6 +32,12 @@ from sgf_jax.models import conv3d
 
 FUNCTION_FILE, PARAMS_FILE, LOADER_FILE = "function.jax", "params.npz", "sgf_artifact.py"
 STAGE_PREFIX = ".export-"  # the folder in out_dir that an export writes before moving its files in
+
+
+class ArtifactWriteError(RuntimeError):
+    """The artifact's files could not be written in out_dir (a full disk, a quota, a read-only
+    folder); the message names the folder, the OS's reason and the room the artifact needs.
+    out_dir is left as it was, an earlier artifact there included."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -169,31 +176,55 @@ def export_artifact(out_dir: str, infer_fn: Callable, variables: Mapping, spec: 
     os.makedirs(out_dir, exist_ok=True)
     for left in glob.glob(os.path.join(out_dir, STAGE_PREFIX + "*")):  # a killed export's
         shutil.rmtree(left, ignore_errors=True)
-    stage = tempfile.mkdtemp(prefix=STAGE_PREFIX, dir=out_dir)  # same filesystem: renames, not copies
     try:
-        manifest = _write_files(stage, exp, fast, flat, spec, fn, param_specs)
-        _swap_in(stage, out_dir, [f["path"] for f in manifest["files"].values()])
+        stage = tempfile.mkdtemp(prefix=STAGE_PREFIX, dir=out_dir)  # same filesystem: renames, not copies
+    except OSError as err:
+        raise _write_failed(out_dir, err, exp, fast, flat) from err
+    try:
+        try:
+            manifest = _write_files(stage, exp, fast, flat, spec, fn, param_specs)
+        except OSError as err:  # nothing in out_dir has been touched yet
+            raise _write_failed(out_dir, err, exp, fast, flat) from err
+        _swap_in(stage, out_dir, [f["path"] for f in manifest["files"].values()])  # renames only
     finally:
         shutil.rmtree(stage, ignore_errors=True)
     return manifest
+
+
+def _write_failed(out_dir: str, err: OSError, exp, fast, flat) -> ArtifactWriteError:
+    """The error of an export whose files could not be written: the folder, the file, the OS's
+    reason and about how much room the artifact takes (its programs and parameters)."""
+    size = len(exp.serialize()) + sum(np.asarray(v).nbytes for v in flat.values())
+    if fast is not None:
+        size += len(fast[0].serialize())
+    room = f"{size / 2**20:.1f} MiB" if size >= 2**20 else f"{max(size // 1024, 1)} KiB"
+    where = f" ({os.path.basename(err.filename)})" if err.filename else ""
+    return ArtifactWriteError(
+        f"the artifact could not be written in {out_dir}: {err.strerror or err}{where}; it takes "
+        f"about {room}. Nothing in {out_dir} was changed (an artifact there before is as it "
+        f"was): free space there or export to another --out")
 
 
 def _write_files(stage: str, exp, fast, flat, spec: ArtifactSpec, fn, param_specs) -> dict:
     """Write every file of the artifact, the manifest last, into the empty folder ``stage``."""
     from sgf_jax.models import cpu_kernels as kernels_lib, ffi_build
 
-    with open(os.path.join(stage, FUNCTION_FILE), "wb") as f:
+    with _named(FUNCTION_FILE), open(os.path.join(stage, FUNCTION_FILE), "wb") as f:
         f.write(exp.serialize())
-    np.savez(os.path.join(stage, PARAMS_FILE), **flat)
-    shutil.copyfile(artifact.__file__, os.path.join(stage, LOADER_FILE))
+    with _named(PARAMS_FILE):
+        np.savez(os.path.join(stage, PARAMS_FILE), **flat)
+    with _named(LOADER_FILE):
+        shutil.copyfile(artifact.__file__, os.path.join(stage, LOADER_FILE))
     files = [("function", FUNCTION_FILE), ("params", PARAMS_FILE), ("loader", LOADER_FILE)]
     kernels = None
     if fast is not None:
         fast_exp, used = fast
-        with open(os.path.join(stage, artifact.CPU_FUNCTION_FILE), "wb") as f:
+        with _named(artifact.CPU_FUNCTION_FILE), open(os.path.join(stage, artifact.CPU_FUNCTION_FILE), "wb") as f:
             f.write(fast_exp.serialize())
-        shutil.copyfile(kernels_lib.SOURCE, os.path.join(stage, artifact.CPU_KERNELS_SOURCE))
-        shutil.copyfile(ffi_build.__file__, os.path.join(stage, artifact.CPU_KERNELS_BUILDER))
+        for src, name in ((kernels_lib.SOURCE, artifact.CPU_KERNELS_SOURCE),
+                          (ffi_build.__file__, artifact.CPU_KERNELS_BUILDER)):
+            with _named(name):
+                shutil.copyfile(src, os.path.join(stage, name))
         files += [("cpu_function", artifact.CPU_FUNCTION_FILE), ("cpu_kernels_source", artifact.CPU_KERNELS_SOURCE),
                   ("cpu_kernels_builder", artifact.CPU_KERNELS_BUILDER)]
         kernels = {"vector_width": kernels_lib.load().vector_width,
@@ -221,11 +252,21 @@ def _write_files(stage: str, exp, fast, flat, spec: ArtifactSpec, fn, param_spec
     }
     if kernels is not None:
         manifest["cpu_kernels"] = kernels
-    with open(os.path.join(stage, artifact.MANIFEST), "w") as f:
+    with _named(artifact.MANIFEST), open(os.path.join(stage, artifact.MANIFEST), "w") as f:
         json.dump(manifest, f)
     for name in [f["path"] for f in manifest["files"].values()] + [artifact.MANIFEST]:
         _fsync(os.path.join(stage, name))
     return manifest
+
+
+@contextlib.contextmanager
+def _named(name: str):
+    """An OSError while writing the artifact's file ``name`` names it (a failed write() names
+    none; a failed copy names the source or none)."""
+    try:
+        yield
+    except OSError as err:
+        raise OSError(err.errno, err.strerror, name) from err
 
 
 def _fsync(path: str) -> None:

@@ -5,7 +5,10 @@ own: a frame that fails (unreadable, wrong size, empty crop, ...) is reported wi
 the others still run. The frames that crop go through the model `settings.batch_size` at a time
 (one artifact call per batch; a last, smaller batch is padded to the next power of two, so a run
 compiles at most log2(batch_size) + 1 batch shapes). An artifact that cannot be loaded (another
-format version, mismatched manifest) stops everything before the first frame.
+format version, mismatched manifest) stops everything before the first frame. Each output file is
+written whole or not at all (io.files.atomic_write); a full disk stops the run at the frame that
+met it (the frames after it would fail the same way): the frames written before it are kept and
+the summary lists the ones not attempted.
 """
 from __future__ import annotations
 
@@ -21,6 +24,7 @@ from sgf_jax.evaluate import pictures
 from sgf_jax.hands.joints import CANONICAL_NAMES
 from sgf_jax.inference import artifact as artifact_lib
 from sgf_jax.inference import frames
+from sgf_jax.io.files import atomic_write, is_disk_full, write_text_atomic
 
 HAND_KEYS = ("hand_verts_refined", "hand_verts")  # first present wins
 OBJ_KEYS = ("obj_verts_refined", "obj_verts")
@@ -110,9 +114,9 @@ def _write(art: artifact_lib.Artifact, frame: _Frame, out: dict, settings: Infer
     hand = _pick(out, HAND_KEYS, "hand vertices")
     obj = _pick(out, OBJ_KEYS, "object vertices") if any(k in out for k in OBJ_KEYS) else None
     os.makedirs(out_dir, exist_ok=True)
-    trimesh.Trimesh(hand, art.hand_faces, process=False).export(os.path.join(out_dir, "hand.ply"))
+    _write_ply(os.path.join(out_dir, "hand.ply"), hand, art.hand_faces)
     if obj is not None:
-        trimesh.Trimesh(obj, art.obj_faces, process=False).export(os.path.join(out_dir, "object.ply"))
+        _write_ply(os.path.join(out_dir, "object.ply"), obj, art.obj_faces)
     record = {
         "frame": os.path.abspath(path),
         "units": "mm, camera frame (OpenCV: x right, y down, z forward)",
@@ -125,8 +129,7 @@ def _write(art: artifact_lib.Artifact, frame: _Frame, out: dict, settings: Infer
     for key in ("hand_joints", "hand_joints_posenet", "obj_corners"):  # mesh joints, PoseNet's
         if key in out:
             record[f"{key}_mm"] = out[key][0].tolist()
-    with open(os.path.join(out_dir, "joints.json"), "w") as f:
-        json.dump(record, f, indent=1)
+    write_text_atomic(os.path.join(out_dir, "joints.json"), json.dumps(record, indent=1))
     if settings.preview:
         joints = out.get("hand_joints", out.get("hand_joints_posenet"))
         pictures.frame_preview(os.path.join(out_dir, "preview.png"), frame.depth, frame.K, hand, art.hand_faces, obj,
@@ -135,24 +138,32 @@ def _write(art: artifact_lib.Artifact, frame: _Frame, out: dict, settings: Infer
     return record
 
 
+def _write_ply(path: str, verts: np.ndarray, faces: np.ndarray) -> None:
+    with atomic_write(path, "wb") as f:
+        trimesh.Trimesh(verts, faces, process=False).export(file_obj=f, file_type="ply")
+
+
 def run(model_dir: str, depth: str, intrinsics: str, out_dir: str, settings: InferSettings = InferSettings(),
         progress: bool = True) -> dict:
     """All frames of `depth` (file, folder or glob) -> OUT/<frame name>/{hand.ply, object.ply,
-    joints.json, preview.png}. Returns {'ok': [paths], 'failed': {path: reason}, 'out_dir'}."""
+    joints.json, preview.png}. Returns {'ok': [paths], 'failed': {path: reason}, 'out_dir',
+    'center_source'}, and where a full disk stopped the run 'stopped' (the reason) and
+    'not_attempted' [paths]; 'summary_not_written' (the reason) when OUT/summary.json could not be
+    written."""
     intrinsics_of = frames.intrinsics_source(intrinsics)
     per_frame = intrinsics in frames.PER_FRAME_INTRINSICS
     paths = frames.expand_inputs(depth)
     art = artifact_lib.load(model_dir)
     os.makedirs(out_dir, exist_ok=True)
     expected_hw = settings.size
-    done, failed, used, how = {}, {}, set(), None
+    done, failed, used, how, stopped = {}, {}, set(), None, None
 
     def fail(path, e):
         msg = str(e)
         failed[path] = msg if path in msg else f"{path}: {msg}"
 
     def flush(batch):
-        nonlocal how
+        nonlocal how, stopped
         if not batch:
             return
         try:
@@ -168,6 +179,9 @@ def run(model_dir: str, depth: str, intrinsics: str, out_dir: str, settings: Inf
                 done[frame.path] = True
             except (ValueError, OSError) as e:
                 fail(frame.path, e)
+                if is_disk_full(e):  # so would every frame after it
+                    stopped = str(e)
+                    return
 
     batch: list[_Frame] = []
     for path in tqdm(paths, desc="frames", unit="frame", disable=not progress or len(paths) < 2):
@@ -183,10 +197,17 @@ def run(model_dir: str, depth: str, intrinsics: str, out_dir: str, settings: Inf
         if len(batch) == settings.batch_size:
             flush(batch)
             batch = []
-    flush(batch)
+            if stopped:
+                break
+    if not stopped:
+        flush(batch)
     ok = [p for p in paths if p in done]  # in input order
     summary = {"out_dir": out_dir, "ok": ok, "failed": {p: failed[p] for p in paths if p in failed},
                "center_source": how}
-    with open(os.path.join(out_dir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=1)
+    if stopped:
+        summary.update(stopped=stopped, not_attempted=[p for p in paths if p not in done and p not in failed])
+    try:
+        write_text_atomic(os.path.join(out_dir, "summary.json"), json.dumps(summary, indent=1))
+    except OSError as e:
+        summary["summary_not_written"] = str(e)
     return summary

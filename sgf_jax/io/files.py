@@ -1,9 +1,10 @@
-"""Whole-file writes that a killed process cannot leave half done; a lock for the computations
-that fill a cache; the error a bad data file raises."""
+"""Whole-file writes that a killed process (or a full disk) cannot leave half done; a lock for the
+computations that fill a cache; the error a bad data file raises."""
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import os
 import threading
@@ -20,19 +21,54 @@ class DataFileError(ValueError):
     callers that report bad settings let it through as it is."""
 
 
-def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and one rename:
-    readers see the old file or the new one, never part of it."""
+# the errors of a write that found no room: full disk, quota, a file-size limit (RLIMIT_FSIZE)
+DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+
+
+def is_disk_full(err: BaseException) -> bool:
+    return isinstance(err, OSError) and err.errno in DISK_FULL_ERRNOS
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | os.PathLike, mode: str = "w"):
+    """``with atomic_write(path, "wb") as f: ...``: ``f`` is a temporary file in ``path``'s folder,
+    renamed to ``path`` once the block has written it all (and fsync'ed it): readers see the old
+    file or the new one, never part of it, and a write that fails (a full disk) leaves no partial
+    file and the old one as it was. The OSError it raises then names ``path``, not the temporary
+    file nor none (a write() error names no file)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.{threading.get_ident()}")
     try:
-        with open(tmp, "w") as f:
-            f.write(text)
+        with open(tmp, mode) as f:
+            yield f
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as err:
+        if err.filename not in (None, str(tmp), tmp) or err.errno is None:
+            raise
+        raise OSError(err.errno, err.strerror, str(path)) from err  # errno picks the subclass
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and one rename
+    (atomic_write)."""
+    with atomic_write(path, "w") as f:
+        f.write(text)
+
+
+def savefig_atomic(fig, path: str | os.PathLike, **kwargs) -> None:
+    """``fig.savefig(path, **kwargs)`` through atomic_write (the format from the suffix); closes
+    ``fig`` whether or not the write succeeds."""
+    import matplotlib.pyplot as plt
+
+    try:
+        with atomic_write(path, "wb") as f:
+            fig.savefig(f, format=Path(path).suffix.lstrip(".") or "png", **kwargs)
+    finally:
+        plt.close(fig)
 
 
 @contextlib.contextmanager

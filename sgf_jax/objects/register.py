@@ -55,6 +55,8 @@ def save_picture(path, name, target, approx_verts, faces, chamfer, p95):
     import matplotlib.pyplot as plt
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
+    from sgf_jax.io.files import savefig_atomic
+
     tv, tf = target
     lo = np.minimum(tv.min(0), approx_verts.min(0))
     hi = np.maximum(tv.max(0), approx_verts.max(0))
@@ -69,8 +71,7 @@ def save_picture(path, name, target, approx_verts, faces, chamfer, p95):
                xlabel="x mm", ylabel="y mm", zlabel="z mm", title=title)
         ax.view_init(elev=25, azim=35)
     fig.suptitle(f"{name}: Chamfer {chamfer:.2f} mm, p95 {p95:.2f} mm")
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    savefig_atomic(fig, path, dpi=90)
 
 
 def format_table(names, results) -> str:

@@ -11,7 +11,6 @@ its template meshes), so that a checkpoint rebuilds its model without the datase
 
 from __future__ import annotations
 
-import errno
 import logging
 import os
 import re
@@ -27,6 +26,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from sgf_jax.config import ConfigError
+from sgf_jax.io.files import DISK_FULL_ERRNOS
 
 log = logging.getLogger(__name__)
 
@@ -45,9 +45,7 @@ class CheckpointWriteError(RuntimeError):
     the complete steps before it are kept and the same command resumes from the newest."""
 
 
-# A full disk, a quota, a file-size limit: the errors a write meets when there is no room, and
-# the words tensorstore's messages carry for them
-DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+# the words tensorstore's messages carry for the errors of a write that found no room
 _FULL = tuple(os.strerror(e) for e in DISK_FULL_ERRNOS)
 
 

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sgf_jax.io.files import savefig_atomic
+
 
 def prediction_figure(pred: dict, gt: dict, vd: np.ndarray, hand_faces, obj_faces,
                       path: Path) -> Path:
@@ -57,6 +59,5 @@ def prediction_figure(pred: dict, gt: dict, vd: np.ndarray, hand_faces, obj_face
     fig.suptitle("validation frame: prediction vs ground truth (cube frame)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    savefig_atomic(fig, path, dpi=90)
     return path
