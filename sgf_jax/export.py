@@ -42,7 +42,7 @@ def main(argv=None) -> int:
         config = resolve_config(a.workdir, a.config, rest, a.step)
         result = export_run.run(config, a.workdir, a.out, a.step, tuple(a.platforms.split(",")), a.verify_batch,
                                 cpu_kernels=not a.portable_only)
-    except (FileNotFoundError, ValueError, RuntimeError) as e:
+    except (OSError, ValueError, RuntimeError) as e:  # a file or folder it cannot read or write
         print(f"error: {e}", file=sys.stderr)
         return 2
     except flax.errors.ScopeParamShapeError as e:  # a --config whose model is not the trained one

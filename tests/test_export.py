@@ -409,3 +409,6 @@ def test_an_export_that_cannot_be_written_leaves_the_artifact_there_as_it_was(ex
                     rf"\(function\.jax\); it takes about \d+(\.\d)? [KM]iB\. Nothing in .* was changed", r.stdout), r.stdout
     assert {n: (out / n).read_bytes() for n in os.listdir(out)} == before  # no .export-* folder either
     assert artifact.load(str(out)).manifest == exported[3]
+    (tmp_path / "a_file").write_text("")  # a folder that cannot be made: refused before the tracing
+    with pytest.raises(exporter.ArtifactWriteError, match="cannot be written in .*a_file/art: Not a directory$"):
+        exporter.export_artifact(str(tmp_path / "a_file" / "art"), None, {}, None)

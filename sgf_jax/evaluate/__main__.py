@@ -46,7 +46,7 @@ def main(argv=None) -> int:
                                        max_batches=a.max_batches, picture_rows=a.picture_rows,
                                        ho3d_submission=a.ho3d_submission, dexycb_results=a.dexycb_results)
         summary = runner.run(config, a.workdir, settings, a.step)
-    except (FileNotFoundError, ValueError, RuntimeError) as e:
+    except (OSError, ValueError, RuntimeError) as e:  # a file or folder it cannot read or write
         print(f"error: {e}", file=sys.stderr)
         return 2
     except flax.errors.ScopeParamShapeError as e:  # a --config whose model is not the trained one

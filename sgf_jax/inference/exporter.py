@@ -166,21 +166,23 @@ def export_artifact(out_dir: str, infer_fn: Callable, variables: Mapping, spec: 
 
     The files are written into a folder inside out_dir and then moved into place (_swap_in), so
     re-exporting over an artifact, or a killed export, never leaves a mix of two exports."""
-    flat = flatten_variables(variables)
-    fn = camera_function(infer_fn)
-    param_specs = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in flat.items()}
-    specs = input_specs(spec.pose_grid, spec.shape_grid)
-    with conv3d.portable():  # pure XLA convolutions: runs wherever jax does
-        exp = export.export(jax.jit(fn), platforms=tuple(spec.platforms))(param_specs, specs)
-    fast = _export_cpu_kernels(fn, param_specs, specs) if cpu_kernels and "cpu" in spec.platforms else None
-    os.makedirs(out_dir, exist_ok=True)
-    for left in glob.glob(os.path.join(out_dir, STAGE_PREFIX + "*")):  # a killed export's
-        shutil.rmtree(left, ignore_errors=True)
+    # the folder first: one that cannot be written is refused before the tracing and lowering
     try:
+        os.makedirs(out_dir, exist_ok=True)
+        for left in glob.glob(os.path.join(out_dir, STAGE_PREFIX + "*")):  # a killed export's
+            shutil.rmtree(left, ignore_errors=True)
         stage = tempfile.mkdtemp(prefix=STAGE_PREFIX, dir=out_dir)  # same filesystem: renames, not copies
     except OSError as err:
-        raise _write_failed(out_dir, err, exp, fast, flat) from err
+        raise ArtifactWriteError(f"the artifact cannot be written in {out_dir}: {err.strerror or err}"
+                                 + (f" ({err.filename})" if err.filename not in (None, out_dir) else "")) from err
     try:
+        flat = flatten_variables(variables)
+        fn = camera_function(infer_fn)
+        param_specs = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in flat.items()}
+        specs = input_specs(spec.pose_grid, spec.shape_grid)
+        with conv3d.portable():  # pure XLA convolutions: runs wherever jax does
+            exp = export.export(jax.jit(fn), platforms=tuple(spec.platforms))(param_specs, specs)
+        fast = _export_cpu_kernels(fn, param_specs, specs) if cpu_kernels and "cpu" in spec.platforms else None
         try:
             manifest = _write_files(stage, exp, fast, flat, spec, fn, param_specs)
         except OSError as err:  # nothing in out_dir has been touched yet
