@@ -92,31 +92,33 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
                               worker_count=num_workers, shard_options=grain.NoSharding(),
                               read_options=read)
     skipped, reasons, nan_frames, few = 0, [], 0, 0
-    it = iter(loader)
-    with shards.ShardWriter(out_dir, n, records_per_shard) as writer:
-        bar = tqdm(it, total=n, desc=f"prepare {out_dir}", unit="frame", disable=not progress)
-        for record in bar:
-            # a worker's record arrives in shared memory (grain's SharedMemoryArray): plain copies,
-            # so none of it outlives this loop (release_shared_memory below frees the rest)
-            record = {k: np.array(v) if isinstance(v, np.ndarray) and type(v) is not np.ndarray
-                      else v for k, v in record.items()}
-            if "_skipped" in record:
-                skipped += 1
-                reasons = (reasons + [str(record.get("_reason"))])[-5:]
-                bar.set_postfix(skipped=skipped)
-                continue
-            nan_frames += int(record["_nan_pixels"]) > 0
-            few += int(record["_few_points"])
-            writer.write(record)
-        info = dict(meta or {}, cube_mm=cfg.cube_mm, center=cfg.center, min_points=cfg.min_points,
-                    on_empty=cfg.on_empty, skipped=skipped, skip_reasons=reasons,
-                    few_point_frames=few, nan_frames=nan_frames, num_frames_read=n,
-                    hand_model_name=getattr(source, "hand_model_name", "unknown"))
-        writer.close(info, source.hand_faces, source.obj_faces, sources.source_hand(source))
-    close_grain_iterator(it)
-    del it, loader, bar
-    if num_workers:
-        release_shared_memory()  # the workers' last records, not left for the exit to report
+    it, bar = iter(loader), None
+    try:
+        with shards.ShardWriter(out_dir, n, records_per_shard) as writer:
+            bar = tqdm(it, total=n, desc=f"prepare {out_dir}", unit="frame", disable=not progress)
+            for record in bar:
+                # a worker's record arrives in shared memory (grain's SharedMemoryArray): plain copies,
+                # so none of it outlives this loop (release_shared_memory below frees the rest)
+                record = {k: np.array(v) if isinstance(v, np.ndarray) and type(v) is not np.ndarray
+                          else v for k, v in record.items()}
+                if "_skipped" in record:
+                    skipped += 1
+                    reasons = (reasons + [str(record.get("_reason"))])[-5:]
+                    bar.set_postfix(skipped=skipped)
+                    continue
+                nan_frames += int(record["_nan_pixels"]) > 0
+                few += int(record["_few_points"])
+                writer.write(record)
+            info = dict(meta or {}, cube_mm=cfg.cube_mm, center=cfg.center, min_points=cfg.min_points,
+                        on_empty=cfg.on_empty, skipped=skipped, skip_reasons=reasons,
+                        few_point_frames=few, nan_frames=nan_frames, num_frames_read=n,
+                        hand_model_name=getattr(source, "hand_model_name", "unknown"))
+            writer.close(info, source.hand_faces, source.obj_faces, sources.source_hand(source))
+    finally:  # also when a write fails: the workers stop now, not at exit
+        close_grain_iterator(it)
+        del it, loader, bar
+        if num_workers:
+            release_shared_memory()  # the workers' last records, not left for the exit to report
     return shards.read_meta(out_dir)[0]
 
 
@@ -143,10 +145,14 @@ def main(argv=None) -> int:
     chosen = cli.open_source(args, args.split, frames_only=True)
     cfg = TransformConfig(cube_mm=chosen.cube_mm, center=args.center, min_points=args.min_points,
                           on_empty=args.on_empty)
-    meta = prepare(chosen.source, args.out, args.num, cfg, num_workers=args.num_workers,
-                   records_per_shard=args.records_per_shard,
-                   meta={"source": chosen.name, "split": args.split, **chosen.described,
-                         "source_repr": repr(chosen.source)})
+    try:
+        meta = prepare(chosen.source, args.out, args.num, cfg, num_workers=args.num_workers,
+                       records_per_shard=args.records_per_shard,
+                       meta={"source": chosen.name, "split": args.split, **chosen.described,
+                             "source_repr": repr(chosen.source)})
+    except shards.ShardWriteError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     kept = (f", {meta['few_point_frames']} kept with fewer than {args.min_points} points"
             if meta.get("few_point_frames") else "")
     print(f"wrote {meta['num_records']} records in {len(meta['shards'])} shards to {args.out}; "

@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import pathlib
 import struct
 
 import numpy as np
 
-from sgf_jax.io.files import DataFileError
+from sgf_jax.io.files import DISK_FULL_ERRNOS, DataFileError, atomic_write, write_text_atomic
 
 MAGIC = b"SGF1"
 FORMAT = "sgf_jax.crop.v1"
@@ -63,8 +64,15 @@ def shard_names(num_shards: int) -> list[str]:
     return [f"data-{i:05d}-of-{num_shards:05d}.array_record" for i in range(num_shards)]
 
 
+class ShardWriteError(RuntimeError):
+    """The shards could not be written (a full disk, a quota): the message names the folder, the
+    file, the OS's reason and about how much room all the records take. The folder holds no
+    meta.json, so nothing reads the part written; the same command writes it again."""
+
+
 class ShardWriter:
     """Writes records in order, `records_per_shard` per file; then `close(meta, faces...)`.
+    A write that fails raises ShardWriteError.
 
     Usage: with ShardWriter(out_dir, num_records, records_per_shard) as w: w.write(record_dict).
     """
@@ -79,32 +87,53 @@ class ShardWriter:
         self.num_shards = max(1, -(-int(num_records) // int(records_per_shard)))
         self.per_shard = int(records_per_shard)
         self.names = shard_names(self.num_shards)
-        self.count, self._writer = 0, None
+        self.count, self._writer, self._bytes = 0, None, 0
+        self.num_records = int(num_records)
 
     def write(self, record: dict) -> None:
         shard = self.count // self.per_shard
         if shard >= self.num_shards:
             raise ValueError(f"ShardWriter: more records than the {self.num_shards * self.per_shard} planned")
-        if self.count % self.per_shard == 0:
-            self._close_writer()
-            # group_size:1 = every record its own chunk: fast random access for the sampler;
-            # uncompressed: the int16 points and float meshes do not compress (same file size), and
-            # read + decode fell from 0.34 to 0.085 ms per record (benchmarks/data.py).
-            self._writer = self._writer_cls(str(self.out / self.names[shard]), "group_size:1,uncompressed")
-        self._writer.write(serialize(record))
+        data = serialize(record)
+        try:
+            if self.count % self.per_shard == 0:
+                self._close_writer()
+                # group_size:1 = every record its own chunk: fast random access for the sampler;
+                # uncompressed: the int16 points and float meshes do not compress (same file size), and
+                # read + decode fell from 0.34 to 0.085 ms per record (benchmarks/data.py).
+                self._writer = self._writer_cls(str(self.out / self.names[shard]), "group_size:1,uncompressed")
+            self._writer.write(data)
+        except (RuntimeError, OSError) as err:  # array_record raises RuntimeError('write() failed: ...')
+            raise self._failed(err) from err
         self.count += 1
+        self._bytes += len(data)
 
     def _close_writer(self):
         if self._writer is not None:
-            self._writer.close()
-            self._writer = None
+            writer, self._writer = self._writer, None
+            writer.close()
+
+    def _failed(self, err: Exception) -> ShardWriteError:
+        text = str(err).splitlines()[0] if str(err) else type(err).__name__
+        reason = next((os.strerror(e) for e in DISK_FULL_ERRNOS if os.strerror(e) in text), text[:300])
+        name = next((n for n in self.names if n in text), getattr(err, "filename", None))
+        room = (f"; the {self.num_records} records take about "
+                f"{self._bytes / self.count * self.num_records / 2**20:.0f} MiB" if self.count else "")
+        return ShardWriteError(
+            f"the shards could not be written in {self.out}: {reason}"
+            + (f" ({os.path.basename(str(name))})" if name else "")
+            + f" after {self.count} records{room}. The folder has no meta.json, so nothing reads "
+            f"them: free space there (or pick another --out) and run the same command again")
 
     def close(self, meta: dict, hand_faces, obj_faces, hand=None) -> None:
         """Finish the last shard, write faces.npz and meta.json (written last: marks completion).
         ``hand``: the source's hand model (template_verts, joint_regressor, tip_vertex_ids), kept in
         faces.npz so the network is built from the shards alone (no MANO file, the dataset's
         fingertip vertices)."""
-        self._close_writer()
+        try:
+            self._close_writer()
+        except (RuntimeError, OSError) as err:
+            raise self._failed(err) from err
         used = -(-self.count // self.per_shard) if self.count else 0
         for name in self.names[used:]:  # fewer records than planned (skipped frames)
             (self.out / name).unlink(missing_ok=True)
@@ -114,15 +143,23 @@ class ShardWriter:
             arrays.update(hand_template=np.asarray(hand.template_verts, np.float32),
                           hand_joint_regressor=np.asarray(hand.joint_regressor, np.float32),
                           hand_tip_ids=np.asarray(hand.tip_vertex_ids, np.int32))
-        np.savez(self.out / "faces.npz", **arrays)
         meta = dict(meta, format=FORMAT, num_records=self.count, shards=self.names[:used])
-        (self.out / "meta.json").write_text(json.dumps(meta, indent=2))
+        try:
+            with atomic_write(self.out / "faces.npz", "wb") as f:
+                np.savez(f, **arrays)
+            write_text_atomic(self.out / "meta.json", json.dumps(meta, indent=2))  # last: complete
+        except OSError as err:
+            raise self._failed(err) from err
 
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
-        self._close_writer()
+    def __exit__(self, exc_type, exc, tb):
+        try:
+            self._close_writer()
+        except (RuntimeError, OSError) as err:
+            if exc_type is None:  # else the error in flight (often this one's cause) is the one told
+                raise self._failed(err) from err
 
 
 def read_meta(path):

@@ -1,5 +1,6 @@
 """ArrayRecord shards: byte format, prepare -> ShardSource -> the identical examples."""
 import json
+import re
 
 import numpy as np
 import pytest
@@ -171,3 +172,30 @@ def test_crops_kept_by_prepare_follow_the_readers_on_empty(tmp_path):
                                batch_size=1, shuffle=False, num_epochs=1, shard_by_process=False)
     with pipeline.make_iterator(dcfg, TransformConfig(pose_grid=16, on_empty="skip")) as it:
         assert list(it) == [] and it.stats["skipped"] == 3
+
+
+def test_prepare_on_a_full_disk_says_so_in_one_line_and_writes_no_meta(tmp_path):
+    """A real write error (EFBIG under RLIMIT_FSIZE in a child process; a full disk's ENOSPC
+    takes the same way): exit status 1, one line naming the folder, the shard, the reason and the
+    room the records need; no meta.json, so nothing reads the part written, and the same command
+    then writes the whole split."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "shards"
+    args = ["--source", "spheres", "--split", "val", "--num", "6", "--out", str(out), "--records-per-shard", "2",
+            "--min-points", "8", "--arg", "width=64", "--arg", "height=48"]
+    child = ("import resource, signal, sys\n"
+             "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"  # the write fails instead of killing
+             "resource.setrlimit(resource.RLIMIT_FSIZE, (2048, 2048))\n"
+             "from sgf_jax.data import prepare\n"
+             f"sys.exit(prepare.main({args!r}))\n")
+    r = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1, r.stderr[-3000:]
+    lines = [line for line in r.stderr.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr[-3000:]
+    assert re.match(rf"error: the shards could not be written in {re.escape(str(out))}: File too large "
+                    rf"\(data-00000-of-00003\.array_record\) after \d records(; the 6 records take about \d+ MiB)?\. "
+                    rf"The folder has no meta\.json", lines[0]), lines[0]
+    assert not (out / "meta.json").exists()
+    assert prepare.main(args) == 0 and shards.read_meta(out)[0]["num_records"] == 6
