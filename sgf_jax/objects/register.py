@@ -115,12 +115,19 @@ def main(argv=None) -> int:
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     _, faces = ap.icosphere(args.level)
-    np.savez(out, names=np.array(names), verts=np.stack([r.verts for r in results]), faces=faces,
-             scale=np.array([r.scale for r in results], np.float32),
-             translation=np.stack([r.translation for r in results]),
-             chamfer_mm=np.array([r.chamfer_mm for r in results], np.float32),
-             p95_mm=np.array([r.p95_mm for r in results], np.float32),
-             level=args.level, iters=args.iters)
+    from sgf_jax.io.files import atomic_write
+    try:
+        with atomic_write(out, "wb") as f:  # whole or not at all
+            np.savez(f, names=np.array(names), verts=np.stack([r.verts for r in results]), faces=faces,
+                     scale=np.array([r.scale for r in results], np.float32),
+                     translation=np.stack([r.translation for r in results]),
+                     chamfer_mm=np.array([r.chamfer_mm for r in results], np.float32),
+                     p95_mm=np.array([r.p95_mm for r in results], np.float32),
+                     level=args.level, iters=args.iters)
+    except OSError as e:
+        print(format_table(names, results))  # the registration's figures, at least
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     if not args.no_png:
         png_dir = out.parent / f"{out.stem}_png"
         png_dir.mkdir(exist_ok=True)
