@@ -15,6 +15,8 @@
 # a checkpoint and exits 0; resubmitting the same command with the same workdir resumes exactly.
 # Resubmitted with another --nodes (a data position per process), it stops saying so; add
 # --config.train.on_data_mismatch=restart to go on from the checkpoint with a fresh data stream.
+# An error in one task only (a full disk under process 0's files, a bad frame in one shard) is
+# printed by that task, which then waits --shutdown_timeout s (60) before jax ends every task.
 #SBATCH --job-name=sgf_jax
 #SBATCH --nodes=1
 #SBATCH --ntasks-per-node=1

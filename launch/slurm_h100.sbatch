@@ -11,7 +11,9 @@
 #
 # SIGTERM (sent 120 s before the time limit) -> checkpoint + clean exit; resubmit to resume (with
 # another --nodes it stops saying so: --config.train.on_data_mismatch=restart goes on from the
-# checkpoint with a fresh data stream).
+# checkpoint with a fresh data stream). An error in one task only (a full disk under process 0's
+# files, a bad frame in one shard) is printed by that task, which then waits --shutdown_timeout s
+# (60) before jax ends every task.
 #SBATCH --job-name=sgf_jax
 #SBATCH --nodes=1
 #SBATCH --ntasks-per-node=8

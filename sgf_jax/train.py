@@ -1,10 +1,13 @@
 """``python -m sgf_jax.train [--config configs/FILE.py[:variant]] [--config.KEY=VALUE ...]
-[--workdir DIR] [--coordinator HOST:PORT --num_processes N --process_id I] [--cpu_collectives gloo]``
+[--workdir DIR] [--coordinator HOST:PORT --num_processes N --process_id I] [--cpu_collectives gloo]
+[--shutdown_timeout 60]``
 
 Parses flags and calls ``sgf_jax.training.loop.train_and_evaluate(config, workdir)``. Without
 arguments: the synthetic tiny config (configs/synth.py:tiny) in ./workdir/synth_tiny. A workdir
 holding checkpoints resumes by itself. Several hosts: jax.distributed starts from the explicit
-flags, or by itself under SLURM (see launch/). On Linux with glibc >= 2.35 the process first
+flags, or by itself under SLURM (see launch/); a process that stops on an error the others do not
+meet (the workdir's lock, a file only process 0 writes) waits --shutdown_timeout seconds for them,
+then jax's runtime stops them (sharding.SHUTDOWN_TIMEOUT_S). On Linux with glibc >= 2.35 the process first
 restarts itself (same pid and arguments) with glibc's transparent-huge-page tunable, which spares
 XLA:CPU's per-step buffers most of their page faults (sgf_jax/runtime.py; SGF_JAX_THP=0: not).
 """
@@ -36,14 +39,24 @@ def main(argv: list[str] | None = None) -> int:
     except config_lib.ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    known = {"workdir", "coordinator", "num_processes", "process_id", "cpu_collectives"}
+    known = {"workdir", "coordinator", "num_processes", "process_id", "cpu_collectives",
+             "shutdown_timeout"}
     unknown = sorted(set(flags) - known)
     if unknown:
         print(f"error: unknown flag(s) {unknown}; valid: --config, --config.KEY=VALUE, "
               + ", ".join(f"--{k}" for k in sorted(known)), file=sys.stderr)
         return 2
-    sharding.initialize_distributed(flags.get("coordinator", ""), int(flags.get("num_processes", 0)),
-                                    int(flags.get("process_id", -1)), flags.get("cpu_collectives", ""))
+    numbers = {}
+    for name, default in (("num_processes", 0), ("process_id", -1),
+                          ("shutdown_timeout", sharding.SHUTDOWN_TIMEOUT_S)):
+        try:
+            numbers[name] = int(flags.get(name, default))
+        except ValueError:
+            print(f"error: --{name} must be an integer, got {flags[name]!r}", file=sys.stderr)
+            return 2
+    sharding.initialize_distributed(flags.get("coordinator", ""), numbers["num_processes"],
+                                    numbers["process_id"], flags.get("cpu_collectives", ""),
+                                    numbers["shutdown_timeout"])
     workdir = flags.get("workdir") or default_workdir(config.config_spec or config_lib.DEFAULT_CONFIG)
     try:
         result = loop.train_and_evaluate(config, workdir)

@@ -203,7 +203,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     if is_main:
         workdir.mkdir(parents=True, exist_ok=True)
     with _workdir_lock(workdir, is_main):  # before the Checkpointer clears unfinished saves
-        return _train(config, workdir, task, dur, sharding, local_bs, optim_cfg, is_main)
+        result = _train(config, workdir, task, dur, sharding, local_bs, optim_cfg, is_main)
+    sharding_lib.end_together("sgf_jax: train_and_evaluate done")  # after process 0's last writes
+    return result
 
 
 def _train(config, workdir: Path, task, dur: config_lib.Durations, sharding, local_bs: int,

@@ -8,6 +8,7 @@ arrays with ``jax.make_array_from_process_local_data``.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import os
 from typing import Any
 
@@ -18,23 +19,44 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 from sgf_jax.config import ConfigError
 
 
+# How long a process that ends waits at exit for the others (jax.distributed's shutdown barrier;
+# jax's default is 300 s). A run's processes leave train_and_evaluate together (end_together),
+# so this is only ever waited out when one process stops on an error the others do not meet
+# (the workdir's lock, a file only process 0 writes, a bad file in one process's shard): then
+# the barrier fails and jax's runtime stops the others, which were waiting for it in a
+# collective, sooner than the default would.
+SHUTDOWN_TIMEOUT_S = 60
+
+
 def initialize_distributed(coordinator: str = "", num_processes: int = 0, process_id: int = -1,
-                           cpu_collectives: str = "") -> None:
+                           cpu_collectives: str = "", shutdown_timeout: int = SHUTDOWN_TIMEOUT_S) -> None:
     """Start jax.distributed when the run spans several processes; a no-op for one process.
 
     Explicit ``coordinator`` ('host:port') + ``num_processes`` + ``process_id`` win; otherwise a
     SLURM job with more than one task is auto-detected (jax reads SLURM_* itself). For CPU
     processes ``cpu_collectives='gloo'`` selects gloo cross-process collectives.
+    ``shutdown_timeout``: seconds, SHUTDOWN_TIMEOUT_S (jax >= 0.7; older jax keeps its own).
     """
     if cpu_collectives:
         jax.config.update("jax_cpu_collectives_implementation", cpu_collectives)
+    kwargs = {}
+    if "shutdown_timeout_seconds" in inspect.signature(jax.distributed.initialize).parameters:
+        kwargs["shutdown_timeout_seconds"] = int(shutdown_timeout)
     if coordinator:
         if num_processes <= 0 or process_id < 0:
             raise ValueError("--coordinator needs --num_processes > 0 and --process_id >= 0")
         jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
-                                   process_id=process_id)
+                                   process_id=process_id, **kwargs)
     elif int(os.environ.get("SLURM_NTASKS", "1")) > 1 and "SLURM_JOB_ID" in os.environ:
-        jax.distributed.initialize()  # SLURM cluster auto-detection
+        jax.distributed.initialize(**kwargs)  # SLURM cluster auto-detection
+
+
+def end_together(what: str) -> None:
+    """Wait until every process of the run has come here (a no-op for one process): the
+    processes then exit together and none waits out the shutdown barrier (SHUTDOWN_TIMEOUT_S)."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+        multihost_utils.sync_global_devices(what)
 
 
 @dataclasses.dataclass(frozen=True)

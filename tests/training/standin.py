@@ -149,7 +149,8 @@ def main(argv):
     overrides = [a for a in argv if a.startswith("--config.")]
     flags = dict(a[2:].split("=", 1) for a in argv if not a.startswith("--config."))
     sharding.initialize_distributed(flags.get("coordinator", ""), int(flags.get("num_processes", 0)),
-                                    int(flags.get("process_id", -1)), flags.get("cpu_collectives", ""))
+                                    int(flags.get("process_id", -1)), flags.get("cpu_collectives", ""),
+                                    int(flags.get("shutdown_timeout", sharding.SHUTDOWN_TIMEOUT_S)))
     config = tiny_config(**dict(o[len("--config."):].split("=", 1) for o in overrides))
     signals = {int(k): v for k, v in (s.split(":") for s in flags.get("signals", "").split(",") if s)}
     task = StandInTask(config, nan_index=int(flags.get("nan_index", -1)), signals=signals)

@@ -12,6 +12,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -398,6 +399,25 @@ def test_two_processes_on_loopback_train_two_steps(tmp_path):
     # ... and one process (this one, 1 device) reads it back for export / evaluation
     _, variables, assets = checkpointing.restore_model(tmp_path)
     assert set(variables["params"]) == {"posenet", "head"} and assets["voxel_centres"].shape == (GRID,)
+
+
+def test_an_error_in_one_process_ends_the_others_soon(tmp_path):
+    """Process 0 alone cannot write (a real EFBIG under RLIMIT_FSIZE: config.json, which only it
+    writes) while process 1 waits for it in a collective: process 0 names the file, waits
+    --shutdown_timeout seconds at exit, and then jax's runtime stops both (with jax's default of
+    300 s the job hung for 5 minutes)."""
+    port = _free_port()
+    common = [f"--coordinator=127.0.0.1:{port}", "--num_processes=2", "--cpu_collectives=gloo",
+              "--shutdown_timeout=5"]
+    t0 = time.monotonic()
+    procs = [_script(tmp_path, *common, f"--process_id={i}", *(["--file_size_limit=512"] if i == 0 else []),
+                     **{"train.stages": "pose", "train.pose_steps": 2, "eval.num_batches": 0})
+             for i in range(2)]
+    outs = [p.communicate(timeout=150)[0] for p in procs]
+    assert time.monotonic() - t0 < 120, outs  # startup, the 5 s, the teardown
+    assert f"File too large: '{tmp_path / 'config.json'}'" in outs[0], outs[0][-3000:]
+    assert procs[0].returncode != 0 and procs[1].returncode != 0
+    assert "RESULT" not in outs[1] and not (tmp_path / "config.json").exists()
 
 
 def test_a_slurm_job_needs_no_address_flags(tmp_path):
