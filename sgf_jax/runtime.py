@@ -77,12 +77,65 @@ _OFF = ("0", "false", "off", "no")  # what an SGF_JAX_* switch takes for off
 
 def setup_logging(level: int = logging.INFO, stream=None, force: bool = True) -> None:
     """Our log lines ("HH:MM:SS message") on ``stream`` (default stdout); absl / orbax / jax /
-    grain chatter only from WARNING up. ``force=False`` leaves a root logger that already has
-    handlers alone (a host program's or pytest's)."""
+    grain chatter only from WARNING up, and a checkpoint write that found no room told without
+    its background noise (quiet_failed_write_noise). ``force=False`` leaves a root logger that
+    already has handlers alone (a host program's or pytest's)."""
     logging.basicConfig(level=level, format="%(asctime)s %(message)s", datefmt="%H:%M:%S",
                         stream=stream or sys.stdout, force=force)
     for name in ("absl", "orbax", "jax", "grain"):
         logging.getLogger(name).setLevel(logging.WARNING)
+    quiet_failed_write_noise()
+
+
+class _NoTracebackWhenDiskFull(logging.Filter):
+    """orbax's background writer threads log each write that failed with its traceback (some 40
+    lines a thread). Where the failure is a full disk, quota or file-size limit, the message says
+    it all (and CheckpointWriteError says it again in one line): the record keeps its message and
+    loses the traceback. Any other failure keeps its traceback."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.exc_info:
+            from sgf_jax.io.files import DISK_FULL_ERRNOS
+            text = record.getMessage()
+            if any(os.strerror(e) in text for e in DISK_FULL_ERRNOS):
+                record.exc_info, record.exc_text = None, None
+        return True
+
+
+_FILTER = _NoTracebackWhenDiskFull()
+
+
+def _closed_loop_callback(unraisable) -> bool:
+    """An unraisable RuntimeError('Event loop is closed') raised by asyncio's call_soon_threadsafe:
+    tensorstore completing a write's future after orbax closed the event loop that awaited it,
+    once per pending write when a checkpoint save fails (~190 tracebacks for a 3 MB state)."""
+    exc = unraisable.exc_value
+    if not (isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed"):
+        return False
+    tb = unraisable.exc_traceback
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    return tb is not None and tb.tb_frame.f_code.co_filename.endswith(os.path.join("asyncio", "base_events.py"))
+
+
+def quiet_failed_write_noise() -> None:
+    """Keep what a failed checkpoint write prints to its cause: _NoTracebackWhenDiskFull on the
+    absl logger (orbax logs through it), and a sys.unraisablehook that drops the closed-loop
+    callbacks (_closed_loop_callback) and hands every other unraisable exception to the hook
+    it replaces. Idempotent."""
+    absl = logging.getLogger("absl")
+    if _FILTER not in absl.filters:
+        absl.addFilter(_FILTER)
+    previous = sys.unraisablehook
+    if getattr(previous, "_sgf_jax", False):
+        return
+
+    def hook(unraisable):
+        if not _closed_loop_callback(unraisable):
+            previous(unraisable)
+
+    hook._sgf_jax = True
+    sys.unraisablehook = hook
 
 
 def _flag_name(flag: str) -> str:

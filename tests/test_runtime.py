@@ -140,3 +140,51 @@ def test_compilation_cache_default_follows_sgf_jax_cache(tmp_path, monkeypatch):
     assert runtime.compilation_cache_dir("") is None
     assert runtime.compilation_cache_dir("~/x") == tmp_path / "home" / "x"
     assert runtime.compilation_cache_dir("./default") == runtime.pathlib.Path("default")
+
+
+def test_a_failed_write_keeps_its_cause_and_drops_the_background_noise(monkeypatch):
+    """quiet_failed_write_noise: an absl record of a full disk loses its traceback (its message
+    stays), any other keeps it; an unraisable 'Event loop is closed' from asyncio (as tensorstore's
+    late callbacks raise it; here from a __del__, a real unraisable) is dropped, any other
+    unraisable reaches the hook that was there before."""
+    import asyncio
+    import gc
+    import logging
+
+    seen = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: seen.append(type(u.exc_value).__name__))
+    runtime.quiet_failed_write_noise()
+    runtime.quiet_failed_write_noise()  # idempotent: one filter, one hook
+    absl = logging.getLogger("absl")
+    assert sum(isinstance(f, runtime._NoTracebackWhenDiskFull) for f in absl.filters) == 1
+
+    def record(message):
+        try:
+            raise ValueError(message)
+        except ValueError:
+            r = logging.LogRecord("absl", logging.ERROR, __file__, 1, "%s", (message,), sys.exc_info())
+        absl.filters[0].filter(r)
+        return r
+
+    assert record("RESOURCE_EXHAUSTED: Failed writing ...: No space left on device").exc_info is None
+    assert record("Failed writing: File too large").exc_info is None
+    assert record("a bug in a writer thread").exc_info is not None
+
+    loop = asyncio.new_event_loop()
+    loop.close()
+
+    class LateCallback:
+        def __init__(self, error=None):
+            self.error = error
+
+        def __del__(self):
+            if self.error:
+                raise self.error
+            loop.call_soon_threadsafe(print)  # RuntimeError: Event loop is closed
+
+    LateCallback()
+    gc.collect()
+    assert seen == []
+    LateCallback(ValueError("something else"))
+    gc.collect()
+    assert seen == ["ValueError"]

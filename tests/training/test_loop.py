@@ -488,6 +488,9 @@ def test_a_checkpoint_that_cannot_be_written_stops_the_run_keeping_the_last_good
     assert (f"checkpoint step 3 could not be written in {tmp_path / 'checkpoints'}: File too large. "
             "Training stopped; free space there (or lower train.keep_checkpoints), then the same "
             "command resumes from step 2 (the newest complete one)") in line, line
+    # without orbax's background tracebacks nor tensorstore's closed-loop callbacks (some 800
+    # lines before runtime.quiet_failed_write_noise)
+    assert "Traceback" not in out and "Event loop is closed" not in out, out[-3000:]
     assert checkpointing.complete_steps(tmp_path / "checkpoints") == [2]
     assert _run(tmp_path, **more)["step"] == 4 and sorted(_losses(tmp_path)) == [1, 2, 3, 4]
 
