@@ -167,12 +167,16 @@ def export_artifact(out_dir: str, infer_fn: Callable, variables: Mapping, spec: 
     The files are written into a folder inside out_dir and then moved into place (_swap_in), so
     re-exporting over an artifact, or a killed export, never leaves a mix of two exports."""
     # the folder first: one that cannot be written is refused before the tracing and lowering
+    made = not os.path.isdir(out_dir)  # removed again if the export fails
     try:
         os.makedirs(out_dir, exist_ok=True)
         for left in glob.glob(os.path.join(out_dir, STAGE_PREFIX + "*")):  # a killed export's
             shutil.rmtree(left, ignore_errors=True)
         stage = tempfile.mkdtemp(prefix=STAGE_PREFIX, dir=out_dir)  # same filesystem: renames, not copies
     except OSError as err:
+        if made:
+            with contextlib.suppress(OSError):
+                os.rmdir(out_dir)
         raise ArtifactWriteError(f"the artifact cannot be written in {out_dir}: {err.strerror or err}"
                                  + (f" ({err.filename})" if err.filename not in (None, out_dir) else "")) from err
     try:
@@ -188,8 +192,13 @@ def export_artifact(out_dir: str, infer_fn: Callable, variables: Mapping, spec: 
         except OSError as err:  # nothing in out_dir has been touched yet
             raise _write_failed(out_dir, err, exp, fast, flat) from err
         _swap_in(stage, out_dir, [f["path"] for f in manifest["files"].values()])  # renames only
-    finally:
+    except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
+        if made:
+            with contextlib.suppress(OSError):
+                os.rmdir(out_dir)  # the folder this export made, if nothing else came into it
+        raise
+    shutil.rmtree(stage, ignore_errors=True)
     return manifest
 
 

@@ -73,10 +73,11 @@ def test_savefig_atomic_closes_the_figure_when_the_write_fails(tmp_path):
     savefig_atomic(plt.figure(), tmp_path / "ok.png", dpi=20)
     assert (tmp_path / "ok.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     (tmp_path / "taken.png").mkdir()  # a real OSError on the rename
+    fig = plt.figure()
     with pytest.raises(IsADirectoryError) as info:
-        savefig_atomic(plt.figure(), tmp_path / "taken.png", dpi=20)
+        savefig_atomic(fig, tmp_path / "taken.png", dpi=20)
     assert info.value.filename == str(tmp_path / "taken.png")
-    assert plt.get_fignums() == [] and sorted(os.listdir(tmp_path)) == ["ok.png", "taken.png"]
+    assert fig.number not in plt.get_fignums() and sorted(os.listdir(tmp_path)) == ["ok.png", "taken.png"]
 
 
 def test_cache_lock_holds_other_processes_and_threads_until_released(tmp_path):
