@@ -152,7 +152,8 @@ def time_preview(art, config, reps: int) -> None:
     def draw(tight):
         t = time.perf_counter()
         pictures.frame_preview(os.path.join(work, "preview.png"), depth, K, hand, art.hand_faces, obj,
-                               art.obj_faces, joints, title="0000.npy", tight_layout=tight)
+                               art.obj_faces, joints, title="0000.npy", tight_layout=tight,
+                               fsync=False)  # as infer writes it
         return time.perf_counter() - t
 
     for tight in forms.values():

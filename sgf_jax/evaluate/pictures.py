@@ -33,13 +33,14 @@ def _equal_3d(ax, pts):
 
 def frame_preview(path: str, depth_mm: np.ndarray, K: np.ndarray, hand_verts: np.ndarray, hand_faces: np.ndarray,
                   obj_verts: np.ndarray | None, obj_faces: np.ndarray | None,
-                  joints: np.ndarray | None = None, title: str = "", tight_layout: bool = False) -> None:
+                  joints: np.ndarray | None = None, title: str = "", tight_layout: bool = False,
+                  fsync: bool = True) -> None:
     """Left: the depth image with projected hand (red) / object (blue) vertices and the joints;
     right: a 3D view of both meshes (camera frame, mm; y and z flipped so up is up). obj_verts
     None: the hand alone (a hand-only model). The panels sit at fixed positions;
     tight_layout=True fits them with matplotlib's tight layout instead, which draws the figure
     once more to measure it (1.47-1.48x slower: benchmarks/inference.py --preview; infer writes
-    one picture per frame)."""
+    one picture per frame). Written whole or not at all; ``fsync``: io.files.atomic_write's."""
     fig = plt.figure(figsize=(11, 5))
     ax = fig.add_subplot(1, 2, 1)
     valid = depth_mm[np.isfinite(depth_mm) & (depth_mm > 0)]
@@ -71,7 +72,7 @@ def frame_preview(path: str, depth_mm: np.ndarray, K: np.ndarray, hand_verts: np
         fig.tight_layout()
     else:
         fig.subplots_adjust(left=0.01, right=0.99, bottom=0.02, top=0.9, wspace=0.02)
-    savefig_atomic(fig, path, dpi=90)
+    savefig_atomic(fig, path, fsync, dpi=90)
 
 
 def prediction_grid(path: str, samples: list[dict], max_rows: int = 6) -> None:

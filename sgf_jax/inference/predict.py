@@ -129,17 +129,17 @@ def _write(art: artifact_lib.Artifact, frame: _Frame, out: dict, settings: Infer
     for key in ("hand_joints", "hand_joints_posenet", "obj_corners"):  # mesh joints, PoseNet's
         if key in out:
             record[f"{key}_mm"] = out[key][0].tolist()
-    write_text_atomic(os.path.join(out_dir, "joints.json"), json.dumps(record, indent=1))
+    write_text_atomic(os.path.join(out_dir, "joints.json"), json.dumps(record, indent=1), fsync=False)
     if settings.preview:
         joints = out.get("hand_joints", out.get("hand_joints_posenet"))
         pictures.frame_preview(os.path.join(out_dir, "preview.png"), frame.depth, frame.K, hand, art.hand_faces, obj,
                                art.obj_faces, None if joints is None else joints[0],
-                               title=os.path.basename(path))
+                               title=os.path.basename(path), fsync=False)
     return record
 
 
 def _write_ply(path: str, verts: np.ndarray, faces: np.ndarray) -> None:
-    with atomic_write(path, "wb") as f:
+    with atomic_write(path, "wb", fsync=False) as f:  # atomic; a power cut may lose it (files.py)
         trimesh.Trimesh(verts, faces, process=False).export(file_obj=f, file_type="ply")
 
 

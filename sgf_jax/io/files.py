@@ -30,19 +30,22 @@ def is_disk_full(err: BaseException) -> bool:
 
 
 @contextlib.contextmanager
-def atomic_write(path: str | os.PathLike, mode: str = "w"):
+def atomic_write(path: str | os.PathLike, mode: str = "w", fsync: bool = True):
     """``with atomic_write(path, "wb") as f: ...``: ``f`` is a temporary file in ``path``'s folder,
-    renamed to ``path`` once the block has written it all (and fsync'ed it): readers see the old
-    file or the new one, never part of it, and a write that fails (a full disk) leaves no partial
-    file and the old one as it was. The OSError it raises then names ``path``, not the temporary
-    file nor none (a write() error names no file)."""
+    renamed to ``path`` once the block has written it all: readers see the old file or the new
+    one, never part of it, and a write that fails (a full disk) leaves no partial file and the old
+    one as it was. The OSError it raises then names ``path``, not the temporary file nor none (a
+    write() error names no file). ``fsync``: the data reaches the disk before the rename, so a
+    power cut too leaves the old file or the new one, at the cost of a disk flush a file
+    (infer's per-frame files skip it: a killed process still leaves none partial)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.{threading.get_ident()}")
     try:
         with open(tmp, mode) as f:
             yield f
             f.flush()
-            os.fsync(f.fileno())
+            if fsync:
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except OSError as err:
         if err.filename not in (None, str(tmp), tmp) or err.errno is None:
@@ -52,20 +55,20 @@ def atomic_write(path: str | os.PathLike, mode: str = "w"):
         tmp.unlink(missing_ok=True)
 
 
-def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+def write_text_atomic(path: str | os.PathLike, text: str, fsync: bool = True) -> None:
     """Write ``text`` to ``path`` through a temporary file in the same folder and one rename
     (atomic_write)."""
-    with atomic_write(path, "w") as f:
+    with atomic_write(path, "w", fsync) as f:
         f.write(text)
 
 
-def savefig_atomic(fig, path: str | os.PathLike, **kwargs) -> None:
+def savefig_atomic(fig, path: str | os.PathLike, fsync: bool = True, **kwargs) -> None:
     """``fig.savefig(path, **kwargs)`` through atomic_write (the format from the suffix); closes
     ``fig`` whether or not the write succeeds."""
     import matplotlib.pyplot as plt
 
     try:
-        with atomic_write(path, "wb") as f:
+        with atomic_write(path, "wb", fsync) as f:
             fig.savefig(f, format=Path(path).suffix.lstrip(".") or "png", **kwargs)
     finally:
         plt.close(fig)
