@@ -21,6 +21,8 @@ configs. Only cube_mm and the reference-point rule are baked in (recorded in met
 by the loader). Frames whose crop holds fewer than --min-points points are skipped (counted in
 meta.json), raise, or are kept flagged (`--on-empty keep`, for evaluation shards: the loader then
 applies the reading config's data.on_empty to them, so training still skips them by default).
+A prepare that was killed or met a full disk goes on after its last complete shard when run again
+with the same settings (progress.json); meta.json, written last, marks the folder complete.
 """
 from __future__ import annotations
 
@@ -36,20 +38,20 @@ from sgf_jax.data.pipeline import close_grain_iterator, release_shared_memory
 from sgf_jax.data.transforms import EmptyCropError, TransformConfig, crop_frame, skip_marker
 
 
-class _Prefix:
-    """The first `n` records of a source (picklable for grain workers)."""
+class _Range:
+    """Records start..stop-1 of a source (picklable for grain workers)."""
 
-    def __init__(self, source, n: int):
-        self.source, self.n = source, n
+    def __init__(self, source, start: int, stop: int):
+        self.source, self.start, self.stop = source, start, stop
 
     def __len__(self):
-        return self.n
+        return self.stop - self.start
 
     def __getitem__(self, index):
-        return self.source[index]
+        return self.source[self.start + index]
 
     def __repr__(self):
-        return f"_Prefix({self.source!r}, {self.n})"
+        return f"_Range({self.source!r}, {self.start}, {self.stop})"
 
 
 class CropOp(grain.MapTransform):
@@ -79,41 +81,58 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
     ``read_threads``: grain's reader threads per process; 0 (as the training pipeline's
     DataConfig.read_threads) reads in the worker itself: this chain is CPU-bound, threads only
     contend for the GIL (benchmarks/data.py (e)).
+
+    Resumable: each shard, once complete, is recorded in out_dir/progress.json (with the frames
+    read so far and the counts), so a prepare that was killed or met a full disk goes on, called
+    again with the same settings, after its last complete shard; with other settings it is
+    refused (shards.PrepareMismatchError), naming what differs. meta.json, written last, marks the
+    folder complete and progress.json goes.
     """
     if getattr(source, "kind", "frame") != "frame":
         raise ValueError(f"prepare: source {source!r} does not yield frames (kind={source.kind!r})")
     n = len(source) if num is None else int(num)
     if not 0 < n <= len(source):
         raise ValueError(f"prepare: --num {num}: expected 1..{len(source)} (the source's length)")
-    sampler = grain.IndexSampler(num_records=n, shard_options=grain.NoSharding(), shuffle=False,
+    settings = shards.prepare_settings(meta or {}, cfg, n, records_per_shard)
+    done = shards.read_progress(out_dir, settings)  # None: from the first frame
+    start = done["frames_read"] if done else 0
+    counts = dict(done["counts"]) if done else {"skipped": 0, "skip_reasons": [], "nan_frames": 0,
+                                                "few_point_frames": 0}
+    if done:
+        print(f"prepare {out_dir}: resuming after shard {done['shards_done']} of "
+              f"{-(-n // records_per_shard)}, at frame {start} of {n}", file=sys.stderr)
+    sampler = grain.IndexSampler(num_records=n - start, shard_options=grain.NoSharding(), shuffle=False,
                                  num_epochs=1, seed=0)
     read = grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=64 if read_threads else 0)
-    loader = grain.DataLoader(data_source=_Prefix(source, n), sampler=sampler, operations=[CropOp(cfg)],
+    loader = grain.DataLoader(data_source=_Range(source, start, n), sampler=sampler, operations=[CropOp(cfg)],
                               worker_count=num_workers, shard_options=grain.NoSharding(),
                               read_options=read)
-    skipped, reasons, nan_frames, few = 0, [], 0, 0
     it, bar = iter(loader), None
     try:
-        with shards.ShardWriter(out_dir, n, records_per_shard) as writer:
-            bar = tqdm(it, total=n, desc=f"prepare {out_dir}", unit="frame", disable=not progress)
-            for record in bar:
+        with shards.ShardWriter(out_dir, n, records_per_shard,
+                                shards_done=done["shards_done"] if done else 0) as writer:
+            bar = tqdm(it, total=n, initial=start, desc=f"prepare {out_dir}", unit="frame",
+                       disable=not progress)
+            for position, record in enumerate(bar, start + 1):  # frames read so far
                 # a worker's record arrives in shared memory (grain's SharedMemoryArray): plain copies,
                 # so none of it outlives this loop (release_shared_memory below frees the rest)
                 record = {k: np.array(v) if isinstance(v, np.ndarray) and type(v) is not np.ndarray
                           else v for k, v in record.items()}
                 if "_skipped" in record:
-                    skipped += 1
-                    reasons = (reasons + [str(record.get("_reason"))])[-5:]
-                    bar.set_postfix(skipped=skipped)
+                    counts["skipped"] += 1
+                    counts["skip_reasons"] = (counts["skip_reasons"] + [str(record.get("_reason"))])[-5:]
+                    bar.set_postfix(skipped=counts["skipped"])
                     continue
-                nan_frames += int(record["_nan_pixels"]) > 0
-                few += int(record["_few_points"])
-                writer.write(record)
+                counts["nan_frames"] += int(record["_nan_pixels"]) > 0
+                counts["few_point_frames"] += int(record["_few_points"])
+                if writer.write(record):  # a shard complete: a resume starts after it
+                    shards.write_progress(out_dir, settings, position, writer.count // records_per_shard,
+                                          counts)
             info = dict(meta or {}, cube_mm=cfg.cube_mm, center=cfg.center, min_points=cfg.min_points,
-                        on_empty=cfg.on_empty, skipped=skipped, skip_reasons=reasons,
-                        few_point_frames=few, nan_frames=nan_frames, num_frames_read=n,
+                        on_empty=cfg.on_empty, **counts, num_frames_read=n,
                         hand_model_name=getattr(source, "hand_model_name", "unknown"))
             writer.close(info, source.hand_faces, source.obj_faces, sources.source_hand(source))
+        shards.remove_progress(out_dir)
     finally:  # also when a write fails: the workers stop now, not at exit
         close_grain_iterator(it)
         del it, loader, bar
@@ -153,6 +172,9 @@ def main(argv=None) -> int:
     except shards.ShardWriteError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
+    except (shards.PrepareMismatchError, FileExistsError) as err:  # a folder of other shards
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     kept = (f", {meta['few_point_frames']} kept with fewer than {args.min_points} points"
             if meta.get("few_point_frames") else "")
     print(f"wrote {meta['num_records']} records in {len(meta['shards'])} shards to {args.out}; "

@@ -67,7 +67,69 @@ def shard_names(num_shards: int) -> list[str]:
 class ShardWriteError(RuntimeError):
     """The shards could not be written (a full disk, a quota): the message names the folder, the
     file, the OS's reason and about how much room all the records take. The folder holds no
-    meta.json, so nothing reads the part written; the same command writes it again."""
+    meta.json, so nothing reads the part written; the same command goes on after its last
+    complete shard (progress.json)."""
+
+
+class PrepareMismatchError(ValueError):
+    """A folder holds a prepare stopped part-way (progress.json) with other settings than the
+    ones asked for now: the message names the settings that differ."""
+
+
+PROGRESS = "progress.json"
+
+
+def prepare_settings(meta: dict, cfg, num_frames: int, records_per_shard: int) -> dict:
+    """What a part-written folder must have been prepared with to be resumed: the caller's meta
+    (source, split, the source's settings), the crop settings, the frame count and the shard
+    size, as JSON values."""
+    import dataclasses
+    return json.loads(json.dumps({"meta": meta, "crop": dataclasses.asdict(cfg), "num_frames": int(num_frames),
+                                  "records_per_shard": int(records_per_shard), "format": FORMAT},
+                                 default=str))
+
+
+def read_progress(out_dir, settings: dict) -> dict | None:
+    """out_dir's progress.json ({frames_read, shards_done, counts}) when it was written with
+    ``settings`` and its shards are there; None when the folder holds none (a fresh start);
+    PrepareMismatchError when its settings differ."""
+    path = pathlib.Path(out_dir) / PROGRESS
+    try:
+        saved = json.loads(path.read_text())
+        keep = {k: saved[k] for k in ("frames_read", "shards_done", "counts")}
+        theirs = saved["settings"]
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise DataFileError(f"{path}: unreadable ({err}); remove it to prepare {out_dir} from the start") from None
+    if theirs != settings:
+        differs = sorted(_differences(theirs, settings))
+        raise PrepareMismatchError(
+            f"{out_dir} holds a prepare stopped part-way with other settings ({', '.join(differs)} "
+            f"differ): run it with its settings to finish it, or remove the folder (or pick another "
+            f"--out) to prepare these")
+    names = shard_names(-(-settings["num_frames"] // settings["records_per_shard"]))[:keep["shards_done"]]
+    missing = [n for n in names if not (pathlib.Path(out_dir) / n).is_file()]
+    if missing:
+        raise DataFileError(f"{path} lists {keep['shards_done']} complete shards but {missing[0]} is "
+                            f"missing: remove {path} to prepare {out_dir} from the start")
+    return keep
+
+
+def _differences(a, b, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in sorted(set(a) | set(b)) for d in _differences(a.get(k), b.get(k), f"{prefix}{k}.")]
+    return [] if a == b else [prefix.rstrip(".")]
+
+
+def write_progress(out_dir, settings: dict, frames_read: int, shards_done: int, counts: dict) -> None:
+    write_text_atomic(pathlib.Path(out_dir) / PROGRESS, json.dumps(
+        {"settings": settings, "frames_read": int(frames_read), "shards_done": int(shards_done),
+         "counts": counts}, indent=1))
+
+
+def remove_progress(out_dir) -> None:
+    (pathlib.Path(out_dir) / PROGRESS).unlink(missing_ok=True)
 
 
 class ShardWriter:
@@ -75,9 +137,11 @@ class ShardWriter:
     A write that fails raises ShardWriteError.
 
     Usage: with ShardWriter(out_dir, num_records, records_per_shard) as w: w.write(record_dict).
+    ``shards_done``: the first shards are there already, complete (a resumed prepare): writing
+    starts with the next one.
     """
 
-    def __init__(self, out_dir, num_records: int, records_per_shard: int = 1000):
+    def __init__(self, out_dir, num_records: int, records_per_shard: int = 1000, shards_done: int = 0):
         from array_record.python.array_record_module import ArrayRecordWriter
         self._writer_cls = ArrayRecordWriter
         self.out = pathlib.Path(out_dir)
@@ -87,26 +151,31 @@ class ShardWriter:
         self.num_shards = max(1, -(-int(num_records) // int(records_per_shard)))
         self.per_shard = int(records_per_shard)
         self.names = shard_names(self.num_shards)
-        self.count, self._writer, self._bytes = 0, None, 0
+        self.count, self._writer = int(shards_done) * self.per_shard, None
+        self._bytes = sum((self.out / name).stat().st_size for name in self.names[:int(shards_done)])
         self.num_records = int(num_records)
 
-    def write(self, record: dict) -> None:
+    def write(self, record: dict) -> bool:
+        """Add one record; True when it completed a shard (its file closed and whole)."""
         shard = self.count // self.per_shard
         if shard >= self.num_shards:
             raise ValueError(f"ShardWriter: more records than the {self.num_shards * self.per_shard} planned")
         data = serialize(record)
         try:
-            if self.count % self.per_shard == 0:
-                self._close_writer()
+            if self._writer is None:  # the shard's first record
                 # group_size:1 = every record its own chunk: fast random access for the sampler;
                 # uncompressed: the int16 points and float meshes do not compress (same file size), and
                 # read + decode fell from 0.34 to 0.085 ms per record (benchmarks/data.py).
                 self._writer = self._writer_cls(str(self.out / self.names[shard]), "group_size:1,uncompressed")
             self._writer.write(data)
+            self.count += 1
+            self._bytes += len(data)
+            if self.count % self.per_shard == 0:
+                self._close_writer()
+                return True
         except (RuntimeError, OSError) as err:  # array_record raises RuntimeError('write() failed: ...')
             raise self._failed(err) from err
-        self.count += 1
-        self._bytes += len(data)
+        return False
 
     def _close_writer(self):
         if self._writer is not None:
@@ -123,7 +192,8 @@ class ShardWriter:
             f"the shards could not be written in {self.out}: {reason}"
             + (f" ({os.path.basename(str(name))})" if name else "")
             + f" after {self.count} records{room}. The folder has no meta.json, so nothing reads "
-            f"them: free space there (or pick another --out) and run the same command again")
+            f"them: free space there and run the same command again (it goes on after the last "
+            f"complete shard), or pick another --out")
 
     def close(self, meta: dict, hand_faces, obj_faces, hand=None) -> None:
         """Finish the last shard, write faces.npz and meta.json (written last: marks completion).

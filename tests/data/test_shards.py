@@ -199,3 +199,58 @@ def test_prepare_on_a_full_disk_says_so_in_one_line_and_writes_no_meta(tmp_path)
                     rf"The folder has no meta\.json", lines[0]), lines[0]
     assert not (out / "meta.json").exists()
     assert prepare.main(args) == 0 and shards.read_meta(out)[0]["num_records"] == 6
+
+
+class _Interrupted(Exception):
+    pass
+
+
+class _Watched:
+    """A source that records the frames read and raises at frame ``stop_at`` (as a kill there)."""
+
+    def __init__(self, source, stop_at=None):
+        self.source, self.stop_at, self.read = source, stop_at, []
+
+    def __len__(self):
+        return len(self.source)
+
+    def __getitem__(self, index):
+        if index == self.stop_at:
+            raise _Interrupted(f"stopped at frame {index}")
+        self.read.append(int(index))
+        return self.source[index]
+
+    def __getattr__(self, name):  # kind, hand_faces, obj_faces, ...
+        return getattr(self.source, name)
+
+
+def _records(folder):
+    meta, _, paths = shards.read_meta(folder)
+    src = ShardSource("train", path=str(folder))
+    return meta, [shards.serialize(src[i]) for i in range(len(src))]
+
+
+def test_a_stopped_prepare_goes_on_after_its_last_complete_shard(tmp_path, shard_dir):
+    """Stopped at frame 5 (shards of 3: shard 0 complete, shard 1 not), the same prepare again
+    reads frames 3-6 only and the folder's records and counts equal an uninterrupted prepare's
+    (shard_dir); with other settings a part-written folder is refused, naming them."""
+    ref_out, src, ref_meta = shard_dir
+    cfg = TransformConfig(min_points=8, on_empty="skip")
+    out = tmp_path / "train"
+    with pytest.raises(Exception, match="stopped at frame 5"):
+        prepare.prepare(_Watched(src, stop_at=5), out, num=7, cfg=cfg, records_per_shard=3,
+                        progress=False, meta={"split": "train"})
+    saved = json.loads((out / shards.PROGRESS).read_text())
+    assert (saved["frames_read"], saved["shards_done"]) == (3, 1) and not (out / "meta.json").exists()
+    with pytest.raises(shards.PrepareMismatchError, match=r"\(crop\.min_points, records_per_shard differ\)"):
+        prepare.prepare(src, out, num=7, cfg=TransformConfig(min_points=9, on_empty="skip"),
+                        records_per_shard=2, progress=False, meta={"split": "train"})
+    watched = _Watched(src)
+    meta = prepare.prepare(watched, out, num=7, cfg=cfg, records_per_shard=3, progress=False,
+                           meta={"split": "train"})
+    assert watched.read == [3, 4, 5, 6]
+    assert not (out / shards.PROGRESS).exists()
+    got, want = _records(out), _records(ref_out)
+    assert got[1] == want[1]  # every record, byte for byte
+    assert meta == ref_meta and got[0] == want[0]
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in ref_out.iterdir())
