@@ -193,7 +193,11 @@ def main(argv=None) -> int:
         frame, np.random.default_rng(args.seed))
     fig = draw(frame, example, cfg, src.hand_faces, src.obj_faces,
                title=f"{chosen.name}/{args.split}[{args.index}]")
-    savefig_atomic(fig, args.out, dpi=80)
+    try:
+        savefig_atomic(fig, args.out, dpi=80)
+    except OSError as err:  # a full disk, a missing or read-only folder: named, no partial file
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     print(f"wrote {args.out}")
     return 0
 

@@ -1,4 +1,6 @@
 """show: the picture is written, and its heatmap peaks agree with the joints."""
+import os
+
 import numpy as np
 import pytest
 
@@ -25,6 +27,11 @@ def test_show_cli_writes_png(tmp_path):
     from PIL import Image
     img = np.asarray(Image.open(out))
     assert img.shape[0] > 400 and img.shape[1] > 800 and img.std() > 1  # a drawn figure, not blank
+    # an --out that cannot be written: one line naming it, exit status 1, no file
+    (tmp_path / "taken.png").mkdir()
+    rc = show.main(["--source", "spheres", "--index", "1", "--out", str(tmp_path / "taken.png"), "--grid", "16",
+                    "--arg", "width=64", "--arg", "height=48", "--arg", "num_frames=4"])
+    assert rc == 1 and sorted(os.listdir(tmp_path)) == ["frame.png", "taken.png"]
 
 
 def test_show_draws_a_frame_of_a_config_at_its_grid_and_cube(tmp_path, monkeypatch):
