@@ -6,7 +6,7 @@ Parses flags and calls ``sgf_jax.training.loop.train_and_evaluate(config, workdi
 arguments: the synthetic tiny config (configs/synth.py:tiny) in ./workdir/synth_tiny. A workdir
 holding checkpoints resumes by itself. Several hosts: jax.distributed starts from the explicit
 flags, or by itself under SLURM (see launch/); a process that stops on an error the others do not
-meet (the workdir's lock, a file only process 0 writes) waits --shutdown_timeout seconds for them,
+meet (a file only process 0 writes, a bad file in its shard) waits --shutdown_timeout seconds for them,
 then jax's runtime stops them (sharding.SHUTDOWN_TIMEOUT_S). On Linux with glibc >= 2.35 the process first
 restarts itself (same pid and arguments) with glibc's transparent-huge-page tunable, which spares
 XLA:CPU's per-step buffers most of their page faults (sgf_jax/runtime.py; SGF_JAX_THP=0: not).

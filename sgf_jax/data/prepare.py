@@ -36,6 +36,7 @@ from tqdm import tqdm
 from sgf_jax.data import cli, shards, sources
 from sgf_jax.data.pipeline import close_grain_iterator, release_shared_memory
 from sgf_jax.data.transforms import EmptyCropError, TransformConfig, crop_frame, skip_marker
+from sgf_jax.io.files import DataFileError
 
 
 class _Range:
@@ -172,8 +173,8 @@ def main(argv=None) -> int:
     except shards.ShardWriteError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
-    except (shards.PrepareMismatchError, FileExistsError) as err:  # a folder of other shards
-        print(f"error: {err}", file=sys.stderr)
+    except (shards.PrepareMismatchError, FileExistsError, DataFileError) as err:  # a folder of
+        print(f"error: {err}", file=sys.stderr)  # other shards, an unreadable progress.json
         return 2
     kept = (f", {meta['few_point_frames']} kept with fewer than {args.min_points} points"
             if meta.get("few_point_frames") else "")

@@ -22,7 +22,7 @@ from sgf_jax.config import ConfigError
 # How long a process that ends waits at exit for the others (jax.distributed's shutdown barrier;
 # jax's default is 300 s). A run's processes leave train_and_evaluate together (end_together),
 # so this is only ever waited out when one process stops on an error the others do not meet
-# (the workdir's lock, a file only process 0 writes, a bad file in one process's shard): then
+# (a file only process 0 writes, a bad file in one process's shard of the data): then
 # the barrier fails and jax's runtime stops the others, which were waiting for it in a
 # collective, sooner than the default would.
 SHUTDOWN_TIMEOUT_S = 60
@@ -35,7 +35,8 @@ def initialize_distributed(coordinator: str = "", num_processes: int = 0, proces
     Explicit ``coordinator`` ('host:port') + ``num_processes`` + ``process_id`` win; otherwise a
     SLURM job with more than one task is auto-detected (jax reads SLURM_* itself). For CPU
     processes ``cpu_collectives='gloo'`` selects gloo cross-process collectives.
-    ``shutdown_timeout``: seconds, SHUTDOWN_TIMEOUT_S (jax >= 0.7; older jax keeps its own).
+    ``shutdown_timeout``: seconds, SHUTDOWN_TIMEOUT_S (where jax.distributed.initialize takes
+    shutdown_timeout_seconds: not jax 0.6, which keeps its own 5 minutes).
     """
     if cpu_collectives:
         jax.config.update("jax_cpu_collectives_implementation", cpu_collectives)

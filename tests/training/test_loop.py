@@ -403,7 +403,7 @@ def test_two_processes_on_loopback_train_two_steps(tmp_path):
 
 
 @pytest.mark.skipif("shutdown_timeout_seconds" not in inspect.signature(jax.distributed.initialize).parameters,
-                    reason="this jax has no shutdown_timeout_seconds (jax < 0.7): its 300 s stay")
+                    reason="this jax (0.6) has no shutdown_timeout_seconds: its 300 s stay")
 def test_an_error_in_one_process_ends_the_others_soon(tmp_path):
     """Process 0 alone cannot write (a real EFBIG under RLIMIT_FSIZE: config.json, which only it
     writes) while process 1 waits for it in a collective: process 0 names the file, waits
