@@ -388,7 +388,10 @@ def test_an_export_that_cannot_be_written_leaves_the_artifact_there_as_it_was(ex
 
     out = tmp_path / "art"
     shutil.copytree(exported[0], out)
-    before = {n: (out / n).read_bytes() for n in os.listdir(out)}
+    def files():  # (not a __pycache__, which a test that loaded the artifact leaves)
+        return {n: (out / n).read_bytes() for n in os.listdir(out) if (out / n).is_file()}
+
+    before, entries = files(), sorted(os.listdir(out))
     child = ("import resource, signal, sys\n"
              "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"  # the write fails instead of killing
              f"sys.path.insert(0, {os.path.join(os.path.dirname(__file__), 'inference')!r})\n"
@@ -407,7 +410,7 @@ def test_an_export_that_cannot_be_written_leaves_the_artifact_there_as_it_was(ex
     assert r.returncode == 3, r.stderr[-2000:]
     assert re.match(rf"the artifact could not be written in {re.escape(str(out))}: File too large "
                     rf"\(function\.jax\); it takes about \d+(\.\d)? [KM]iB\. Nothing in .* was changed", r.stdout), r.stdout
-    assert {n: (out / n).read_bytes() for n in os.listdir(out)} == before  # no .export-* folder either
+    assert files() == before and sorted(os.listdir(out)) == entries  # no .export-* folder either
     assert artifact.load(str(out)).manifest == exported[3]
     (tmp_path / "a_file").write_text("")  # a folder that cannot be made: refused before the tracing
     with pytest.raises(exporter.ArtifactWriteError, match="cannot be written in .*a_file/art: Not a directory$"):
