@@ -106,7 +106,42 @@ def blank_example(tcfg: TransformConfig, num_hand_verts: int, num_obj_verts: int
     return make_example(crop, dataclasses.replace(tcfg, augment=False), sampler, sampler)
 
 
-class TransformOp(grain.RandomMapTransform):
+_WATCHING: list[int] = []  # this process's id, once its parent watch runs
+
+
+def end_with_parent() -> None:
+    """In a worker process (multiprocessing's spawn, as grain starts them): a daemon thread that
+    ends this process when its parent has gone. grain's workers otherwise outlive a parent that
+    was killed (SIGKILL, the OOM killer, a crash), waiting on their queues with a few hundred MB
+    each. A no-op in a process that no multiprocessing parent started, and once per process."""
+    import multiprocessing
+    import os
+    import threading
+
+    parent = multiprocessing.parent_process()
+    if parent is None or _WATCHING == [os.getpid()]:
+        return
+    _WATCHING[:] = [os.getpid()]
+
+    def watch():
+        parent.join()  # its sentinel: readable once the parent process has ended
+        os.write(2, f"sgf_jax data worker {os.getpid()}: its parent (pid {parent.pid}) is gone; "
+                    f"exiting\n".encode())
+        os._exit(1)
+
+    threading.Thread(target=watch, name="sgf_jax-parent-watch", daemon=True).start()
+
+
+class EndsWithParent:
+    """Mixed into the project's grain operations: unpickled in a worker process, the operation
+    starts end_with_parent there."""
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        end_with_parent()
+
+
+class TransformOp(EndsWithParent, grain.RandomMapTransform):
     """The transform chain as a grain random map (module level, so worker processes can unpickle it).
 
     Every output has one structure, so that grain can batch examples inside the worker processes

@@ -34,7 +34,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sgf_jax.data import cli, shards, sources
-from sgf_jax.data.pipeline import close_grain_iterator, release_shared_memory
+from sgf_jax.data.pipeline import EndsWithParent, close_grain_iterator, release_shared_memory
 from sgf_jax.data.transforms import EmptyCropError, TransformConfig, crop_frame, skip_marker
 from sgf_jax.io.files import DataFileError
 
@@ -55,7 +55,7 @@ class _Range:
         return f"_Range({self.source!r}, {self.start}, {self.stop})"
 
 
-class CropOp(grain.MapTransform):
+class CropOp(EndsWithParent, grain.MapTransform):
     """frame -> crop record, or a skip marker for an empty crop (module level: picklable)."""
 
     def __init__(self, cfg: TransformConfig):

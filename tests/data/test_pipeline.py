@@ -118,6 +118,62 @@ def test_reads_to_the_end_with_workers_leave_no_shared_memory_at_exit(tmp_path):
     raise AssertionError("both runs left shared memory at exit:\n" + "\n".join(reports))
 
 
+_KILLED_WITH_WORKERS = """
+import multiprocessing, sys, time
+from sgf_jax.data import pipeline
+from sgf_jax.data.transforms import TransformConfig
+if __name__ == "__main__":
+    cfg = pipeline.DataConfig(source="spheres", split="train", batch_size=2, num_workers=2,
+                              source_kwargs={"num_frames": 40, "width": 64, "height": 48},
+                              shard_by_process=False)
+    it = pipeline.make_iterator(cfg, TransformConfig(pose_grid=16, min_points=8))
+    for _ in range(20):  # both workers started (grain starts them as it interleaves)
+        next(it)
+        if len(multiprocessing.active_children()) == 2:
+            break
+    print("WORKERS", *[p.pid for p in multiprocessing.active_children()], flush=True)
+    time.sleep(600)  # killed here, workers busy filling their buffers
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"  # a zombie has ended
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads /proc")
+def test_workers_end_when_their_process_is_killed():
+    """SIGKILL of a process reading with workers: its grain workers end too, within seconds, and
+    say why (they used to wait on their queues for good, ~390 MB each, holding the resource
+    tracker open so the shared memory was not cleaned up either)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_WITH_WORKERS], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    try:
+        line = proc.stdout.readline()
+        workers = [int(p) for p in line.split()[1:]]
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    assert line.startswith("WORKERS"), (line, proc.stderr.read())
+    assert len(workers) == 2, line
+    deadline = time.monotonic() + 30
+    while any(_alive(p) for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    left = [p for p in workers if _alive(p)]
+    for p in left:  # not left running for the rest of the suite
+        os.kill(p, signal.SIGKILL)
+    assert not left, f"workers {left} outlived their killed process"
+    err = proc.stderr.read()  # EOF: the workers (and the resource tracker) closed it
+    assert err.count("its parent (pid") == 2, err[-3000:]
+
+
 def test_restored_iterator_yields_same_next_batch():
     with pipeline.make_iterator(_cfg(), TCFG) as it:
         next(it)
