@@ -95,9 +95,8 @@ class _NoTracebackWhenDiskFull(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         if record.exc_info:
-            from sgf_jax.io.files import DISK_FULL_ERRNOS
-            text = record.getMessage()
-            if any(os.strerror(e) in text for e in DISK_FULL_ERRNOS):
+            from sgf_jax.io.files import disk_full_reason
+            if disk_full_reason(record.getMessage()):
                 record.exc_info, record.exc_text = None, None
         return True
 

@@ -19,7 +19,7 @@ import struct
 
 import numpy as np
 
-from sgf_jax.io.files import DISK_FULL_ERRNOS, DataFileError, atomic_write, write_text_atomic
+from sgf_jax.io.files import DataFileError, atomic_write, disk_full_reason, write_text_atomic
 
 MAGIC = b"SGF1"
 FORMAT = "sgf_jax.crop.v1"
@@ -184,7 +184,7 @@ class ShardWriter:
 
     def _failed(self, err: Exception) -> ShardWriteError:
         text = str(err).splitlines()[0] if str(err) else type(err).__name__
-        reason = next((os.strerror(e) for e in DISK_FULL_ERRNOS if os.strerror(e) in text), text[:300])
+        reason = disk_full_reason(err) or text[:300]
         name = next((n for n in self.names if n in text), getattr(err, "filename", None))
         room = (f"; the {self.num_records} records take about "
                 f"{self._bytes / self.count * self.num_records / 2**20:.0f} MiB" if self.count else "")

@@ -29,6 +29,16 @@ def is_disk_full(err: BaseException) -> bool:
     return isinstance(err, OSError) and err.errno in DISK_FULL_ERRNOS
 
 
+def disk_full_reason(err: BaseException | str) -> str | None:
+    """The OS's words for a write that found no room ('No space left on device', ...) when
+    ``err`` is such an OSError or its message carries them (tensorstore's and array_record's
+    errors are ValueError / RuntimeError texts); None otherwise."""
+    if isinstance(err, OSError) and err.errno in DISK_FULL_ERRNOS:
+        return os.strerror(err.errno)
+    text = str(err)
+    return next((os.strerror(e) for e in DISK_FULL_ERRNOS if os.strerror(e) in text), None)
+
+
 @contextlib.contextmanager
 def atomic_write(path: str | os.PathLike, mode: str = "w", fsync: bool = True):
     """``with atomic_write(path, "wb") as f: ...``: ``f`` is a temporary file in ``path``'s folder,

@@ -12,7 +12,6 @@ its template meshes), so that a checkpoint rebuilds its model without the datase
 from __future__ import annotations
 
 import logging
-import os
 import re
 import shutil
 import warnings
@@ -26,7 +25,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from sgf_jax.config import ConfigError
-from sgf_jax.io.files import DISK_FULL_ERRNOS
+from sgf_jax.io.files import disk_full_reason
 
 log = logging.getLogger(__name__)
 
@@ -43,10 +42,6 @@ class IncompatibleCheckpointError(ConfigError):
 class CheckpointWriteError(RuntimeError):
     """A checkpoint that could not be written (a full disk or quota, permissions): the run stops;
     the complete steps before it are kept and the same command resumes from the newest."""
-
-
-# the words tensorstore's messages carry for the errors of a write that found no room
-_FULL = tuple(os.strerror(e) for e in DISK_FULL_ERRNOS)
 
 
 def _handlers() -> dict:
@@ -127,8 +122,7 @@ class Checkpointer:
 
     def _write_failed(self, step: int | None, err: Exception) -> CheckpointWriteError:
         text = str(err).strip()
-        full = next((f for f in _FULL if f in text), None) or (
-            os.strerror(err.errno) if getattr(err, "errno", None) in DISK_FULL_ERRNOS else None)
+        full = disk_full_reason(err)
         # tensorstore's messages run to several hundred characters of paths: the OS's reason
         reason = full or (text.splitlines()[0][:300] if text else type(err).__name__)
         complete = [s for s in complete_steps(self.directory) if s != step]
