@@ -92,7 +92,8 @@ def base(pose_grid: int = 88, shape_grid: int = 44) -> ml_collections.ConfigDict
     c.train.async_checkpoint = False
     # resuming from a checkpoint whose data position this run cannot take up (another process
     # count, data.workers, seed, split or source): 'stop' (naming what differs) | 'restart'
-    # (restore the model and optimizer, start the data stream at its beginning)
+    # (restore the model and optimizer; a new data stream, numbered by the step, draws another
+    # order and augmentation from the seed and that step, and the checkpoints after record it)
     c.train.on_data_mismatch = "stop"
     c.train.compilation_cache = "default"  # $SGF_JAX_CACHE/xla (unset: ~/.cache/sgf_jax/xla); '' = off; or a folder
     c.train.init_from = ""  # another run's workdir: start from its checkpointed modules

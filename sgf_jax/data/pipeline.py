@@ -75,6 +75,16 @@ class DataConfig:
             raise ValueError(f"DataConfig.num_epochs: expected None or > 0, got {self.num_epochs}")
 
 
+def stream_seed(seed: int, stream: int) -> int:
+    """DataConfig.seed of a training run's data stream number ``stream``. Stream 0 is the run's
+    own: its seed. A stream started afresh at step s (a resume whose saved data position cannot be
+    taken up, train.on_data_mismatch=restart) is number s: another order and other augmentations,
+    drawn from (seed, s), so the restarted run does not see its first examples again."""
+    if stream == 0:
+        return seed
+    return int(np.random.SeedSequence([seed % 2**32, stream]).generate_state(1)[0])
+
+
 def process_shard() -> tuple[int, int]:
     """(process_index, process_count) of this JAX process (jax imported lazily)."""
     import jax

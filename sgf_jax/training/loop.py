@@ -9,6 +9,7 @@ NaN stop, progress lines, metrics.jsonl, final validation.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import logging
 import os
@@ -42,6 +43,31 @@ def _closing(it):
         yield it
     finally:
         close = getattr(it, "close", None)
+        if close is not None:
+            close()
+
+
+class _TrainStream:
+    """This process's training data iterator and the number of its stream (pipeline.stream_seed):
+    0 is the run's own; a resume that cannot take up the saved data position and restarts the
+    stream (train.on_data_mismatch=restart) at step s draws stream s, another order and other
+    augmentations, rather than the run's first examples again. Each checkpoint's meta records the
+    number ('data_stream'), so a later resume opens the same stream to take up its position."""
+
+    def __init__(self, task, local_bs: int):
+        self._open = functools.partial(task.train_iterator, local_bs, jax.process_index(),
+                                       jax.process_count())
+        self.number, self.it = 0, self._open()
+
+    def open(self, number: int):
+        """The iterator of stream ``number`` at its beginning (this one when it is that stream)."""
+        if number != self.number:
+            self.close()
+            self.number, self.it = number, self._open(stream=number)
+        return self.it
+
+    def close(self) -> None:
+        close = getattr(self.it, "close", None)
         if close is not None:
             close()
 
@@ -218,7 +244,7 @@ def _train(config, workdir: Path, task, dur: config_lib.Durations, sharding, loc
              jax.device_count(), jax.devices()[0].platform, jax.process_count(),
              config.data.batch_size, local_bs)
 
-    train_iter = task.train_iterator(local_bs, jax.process_index(), jax.process_count())
+    stream = _TrainStream(task, local_bs)
     example = sharding.global_batch(task.example_batch(local_bs))
     rng = jax.random.PRNGKey(config.seed)
     init_rng, state_rng = jax.random.split(rng)
@@ -242,21 +268,23 @@ def _train(config, workdir: Path, task, dur: config_lib.Durations, sharding, loc
                                        variables_shape, sharding)
             ckpt.check_shapes(step_no, {"params": abstract.params, "batch_stats":
                                         abstract.batch_stats, "opt_state": abstract.opt_state})
-            data_iter = train_iter
-            differs = ckpt.data_mismatch(step_no, train_iter)
+            data_iter = stream.open(int(meta.get("data_stream", 0)))  # older checkpoints: 0
+            differs = ckpt.data_mismatch(step_no, data_iter)
             if differs and config.train.on_data_mismatch != "restart":
                 raise checkpointing.IncompatibleCheckpointError(
                     f"checkpoint step {step_no} in {ckpt.directory}: its data position cannot "
                     f"resume this run's data stream ({'; '.join(differs)}). Resume with the "
                     f"run's process count and data settings (its config.json), or add "
                     f"--config.train.on_data_mismatch=restart to restore the model and "
-                    f"optimizer of step {step_no} and start the data stream at its beginning "
-                    f"(the run's first examples again, unless --config.seed changes too)")
+                    f"optimizer of step {step_no} and start a new data stream (another order "
+                    f"and augmentation, from the seed and the step)")
             if differs:
                 if is_main:
-                    log.warning("checkpoint step %d: restoring the model and optimizer only; the "
-                                "data stream starts at its beginning (train.on_data_mismatch="
-                                "restart: %s)", step_no, "; ".join(differs))
+                    log.warning("checkpoint step %d: restoring the model and optimizer only; a "
+                                "new data stream starts (number %d: another order and "
+                                "augmentation; train.on_data_mismatch=restart: %s)", step_no,
+                                step_no, "; ".join(differs))
+                stream.open(step_no)
                 data_iter = None
             return meta["stage"], ckpt.restore(step_no, abstract, data_iter)
         found = ckpt.restore_latest_good(restore)
@@ -294,7 +322,8 @@ def _train(config, workdir: Path, task, dur: config_lib.Durations, sharding, loc
     val_cache: dict[tuple[str, str], Any] = {}  # validate's compiled step and baseline per stage
     # _closing: the training iterator's worker processes stop (and their prefetched shared-memory
     # batches are released) when training ends, is preempted or fails, not at interpreter exit.
-    with _StopFlag() as stop, _closing(train_iter):
+    train_iter = stream.it
+    with _StopFlag() as stop, _closing(stream):
         for stage_name, first, end in _stage_spans(dur):
             if step >= end:
                 continue
@@ -349,6 +378,7 @@ def _train(config, workdir: Path, task, dur: config_lib.Durations, sharding, loc
                 stopping = stop.requested()
                 if step % dur.checkpoint_every == 0 or step == end or stopping:
                     ckpt.save(step, state, train_iter, {"stage": stage_name, "step": step,
+                                                        "data_stream": stream.number,
                                                         "config": config.to_dict()},
                               assets=getattr(task, "model_assets", None))
                 if dur.eval_every and step % dur.eval_every == 0 and step < dur.total \

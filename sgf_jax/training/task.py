@@ -2,7 +2,9 @@
 
 A task provides (all the loop calls; a stand-in in tests/training has the same methods):
   trained_modules(stage) -> top-level parameter names trained in that stage
-  train_iterator(batch, shard, count) / val_iterator(...) -> grain-checkpointable batch iterators
+  train_iterator(batch, shard, count, stream=0) / val_iterator(batch, shard, count) ->
+    grain-checkpointable batch iterators; `stream` numbers the training stream (0: the run's
+    own; a restarted one draws another order: data.pipeline.stream_seed)
   example_batch(batch) -> one host batch (numpy) for shapes
   init(rng, batch) -> variables;  loss(variables, batch, rng, stage) -> (loss, (metrics, batch_stats))
   evaluate(variables, batch, stage) -> (per-example errors (B,) in mm, predictions (B, ...))
@@ -136,16 +138,18 @@ def _check_shard_meshes(config, train_source, val_source) -> None:
                     d.root, level, 10 * 4 ** level + 2, d.sphere_level)
 
 
-def data_configs(config, split: str, batch: int, train: bool, workers: int | None = None):
+def data_configs(config, split: str, batch: int, train: bool, workers: int | None = None,
+                 stream: int = 0):
     """(DataConfig, TransformConfig) of one split; ``batch`` is the global batch; ``workers``
-    grain worker processes (default data.workers). Training repeats the split forever, shuffled
+    grain worker processes (default data.workers); ``stream`` the training data stream's number
+    (`pipeline.stream_seed`: 0 = the run's own). Training repeats the split forever, shuffled
     and augmented; otherwise one pass in order (validation never counts a frame twice)."""
-    from sgf_jax.data.pipeline import DataConfig
+    from sgf_jax.data.pipeline import DataConfig, stream_seed
     from sgf_jax.data.transforms import TransformConfig
 
     d = config.data
     dcfg = DataConfig(source=d.source, split=split, source_kwargs=source_kwargs(config, split),
-                      batch_size=batch, shuffle=train, seed=config.seed,
+                      batch_size=batch, shuffle=train, seed=stream_seed(config.seed, stream),
                       num_epochs=None if train else 1,
                       num_workers=d.workers if workers is None else workers, drop_remainder=True)
     tcfg = TransformConfig(pose_grid=d.pose_grid, shape_grid=d.shape_grid, cube_mm=d.cube_mm,
@@ -267,13 +271,13 @@ class HandObjectTask:
     def trained_modules(self, stage: str) -> tuple[str, ...]:
         return TRAINED[stage]
 
-    def _iterator(self, source, split, batch, shard, count, train, workers=None):
-        dcfg, tcfg = data_configs(self.config, split, batch * count, train, workers)
+    def _iterator(self, source, split, batch, shard, count, train, workers=None, stream=0):
+        dcfg, tcfg = data_configs(self.config, split, batch * count, train, workers, stream)
         return self._pipeline.make_iterator(dcfg, tcfg, source=source, shard=(shard, count))
 
-    def train_iterator(self, batch, shard, count):
+    def train_iterator(self, batch, shard, count, stream=0):
         return self._iterator(self.train_source, self.config.data.train_split, batch, shard, count,
-                              True)
+                              True, stream=stream)
 
     def val_iterator(self, batch, shard, count):
         return self._iterator(self.val_source, self.config.data.val_split, batch, shard, count,

@@ -92,8 +92,10 @@ class StandInTask:
         return ds.batch(batch, drop_remainder=True).to_iter_dataset(
             grain.ReadOptions(num_threads=0, prefetch_buffer_size=0))
 
-    def train_iterator(self, batch, shard, count):
-        return iter(self._dataset(batch, shard, count, self.config.seed, 0, self.signals))
+    def train_iterator(self, batch, shard, count, stream=0):
+        from sgf_jax.data.pipeline import stream_seed
+        seed = stream_seed(self.config.seed, stream)
+        return iter(self._dataset(batch, shard, count, seed, 0, self.signals))
 
     def val_iterator(self, batch, shard, count):
         return iter(self._dataset(batch, shard, count, 1, 100_000))

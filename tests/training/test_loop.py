@@ -447,15 +447,18 @@ def test_a_slurm_job_needs_no_address_flags(tmp_path):
     assert checkpointing.complete_steps(tmp_path / "checkpoints") == [1]
 
 
-def test_resuming_on_another_process_count_stops_or_restarts_the_data_stream(tmp_path):
+def test_resuming_on_another_process_count_stops_or_restarts_the_data_stream(tmp_path, caplog):
     """The newest checkpoint saved by 2 processes (a data position per process), an older one by
     1: a 1-process resume stops in one line naming both counts and the way on, moving and
     renaming nothing (it used to take the newest for damaged, rename it '.damaged' and resume
     from the older one); with train.on_data_mismatch=restart it restores the newest's model and
-    optimizer and trains on from there."""
-    _run(tmp_path, **{"train.stages": "pose", "train.pose_steps": 4, "train.checkpoint_every": 2,
-                      "eval.num_batches": 0})
-    data = tmp_path / "checkpoints" / "4" / "data"
+    optimizer and trains on from there, on a new data stream (number 4, the step: other batches
+    than the run's first ones, which it used to see again), which its checkpoints record: a later
+    resume takes up that stream's position, as if the run had not stopped."""
+    run = tmp_path / "run"
+    _run(run, **{"train.stages": "pose", "train.pose_steps": 4, "train.checkpoint_every": 2,
+                 "eval.num_batches": 0})
+    data = run / "checkpoints" / "4" / "data"
     shutil.move(data / "process_0-of-1.json", data / "process_0-of-2.json")  # as 2 processes save
     shutil.copy(data / "process_0-of-2.json", data / "process_1-of-2.json")
     more = {"train.stages": "pose", "train.pose_steps": 5, "train.checkpoint_every": 5,
@@ -463,14 +466,33 @@ def test_resuming_on_another_process_count_stops_or_restarts_the_data_stream(tmp
     with pytest.raises(checkpointing.IncompatibleCheckpointError,
                        match=r"step 4 .*\(processes: saved by 2, this run has 1\).*"
                              r"--config\.train\.on_data_mismatch=restart"):
-        _run(tmp_path, **more)
-    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["2", "4"]
-    losses = _losses(tmp_path)
-    result = _run(tmp_path, **more, **{"train.on_data_mismatch": "restart"})
-    assert result["step"] == 5 and checkpointing.complete_steps(tmp_path / "checkpoints") == [2, 4, 5]
-    assert sorted(_losses(tmp_path)) == [1, 2, 3, 4, 5] and _losses(tmp_path)[4] == losses[4]
+        _run(run, **more)
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["2", "4"]
+    straight = tmp_path / "straight"
+    shutil.copytree(run, straight)
+    losses = _losses(run)
+    restart = {"train.on_data_mismatch": "restart"}
+    with caplog.at_level("WARNING", logger="sgf_jax"):
+        result = _run(run, **more, **restart)
+    assert "a new data stream starts (number 4" in caplog.text
+    assert result["step"] == 5 and checkpointing.complete_steps(run / "checkpoints") == [2, 4, 5]
+    assert sorted(_losses(run)) == [1, 2, 3, 4, 5] and _losses(run)[4] == losses[4]
+    ckpt = checkpointing.Checkpointer(run)
+    assert ckpt.read_meta(5)["data_stream"] == 4 and ckpt.read_meta(4)["data_stream"] == 0
+    ckpt.close()
+    config = tiny_config(**RUN)
+    first = [next(StandInTask(config).train_iterator(2, 0, 1, stream=n))["vox"] for n in (0, 4)]
+    assert not np.array_equal(*first)  # stream 4 does not begin with the run's first batch
+
+    # stopped at 5 and resumed to 7 (no restart flag: stream 4's position is taken up) equals
+    # restarting at 4 and going straight to 7
+    resumed = _run(run, **{**more, "train.pose_steps": 7})
+    assert resumed["step"] == 7
+    _run(straight, **{**more, "train.pose_steps": 7, **restart})
+    assert _losses(run) == _losses(straight)
+    _assert_bitwise_equal(_params(run), _params(straight))
     with pytest.raises(config_lib.ConfigError, match="train.on_data_mismatch='again'"):
-        _run(tmp_path, **{"train.on_data_mismatch": "again"})
+        _run(run, **{"train.on_data_mismatch": "again"})
 
 
 def test_a_checkpoint_that_cannot_be_written_stops_the_run_keeping_the_last_good_one(tmp_path):

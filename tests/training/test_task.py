@@ -26,6 +26,21 @@ def test_every_variant_gives_valid_model_and_data_settings(spec):
         assert cfg.shape.hand_only and not cfg.shape.refine
 
 
+def test_a_restarted_training_stream_draws_its_own_order_and_augmentation():
+    """data_configs' ``stream`` (a stream restarted at that step: train.on_data_mismatch=restart)
+    changes the sampler's and the augmentation's seed, not the source's (the synthetic frames
+    stay the run's); stream 0 keeps the run's seed, so earlier checkpoints resume as before."""
+    config = config_lib.load_config("configs/synth.py")
+    own, _ = task_lib.data_configs(config, "train", 4, train=True)
+    seeds = {n: task_lib.data_configs(config, "train", 4, train=True, stream=n)[0].seed
+             for n in (0, 4, 5, 1000)}
+    assert own.seed == seeds[0] == config.seed and len(set(seeds.values())) == 4
+    assert seeds == {n: task_lib.data_configs(config, "train", 4, True, stream=n)[0].seed
+                     for n in seeds}  # the same for every process and every resume
+    assert task_lib.data_configs(config, "train", 4, True, stream=4)[0].source_kwargs == \
+        own.source_kwargs
+
+
 def test_bad_model_setting_names_the_dataclass():
     config = config_lib.load_config("configs/synth.py")
     with config.unlocked():
