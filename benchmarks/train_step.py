@@ -4,6 +4,7 @@
     python benchmarks/train_step.py --config configs/synth.py:paper --batch 1 --impls stacked2d,direct
     python benchmarks/train_step.py --config configs/synth.py:paper --batch 1 --impls xla,stacked2d --xla-steps 1
     python benchmarks/train_step.py --config configs/synth.py:paper --batch 32 --stages shape --impls xla --compile-only
+    python benchmarks/train_step.py --config configs/synth.py:paper --batch 32 --impls direct --accumulate 1,4,32 --compile-only
 
 Builds the real task (HandObjectTask on the config's source), one example batch repeated to
 --batch, the TrainState of each stage, and the jitted, donated step the training loop runs
@@ -13,6 +14,8 @@ in this run, XLA's memory analysis of the compiled step (arguments + outputs + t
 i.e. its peak working set; aliased/donated buffers counted once), the device's own peak where the
 backend reports it (GPU), the process's peak RSS so far, and XLA's FLOP count of the step as lowered
 (for a blocked attention, of the step lowered without blocking: model FLOPs, no recompute).
+--accumulate K1,K2,...: the step with train.accumulate = each (micro-batches of batch / K), the
+ratios of the memory and the step time against the first.
 """
 from __future__ import annotations
 
@@ -87,7 +90,8 @@ def build_step(config, stage: str, batch: int, abstract: bool = False, sharding=
     else:
         example = sharding.global_batch(task.example_batch(batch))
         state = jax.jit(make_state)(jax.jit(task.init)(rng, example), rng)
-    step_fn = step_lib.compile_train_step(task, tx, stage, sharding, state, example)
+    step_fn = step_lib.compile_train_step(task, tx, stage, sharding, state, example,
+                                          config.train.accumulate)
     return task, tx, sharding, state, example, step_fn
 
 
@@ -106,12 +110,14 @@ def measure(config, stage: str, batch: int, steps: int, compile_only: bool = Fal
     # whose body XLA's count sees once: so count the same step lowered without blocking. XLA counts
     # nothing inside the C++ CPU kernels (convolutions, ChebConv, attention) or the Pallas attention
     # kernels (attention_impl 'pallas'): there count a fresh trace in pure XLA (conv3d.portable(),
-    # the same function).
+    # the same function). An accumulated step (train.accumulate) runs its micro-batches in a loop
+    # too: count the step without accumulation (the same model FLOPs).
     flops = _flops(lowered)
     blocked = stage == "shape" and int(config.model.graformer.get("attention_block", 0)) > 0
     pallas = stage == "shape" and config.model.graformer.get("attention_impl") == "pallas"
     cpu_kernels = jax.default_backend() == "cpu"
-    if blocked or cpu_kernels or pallas:
+    accumulated = config.train.accumulate > 1
+    if blocked or cpu_kernels or pallas or accumulated:
         flat = config_lib.apply_overrides(copy.deepcopy(config), ["model.graformer.attention_block=0"])
         with conv3d.portable():
             flops = _flops(step_lib.compile_train_step(task.with_model_config(flat) if blocked else task, tx,
@@ -147,43 +153,53 @@ def main(argv=None) -> None:
     p.add_argument("--json", default="", help="append one JSON line per measurement to this file")
     p.add_argument("--compile-only", action="store_true",
                    help="compile and report XLA's memory analysis and FLOPs; run no step")
+    p.add_argument("--accumulate", default="1", help="train.accumulate values (micro-batches per step); "
+                   "the first is the baseline of the memory ratio")
     p.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. model.posenet.width=1.0")
     args = p.parse_args(argv)
     print(f"jax {jax.__version__} on {jax.device_count()} x {jax.devices()[0].device_kind}, "
           f"config {args.config}, load average {os.getloadavg()[0]:.2f} at start")
+    accumulates = [int(k) for k in args.accumulate.split(",")]
     for stage in args.stages.split(","):
-        base = None
+        base, base_mem = None, None
         for impl in args.impls.split(","):
-            ov = [f"model.conv_impl={impl}"] + list(args.overrides)
-            if args.dtype:
-                ov.append(f"model.dtype={args.dtype}")
-            config = config_lib.apply_overrides(config_lib.load_config(args.config), ov)
-            batch = args.batch or config.data.batch_size
-            if args.batch:
-                config = config_lib.apply_overrides(config, [f"data.batch_size={batch}"])
-            r = measure(config, stage, batch, args.xla_steps if impl == "xla" else args.steps,
-                        args.compile_only)
-            gflop = f" {r['flops'] / 1e9:.0f} GFLOP/step" if r["flops"] else ""
-            if args.compile_only:
-                print(f"{stage:5s} {impl:10s} b{batch:<3d} {config.model.dtype:8s} compile {r['compile_s']:6.1f} s  "
-                      f"xla-peak {_gib(r['xla_bytes'] or 0)} (temporaries + arguments + outputs){gflop}", flush=True)
-                continue
-            base = base or r["step_s"]
-            mem = " ".join(f"{k} {_gib(r[key])}" for k, key in
-                           (("xla-peak", "xla_bytes"), ("device-peak", "device_peak"), ("rss", "rss"))
-                           if r[key] is not None)
-            print(f"{stage:5s} {impl:10s} b{batch:<3d} compile {r['compile_s']:6.1f} s  step median "
-                  f"{r['step_s']:7.3f} s ({r['steps']} steps)  {batch / r['step_s']:7.2f} ex/s  "
-                  f"{base / r['step_s']:5.2f}x vs {args.impls.split(',')[0]}  {mem}{gflop}  "
-                  f"loss {r['loss']:.4g}  [load {os.getloadavg()[0]:.1f}]", flush=True)
-            if args.json:
-                with open(args.json, "a") as f:
-                    f.write(json.dumps({"config": args.config, "stage": stage, "impl": impl,
-                                        "dtype": config.model.dtype, "batch": batch,
-                                        "attention": config.model.graformer.attention_impl,
-                                        "device_kind": jax.devices()[0].device_kind,
-                                        "num_devices": jax.device_count(), **r}) + "\n")
-
+            for accumulate in accumulates:
+                ov = [f"model.conv_impl={impl}", f"train.accumulate={accumulate}"] + list(args.overrides)
+                if args.dtype:
+                    ov.append(f"model.dtype={args.dtype}")
+                config = config_lib.apply_overrides(config_lib.load_config(args.config), ov)
+                batch = args.batch or config.data.batch_size
+                if args.batch:
+                    config = config_lib.apply_overrides(config, [f"data.batch_size={batch}"])
+                r = measure(config, stage, batch, args.xla_steps if impl == "xla" else args.steps,
+                            args.compile_only)
+                base_mem = base_mem or r["xla_bytes"]
+                gflop = f" {r['flops'] / 1e9:.0f} GFLOP/step" if r["flops"] else ""
+                acc = f" acc {accumulate:<2d}" if len(accumulates) > 1 else ""
+                mem_ratio = (f" ({r['xla_bytes'] / base_mem:.2f}x of acc {accumulates[0]})"
+                             if len(accumulates) > 1 and r["xla_bytes"] and base_mem else "")
+                if args.compile_only:
+                    print(f"{stage:5s} {impl:10s} b{batch:<3d}{acc} {config.model.dtype:8s} compile "
+                          f"{r['compile_s']:6.1f} s  xla-peak {_gib(r['xla_bytes'] or 0)}{mem_ratio} "
+                          f"(temporaries + arguments + outputs){gflop}", flush=True)
+                else:
+                    base = base or r["step_s"]
+                    mem = " ".join(f"{k} {_gib(r[key])}" + (mem_ratio if key == "xla_bytes" else "")
+                                   for k, key in (("xla-peak", "xla_bytes"), ("device-peak", "device_peak"),
+                                                  ("rss", "rss")) if r[key] is not None)
+                    first = f"{args.impls.split(',')[0]}" + (f" acc {accumulates[0]}" if acc else "")
+                    print(f"{stage:5s} {impl:10s} b{batch:<3d}{acc} compile {r['compile_s']:6.1f} s  step median "
+                          f"{r['step_s']:7.3f} s ({r['steps']} steps)  {batch / r['step_s']:7.2f} ex/s  "
+                          f"{base / r['step_s']:5.2f}x vs {first}  {mem}{gflop}  "
+                          f"loss {r['loss']:.4g}  [load {os.getloadavg()[0]:.1f}]", flush=True)
+                if args.json:
+                    with open(args.json, "a") as f:
+                        f.write(json.dumps({"config": args.config, "stage": stage, "impl": impl,
+                                            "dtype": config.model.dtype, "batch": batch,
+                                            "accumulate": accumulate,
+                                            "attention": config.model.graformer.attention_impl,
+                                            "device_kind": jax.devices()[0].device_kind,
+                                            "num_devices": jax.device_count(), **r}) + "\n")
 
 if __name__ == "__main__":
     main()

@@ -89,6 +89,11 @@ def base(pose_grid: int = 88, shape_grid: int = 44) -> ml_collections.ConfigDict
     c.train.checkpoint_every = 2_000
     c.train.eval_every = 5_000  # also validate every N steps while training (0: only at the end)
     c.train.keep_checkpoints = 3
+    # gradient accumulation: each step's data.batch_size examples as this many micro-batches run
+    # one after another (the memory of one; one optimizer update of their mean gradient;
+    # BatchNorm's statistics per micro-batch). data.batch_size must be a multiple of it times the
+    # device count
+    c.train.accumulate = 1
     c.train.async_checkpoint = False
     # resuming from a checkpoint whose data position this run cannot take up (another process
     # count, data.workers, seed, split or source): 'stop' (naming what differs) | 'restart'

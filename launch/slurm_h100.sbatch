@@ -7,6 +7,8 @@
 #
 # Environment: WORKDIR (default runs/<config file name>), BATCH (the global batch; default 32 per
 # GPU), PYTHON (the interpreter, flags allowed). Flags after the config reach every task as given.
+# A batch per GPU larger than its memory holds: add --config.train.accumulate=K (each step as K
+# micro-batches; BATCH a multiple of K x the GPUs).
 # tests/test_launch.py runs this script under a stand-in srun.
 #
 # SIGTERM (sent 120 s before the time limit) -> checkpoint + clean exit; resubmit to resume (with

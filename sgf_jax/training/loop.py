@@ -212,6 +212,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     dur = config_lib.durations(config)
     sharding = sharding_lib.Sharding.create()
     local_bs = sharding.check_batch_size(config.data.batch_size)
+    accumulate = config.train.accumulate
+    if accumulate < 1 or config.data.batch_size % (accumulate * sharding.num_devices):
+        raise config_lib.ConfigError(
+            f"train.accumulate={accumulate}: data.batch_size={config.data.batch_size} must be a "
+            f"multiple of train.accumulate times the {sharding.num_devices} device(s) of the mesh "
+            f"(the step's micro-batches of data.batch_size / train.accumulate are split over them)")
     if config.eval.num_batches > 0:  # now, not after training
         sharding.check_batch_size(config.eval.batch_size, "eval.batch_size")
     if task is None:
@@ -337,7 +343,8 @@ def _train(config, workdir: Path, task, dur: config_lib.Durations, sharding, loc
                 log.info("stage %s: training %s, frozen %s", stage_name, ", ".join(trained),
                          ", ".join(sorted(set(state.params) - set(trained))) or "-")
             t_compile = time.time()
-            step_fn = step_lib.compile_train_step(task, tx, stage_name, sharding, state, example)
+            step_fn = step_lib.compile_train_step(task, tx, stage_name, sharding, state, example,
+                                                  config.train.accumulate)
             acc: dict[str, list[float]] = {}
             t_last, n_last, t_stage = time.time(), step, time.time()
             while step < end:

@@ -156,6 +156,26 @@ def test_one_device_and_four_fake_devices_give_the_same_losses(reference, tmp_pa
     np.testing.assert_allclose([resumed[s] for s in (4, 5)], [one[s] for s in (4, 5)], rtol=LOSS_RTOL)
 
 
+def test_accumulated_steps_on_four_fake_devices_give_one_devices_losses(tmp_path):
+    """train.accumulate=2 with a global batch of 8: micro-batches of 4, each split over the 4
+    devices, give the 1-device run's losses; an accumulation the batch and the devices cannot
+    split is refused before anything is written, naming both settings."""
+    acc = {"train.stages": "pose", "train.pose_steps": 3, "data.batch_size": 8,
+           "train.accumulate": 2, "eval.num_batches": 0}
+    proc = _script(tmp_path / "four", devices=4, **acc)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0, out
+    assert "devices: 4 x cpu" in out
+    _run(tmp_path / "one", **acc)
+    four, one = _losses(tmp_path / "four"), _losses(tmp_path / "one")
+    np.testing.assert_allclose([four[s] for s in (1, 2, 3)], [one[s] for s in (1, 2, 3)],
+                               rtol=LOSS_RTOL)
+    with pytest.raises(config_lib.ConfigError, match=r"train.accumulate=3: data.batch_size=8 "
+                                                     r"must be a multiple of train.accumulate"):
+        _run(tmp_path / "refused", **{**acc, "train.accumulate": 3})
+    assert not (tmp_path / "refused").exists()
+
+
 def test_killed_then_preempted_run_resumes_bitwise(reference, tmp_path):
     workdir = tmp_path / "resumed"
     # SIGKILL while fetching the batch of step 9: the last checkpoint is step 6 (mid stage 2).
