@@ -11,9 +11,9 @@ activations; the optimizer applies the mean of their gradients once. Micro-batch
 j + k, j + 2k, ... of the batch, so every device's rows of the 'data'-sharded batch stay on it.
 The loss and metrics are the micro-batches' means (equal to the batch's where every example
 counts alike; a masked term, e.g. frames without a valid hand, averages each micro-batch over its
-own valid examples); BatchNorm normalises each micro-batch by its own statistics and updates its running averages
-after each, as k smaller steps would; dropout draws micro-batch j from the step's key folded
-with j.
+own valid examples); BatchNorm normalises each micro-batch by its own statistics and updates its
+running averages after each, as k smaller steps would; dropout draws micro-batch j from the
+step's key folded with j.
 """
 
 from __future__ import annotations
