@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import copy
 import math
 import pathlib
 import re
@@ -220,7 +221,10 @@ def print_hlo(path: str, bw: float, top: int) -> None:
 
 
 def lowered_step(config, stage: str, batch: int):
-    """The stage's train step traced as on a GPU on abstract shapes, lowered for CUDA: StableHLO text."""
+    """The stage's train step traced as on a GPU on abstract shapes, lowered for CUDA: StableHLO text.
+    Without gradient accumulation (train.accumulate), whose loop body the text holds once: the
+    same model FLOPs, all counted."""
+    config = config_lib.apply_overrides(copy.deepcopy(config), ["train.accumulate=1"])
     _, _, _, state, example, step_fn = build_step(config, stage, batch, abstract=True)
     return cpu_kernels.lower_for_gpu(lambda: step_fn.trace(state, example)).as_text()
 
