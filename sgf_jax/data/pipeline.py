@@ -244,6 +244,16 @@ class Loader:
 
 
 _REPR_FIELD = re.compile(r"(\w+)=([^,()]+)")  # 'name=value' in a repr such as grain's IndexSampler's
+# the folders and files a source reads, in its repr (ShardSource's path; a dataset's root, MANO file
+# and YCB models folder): where the data is, not what it is
+_LOCATION_FIELD = re.compile(r"\b(path|root|mano_path|models_dir)=('(?:[^'\\]|\\.)*'|\"(?:[^\"\\]|\\.)*\")")
+
+
+def source_identity(source_repr: str) -> str:
+    """A source's repr without the locations it reads (`_LOCATION_FIELD`): the same for the same
+    data copied elsewhere (a job's node-local scratch, a renamed folder), so a checkpoint's data
+    position is taken up there; the split, its length and the settings still have to match."""
+    return _LOCATION_FIELD.sub(r"\1=...", source_repr)
 
 # BatchIterator.stats: examples delivered, frames skipped, frames with NaN depth and their NaN
 # pixels, frames kept (on_empty='keep') with fewer than min_points points in the crop
@@ -333,8 +343,9 @@ class BatchIterator:
     def state_mismatch(self, saved: bytes | str) -> list[str]:
         """What differs between a saved state (get_state's bytes, e.g. a checkpoint's) and this
         iterator such that set_state cannot resume it (grain would refuse it): the worker count,
-        the sampler (the split's size, shuffling, seed, this process's shard) or the source. []
-        when it can resume it, or when `saved` is not such a state (set_state reports that)."""
+        the sampler (the split's size, shuffling, seed, this process's shard) or the source (but
+        for its location: `source_identity`). [] when it can resume it, or when `saved` is not
+        such a state (set_state reports that)."""
         try:
             old = json.loads(json.loads(saved)["grain"])
         except (ValueError, KeyError, TypeError):
@@ -349,13 +360,23 @@ class BatchIterator:
             a, b = (dict(_REPR_FIELD.findall(str(x.get("sampler")))) for x in (old, new))
             fields = [f"{k} {a.get(k)} -> {b.get(k)}" for k in dict.fromkeys([*a, *b]) if a.get(k) != b.get(k)]
             out.append("sampler: " + (", ".join(fields) or f"{old.get('sampler')} -> {new.get('sampler')}"))
-        if old.get("data_source") != new.get("data_source"):
+        if source_identity(str(old.get("data_source"))) != source_identity(str(new.get("data_source"))):
             out.append(f"source: saved {old.get('data_source')}, this run {new.get('data_source')}")
         return out
 
     def set_state(self, state: bytes) -> None:
+        """Take up a saved position (get_state's bytes); a state saved with the same source at
+        another location (`source_identity`) is taken up here, saying so."""
         s = json.loads(state.decode() if isinstance(state, (bytes, bytearray)) else state)
-        self._it.set_state(s["grain"].encode())
+        grain_state = s["grain"]
+        saved, here = json.loads(grain_state), json.loads(self._it.get_state())
+        moved = isinstance(saved, dict) and saved.get("data_source") != here.get("data_source")
+        if moved and source_identity(str(saved.get("data_source"))) == \
+                source_identity(str(here.get("data_source"))):
+            log.info("the data source moved (saved %s, this run %s): taking up its position here",
+                     saved.get("data_source"), here.get("data_source"))
+            grain_state = json.dumps({**saved, "data_source": here.get("data_source")})
+        self._it.set_state(grain_state.encode())
         self._chunk = None
         if s.get("row", 0):
             self._read_chunk()

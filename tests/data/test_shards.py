@@ -76,6 +76,44 @@ def test_loader_from_shards_matches_loader_from_frames(shard_dir):
         pipeline.make_loader(dcfg, TransformConfig(pose_grid=16, cube_mm=250.0))
 
 
+def test_a_position_saved_on_shards_is_taken_up_where_they_were_copied(tmp_path, shard_dir, caplog):
+    """The same shards in another folder (a job's node-local scratch): the saved data position
+    is taken up there (the source's location is not what it is: pipeline.source_identity), the
+    next batches as if nothing had moved, saying so; shards of another length are refused."""
+    import shutil
+
+    out, _, _ = shard_dir
+    cfg = TransformConfig(pose_grid=16, augment=True, min_points=8)
+
+    def make(path, batch=2):
+        return pipeline.make_iterator(pipeline.DataConfig(
+            source="shards", split="train", source_kwargs={"path": str(path)}, batch_size=batch,
+            seed=5, shard_by_process=False), cfg)
+
+    with make(out) as it:
+        next(it)
+        state = it.get_state()
+        want = [next(it) for _ in range(4)]  # across the end of the 7-record epoch
+    copy = shutil.copytree(out, tmp_path / "scratch" / "job-2" / "train")
+    with make(copy) as it, caplog.at_level("INFO", logger="sgf_jax"):
+        assert it.state_mismatch(state) == []
+        it.set_state(state)
+        got = [next(it) for _ in range(4)]
+    assert "the data source moved" in caplog.text and str(copy) in caplog.text
+    for a, b in zip(want, got):
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+    shorter = tmp_path / "shorter"
+    prepare.prepare(SpheresSource("train", num_frames=10, width=80, height=60), shorter, num=6,
+                    cfg=TransformConfig(min_points=8, on_empty="skip"), records_per_shard=3,
+                    progress=False, meta={"split": "train"})
+    with make(shorter) as it:
+        assert [m.split(":")[0] for m in it.state_mismatch(state)] == ["sampler", "source"]
+        with pytest.raises(ValueError, match="in checkpoint does not match"):
+            it.set_state(state)
+
+
 def test_shard_source_errors(tmp_path, shard_dir):
     with pytest.raises(FileNotFoundError, match="meta.json"):
         ShardSource(path=str(tmp_path))
