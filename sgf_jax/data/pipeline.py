@@ -246,7 +246,8 @@ class Loader:
 _REPR_FIELD = re.compile(r"(\w+)=([^,()]+)")  # 'name=value' in a repr such as grain's IndexSampler's
 # the folders and files a source reads, in its repr (ShardSource's path; a dataset's root, MANO file
 # and YCB models folder): where the data is, not what it is
-_LOCATION_FIELD = re.compile(r"\b(path|root|mano_path|models_dir)=('(?:[^'\\]|\\.)*'|\"(?:[^\"\\]|\\.)*\")")
+_LOCATION_FIELD = re.compile(r"\b(path|root|mano_path|models_dir)="
+                             r"('(?:[^'\\]|\\.)*'|\"(?:[^\"\\]|\\.)*\")")
 
 
 def source_identity(source_repr: str) -> str:
@@ -254,6 +255,7 @@ def source_identity(source_repr: str) -> str:
     data copied elsewhere (a job's node-local scratch, a renamed folder), so a checkpoint's data
     position is taken up there; the split, its length and the settings still have to match."""
     return _LOCATION_FIELD.sub(r"\1=...", source_repr)
+
 
 # BatchIterator.stats: examples delivered, frames skipped, frames with NaN depth and their NaN
 # pixels, frames kept (on_empty='keep') with fewer than min_points points in the crop
