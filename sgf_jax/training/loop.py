@@ -246,9 +246,11 @@ def _train(config, workdir: Path, task, dur: config_lib.Durations, sharding, loc
     writer = MetricsWriter(workdir, enabled=is_main)
     ckpt = checkpointing.Checkpointer(workdir, keep=config.train.keep_checkpoints,
                                       async_save=config.train.async_checkpoint)
-    log.info("devices: %d x %s over %d process(es); global batch %d (%d per process)",
+    k = config.train.accumulate
+    log.info("devices: %d x %s over %d process(es); global batch %d (%d per process)%s",
              jax.device_count(), jax.devices()[0].platform, jax.process_count(),
-             config.data.batch_size, local_bs)
+             config.data.batch_size, local_bs,
+             f" in {k} micro-batches of {config.data.batch_size // k}" if k > 1 else "")
 
     stream = _TrainStream(task, local_bs)
     example = sharding.global_batch(task.example_batch(local_bs))

@@ -165,7 +165,8 @@ def test_accumulated_steps_on_four_fake_devices_give_one_devices_losses(tmp_path
     proc = _script(tmp_path / "four", devices=4, **acc)
     out, _ = proc.communicate(timeout=120)
     assert proc.returncode == 0, out
-    assert "devices: 4 x cpu" in out
+    assert "devices: 4 x cpu over 1 process(es); global batch 8 (8 per process) in 2 " \
+           "micro-batches of 4" in out
     _run(tmp_path / "one", **acc)
     four, one = _losses(tmp_path / "four"), _losses(tmp_path / "one")
     np.testing.assert_allclose([four[s] for s in (1, 2, 3)], [one[s] for s in (1, 2, 3)],
