@@ -408,10 +408,13 @@ def test_two_processes_on_loopback_train_two_steps(tmp_path):
     common = [f"--coordinator=127.0.0.1:{port}", "--num_processes=2", "--cpu_collectives=gloo"]
     procs = [_script(tmp_path, *common, f"--process_id={i}",
                      **{"train.stages": "pose", "train.pose_steps": 2, "train.checkpoint_every": 2,
-                        "eval.num_batches": 1, "train.eval_every": 1}) for i in range(2)]
+                        "eval.num_batches": 1, "train.eval_every": 1, "train.accumulate": 2})
+             for i in range(2)]
     outs = [p.communicate(timeout=120)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
-    assert "devices: 2 x cpu over 2 process(es); global batch 4 (2 per process)" in outs[0]
+    # (the other multi-process tests run unaccumulated steps)
+    assert "devices: 2 x cpu over 2 process(es); global batch 4 (2 per process) in 2 " \
+           "micro-batches of 2" in outs[0]
     assert checkpointing.complete_steps(tmp_path / "checkpoints") == [2]
     assert sorted(_losses(tmp_path)) == [1, 2]
     # validated after step 1 (train.eval_every) and at the end, both processes together
