@@ -213,7 +213,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     sharding = sharding_lib.Sharding.create()
     local_bs = sharding.check_batch_size(config.data.batch_size)
     accumulate = config.train.accumulate
-    if accumulate < 1 or config.data.batch_size % (accumulate * sharding.num_devices):
+    if accumulate < 1:
+        raise config_lib.ConfigError(f"train.accumulate={accumulate}: expected the number of "
+                                     f"micro-batches per step, 1 or more")
+    if config.data.batch_size % (accumulate * sharding.num_devices):
         raise config_lib.ConfigError(
             f"train.accumulate={accumulate}: data.batch_size={config.data.batch_size} must be a "
             f"multiple of train.accumulate times the {sharding.num_devices} device(s) of the mesh "

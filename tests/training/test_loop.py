@@ -174,6 +174,9 @@ def test_accumulated_steps_on_four_fake_devices_give_one_devices_losses(tmp_path
     with pytest.raises(config_lib.ConfigError, match=r"train.accumulate=3: data.batch_size=8 "
                                                      r"must be a multiple of train.accumulate"):
         _run(tmp_path / "refused", **{**acc, "train.accumulate": 3})
+    with pytest.raises(config_lib.ConfigError, match=r"train.accumulate=0: expected the number of "
+                                                     r"micro-batches per step, 1 or more"):
+        _run(tmp_path / "refused", **{**acc, "train.accumulate": 0})
     assert not (tmp_path / "refused").exists()
 
 
