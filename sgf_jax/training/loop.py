@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import inspect
 import json
 import logging
 import os
@@ -57,11 +58,18 @@ class _TrainStream:
     def __init__(self, task, local_bs: int):
         self._open = functools.partial(task.train_iterator, local_bs, jax.process_index(),
                                        jax.process_count())
+        self._task = type(task).__name__
         self.number, self.it = 0, self._open()
 
     def open(self, number: int):
         """The iterator of stream ``number`` at its beginning (this one when it is that stream)."""
         if number != self.number:
+            params = inspect.signature(self._open).parameters
+            if "stream" not in params and not any(p.kind is p.VAR_KEYWORD for p in params.values()):
+                raise TypeError(f"{self._task}.train_iterator takes no stream= argument: a task "
+                                f"must take it to restart its data stream (train.on_data_mismatch"
+                                f"=restart) or resume a restarted one (stream {number}; the task "
+                                f"protocol: sgf_jax/training/task.py)")
             self.close()
             self.number, self.it = number, self._open(stream=number)
         return self.it

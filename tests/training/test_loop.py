@@ -522,6 +522,19 @@ def test_resuming_on_another_process_count_stops_or_restarts_the_data_stream(tmp
         _run(run, **{"train.on_data_mismatch": "again"})
 
 
+def test_a_task_whose_iterator_takes_no_stream_is_told_what_a_restart_needs():
+    class OlderTask(StandInTask):  # the task protocol before train_iterator's stream=
+        def train_iterator(self, batch, shard, count):
+            return super().train_iterator(batch, shard, count)
+
+    stream = loop._TrainStream(OlderTask(tiny_config()), 2)
+    assert stream.open(0) is stream.it  # its own stream needs nothing
+    with pytest.raises(TypeError, match=r"OlderTask.train_iterator takes no stream= argument: .*"
+                                        r"train.on_data_mismatch=restart.*\(stream 4"):
+        stream.open(4)
+    stream.close()
+
+
 def test_a_checkpoint_that_cannot_be_written_stops_the_run_keeping_the_last_good_one(tmp_path):
     """A save that fails (here a real EFBIG: a file-size limit below the checkpoint's files, as
     a full disk or quota fails) stops the run with one message naming the step, the OS's reason
