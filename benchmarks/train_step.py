@@ -176,7 +176,8 @@ def main(argv=None) -> None:
                 base_mem = base_mem or r["xla_bytes"]
                 gflop = f" {r['flops'] / 1e9:.0f} GFLOP/step" if r["flops"] else ""
                 acc = f" acc {accumulate:<2d}" if len(accumulates) > 1 else ""
-                mem_ratio = (f" ({r['xla_bytes'] / base_mem:.2f}x of acc {accumulates[0]})"
+                first = f"{args.impls.split(',')[0]}" + (f" acc {accumulates[0]}" if acc else "")
+                mem_ratio = (f" ({r['xla_bytes'] / base_mem:.2f}x of {first})"
                              if len(accumulates) > 1 and r["xla_bytes"] and base_mem else "")
                 if args.compile_only:
                     print(f"{stage:5s} {impl:10s} b{batch:<3d}{acc} {config.model.dtype:8s} compile "
@@ -187,7 +188,6 @@ def main(argv=None) -> None:
                     mem = " ".join(f"{k} {_gib(r[key])}" + (mem_ratio if key == "xla_bytes" else "")
                                    for k, key in (("xla-peak", "xla_bytes"), ("device-peak", "device_peak"),
                                                   ("rss", "rss")) if r[key] is not None)
-                    first = f"{args.impls.split(',')[0]}" + (f" acc {accumulates[0]}" if acc else "")
                     print(f"{stage:5s} {impl:10s} b{batch:<3d}{acc} compile {r['compile_s']:6.1f} s  step median "
                           f"{r['step_s']:7.3f} s ({r['steps']} steps)  {batch / r['step_s']:7.2f} ex/s  "
                           f"{base / r['step_s']:5.2f}x vs {first}  {mem}{gflop}  "
