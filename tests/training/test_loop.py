@@ -504,9 +504,9 @@ def test_resuming_on_another_process_count_stops_or_restarts_the_data_stream(tmp
     assert "a new data stream starts (number 4" in caplog.text
     assert result["step"] == 5 and checkpointing.complete_steps(run / "checkpoints") == [2, 4, 5]
     assert sorted(_losses(run)) == [1, 2, 3, 4, 5] and _losses(run)[4] == losses[4]
-    ckpt = checkpointing.Checkpointer(run)
-    assert ckpt.read_meta(5)["data_stream"] == 4 and ckpt.read_meta(4)["data_stream"] == 0
-    ckpt.close()
+    meta = {s: json.loads((run / "checkpoints" / str(s) / "meta" / "metadata").read_text())
+            for s in (4, 5)}  # read as files: a second Checkpointer would race the next run's saves
+    assert meta[5]["data_stream"] == 4 and meta[4]["data_stream"] == 0
     config = tiny_config(**RUN)
     first = [next(StandInTask(config).train_iterator(2, 0, 1, stream=n))["vox"] for n in (0, 4)]
     assert not np.array_equal(*first)  # stream 4 does not begin with the run's first batch
