@@ -87,9 +87,10 @@ def build_step(config, stage: str, batch: int, abstract: bool = False, sharding=
         one = task.example_batch(1)  # parameters don't depend on the batch size
         example = {k: jax.ShapeDtypeStruct((batch,) + v.shape[1:], v.dtype) for k, v in one.items()}
         state = jax.eval_shape(make_state, jax.eval_shape(task.init, rng, one), rng)
-    else:
+    else:  # initialised on one example: the parameters don't depend on the batch size, and the
+        # init's forward at a batch that only fits with train.accumulate might not fit
         example = sharding.global_batch(task.example_batch(batch))
-        state = jax.jit(make_state)(jax.jit(task.init)(rng, example), rng)
+        state = jax.jit(make_state)(jax.jit(task.init)(rng, task.example_batch(1)), rng)
     step_fn = step_lib.compile_train_step(task, tx, stage, sharding, state, example,
                                           config.train.accumulate)
     return task, tx, sharding, state, example, step_fn
