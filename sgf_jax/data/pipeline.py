@@ -340,7 +340,11 @@ class BatchIterator:
             grain_state, row = self._chunk_state, self._row
         else:
             grain_state, row = self._it.get_state(), 0
-        return json.dumps({"grain": grain_state.decode(), "row": int(row), "stats": self.stats}).encode()
+        out = {"grain": grain_state.decode(), "row": int(row), "stats": self.stats}
+        fingerprint = getattr(self.loader.source, "fingerprint", None)  # ShardSource's
+        if fingerprint is not None:
+            out["source_fingerprint"] = fingerprint
+        return json.dumps(out).encode()
 
     def state_mismatch(self, saved: bytes | str) -> list[str]:
         """What differs between a saved state (get_state's bytes, e.g. a checkpoint's) and this
@@ -349,7 +353,8 @@ class BatchIterator:
         for its location: `source_identity`). [] when it can resume it, or when `saved` is not
         such a state (set_state reports that)."""
         try:
-            old = json.loads(json.loads(saved)["grain"])
+            state = json.loads(saved)
+            old = json.loads(state["grain"])
         except (ValueError, KeyError, TypeError):
             return []
         if not isinstance(old, dict):
@@ -362,21 +367,35 @@ class BatchIterator:
             a, b = (dict(_REPR_FIELD.findall(str(x.get("sampler")))) for x in (old, new))
             fields = [f"{k} {a.get(k)} -> {b.get(k)}" for k in dict.fromkeys([*a, *b]) if a.get(k) != b.get(k)]
             out.append("sampler: " + (", ".join(fields) or f"{old.get('sampler')} -> {new.get('sampler')}"))
+        other = self._other_source(state, old, new)
+        return out + ([other] if other else [])
+
+    def _other_source(self, state: dict, old: dict, new: dict) -> str | None:
+        """Why the source of a saved state (``state``, its grain state ``old``) is not this one's
+        (grain state ``new``): another repr but for the locations (`source_identity`), or other
+        records than the saved fingerprint's (ShardSource.fingerprint, where both have one)."""
         if source_identity(str(old.get("data_source"))) != source_identity(str(new.get("data_source"))):
-            out.append(f"source: saved {old.get('data_source')}, this run {new.get('data_source')}")
-        return out
+            return f"source: saved {old.get('data_source')}, this run {new.get('data_source')}"
+        theirs = state.get("source_fingerprint") if isinstance(state, dict) else None
+        ours = getattr(self.loader.source, "fingerprint", None)
+        if theirs is not None and ours is not None and theirs != ours:
+            return (f"source: {new.get('data_source')} holds other records than the saved "
+                    f"{old.get('data_source')} (fingerprint {theirs} -> {ours})")
+        return None
 
     def set_state(self, state: bytes) -> None:
         """Take up a saved position (get_state's bytes); a state saved with the same source at
-        another location (`source_identity`) is taken up here, saying so."""
+        another location (`source_identity`) is taken up here, saying so; ValueError naming what
+        `state_mismatch` finds."""
+        problems = self.state_mismatch(state)
+        if problems:
+            raise ValueError(f"this data position cannot be taken up here: {'; '.join(problems)}")
         s = json.loads(state.decode() if isinstance(state, (bytes, bytearray)) else state)
         grain_state = s["grain"]
         saved, here = json.loads(grain_state), json.loads(self._it.get_state())
-        moved = isinstance(saved, dict) and saved.get("data_source") != here.get("data_source")
-        if moved and source_identity(str(saved.get("data_source"))) == \
-                source_identity(str(here.get("data_source"))):
+        if isinstance(saved, dict) and saved.get("data_source") != here.get("data_source"):
             log.info("the data source moved (saved %s, this run %s): taking up its position here",
-                     saved.get("data_source"), here.get("data_source"))
+                     saved.get("data_source"), here.get("data_source"))  # the same records
             grain_state = json.dumps({**saved, "data_source": here.get("data_source")})
         self._it.set_state(grain_state.encode())
         self._chunk = None

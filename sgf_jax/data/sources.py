@@ -13,6 +13,7 @@ register themselves with `register_source` when imported; `make_source` imports 
 """
 from __future__ import annotations
 
+import hashlib
 import importlib
 import json
 import logging
@@ -191,6 +192,13 @@ class ShardSource:
         if len(self._records) != self.meta["num_records"]:
             raise ValueError(f"ShardSource: {self.path}: shards hold {len(self._records)} records, "
                              f"meta.json says {self.meta['num_records']}")
+        # what the records are, wherever they lie: their count and the first, middle and last
+        # records' bytes (a saved data position is taken up only on the same records)
+        n = len(self._records)
+        digest = hashlib.sha1(str(n).encode())
+        for i in sorted({0, n // 2, n - 1}) if n else ():
+            digest.update(self._records[i])
+        self.fingerprint = digest.hexdigest()[:16]
 
     def __len__(self) -> int:
         return len(self._records)

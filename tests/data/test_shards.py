@@ -79,7 +79,8 @@ def test_loader_from_shards_matches_loader_from_frames(shard_dir):
 def test_a_position_saved_on_shards_is_taken_up_where_they_were_copied(tmp_path, shard_dir, caplog):
     """The same shards in another folder (a job's node-local scratch): the saved data position
     is taken up there (the source's location is not what it is: pipeline.source_identity), the
-    next batches as if nothing had moved, saying so; shards of another length are refused."""
+    next batches as if nothing had moved, saying so; shards of another length, or as many
+    other records (ShardSource.fingerprint), are refused."""
     import shutil
 
     out, _, _ = shard_dir
@@ -110,7 +111,17 @@ def test_a_position_saved_on_shards_is_taken_up_where_they_were_copied(tmp_path,
                     progress=False, meta={"split": "train"})
     with make(shorter) as it:
         assert [m.split(":")[0] for m in it.state_mismatch(state)] == ["sampler", "source"]
-        with pytest.raises(ValueError, match="in checkpoint does not match"):
+        with pytest.raises(ValueError, match="cannot be taken up here: sampler: num_records 7 -> 6"):
+            it.set_state(state)
+    other = tmp_path / "other"  # 7 records too, of other frames
+    prepare.prepare(SpheresSource("train", num_frames=10, seed=1, width=80, height=60), other,
+                    num=7, cfg=TransformConfig(min_points=8, on_empty="skip"),
+                    records_per_shard=3, progress=False, meta={"split": "train"})
+    with make(other) as it:
+        [problem] = it.state_mismatch(state)
+        assert problem.startswith(f"source: ShardSource(path={str(other)!r}, num_records=7) holds "
+                                  f"other records than the saved") and "fingerprint" in problem
+        with pytest.raises(ValueError, match="holds other records"):
             it.set_state(state)
 
 
