@@ -376,7 +376,7 @@ class BatchIterator:
         records than the saved fingerprint's (ShardSource.fingerprint, where both have one)."""
         if source_identity(str(old.get("data_source"))) != source_identity(str(new.get("data_source"))):
             return f"source: saved {old.get('data_source')}, this run {new.get('data_source')}"
-        theirs = state.get("source_fingerprint") if isinstance(state, dict) else None
+        theirs = state.get("source_fingerprint")
         ours = getattr(self.loader.source, "fingerprint", None)
         if theirs is not None and ours is not None and theirs != ours:
             return (f"source: {new.get('data_source')} holds other records than the saved "
