@@ -159,6 +159,10 @@ class DexYcbSource:
         if not mapping:
             raise ValueError(f"DexYCB S1 {split}: no sequences under {root}")
         self.mapping = np.concatenate(mapping).astype(np.int64)  # (N, 3) sequence, camera, frame
+        from sgf_jax.data.sources import frames_fingerprint
+        self.fingerprint = frames_fingerprint(  # the frames, not their folder
+            "dexycb_s1", split, self.serials, [os.path.relpath(q["dir"], root) for q in self.sequences],
+            self.mapping)
         from sgf_jax.hands.mano import ManoModel
         sides = sorted({q["side"] for q in self.sequences} | {"right"})
         self.mano = {side: ManoModel(mano_dir=s.mano_dir, side=side, fingertips="manopth",

@@ -143,6 +143,8 @@ class Ho3dSource:
                 raise ValueError(f"HO-3D split {split!r} of {root}/train.txt is empty "
                                  f"(valid_sequences={s.valid_sequences}, valid_every={s.valid_every})")
         self.items = items
+        from sgf_jax.data.sources import frames_fingerprint
+        self.fingerprint = frames_fingerprint("ho3d", s.version, split, items)  # the frames, not their folder
         from sgf_jax.hands.mano import ManoModel
         self.mano = ManoModel(mano_dir=s.mano_dir, side="right", fingertips="ho3d", flat_hand_mean=True)
         self.hand = self.mano  # the network's hand template

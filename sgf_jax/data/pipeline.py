@@ -245,8 +245,8 @@ class Loader:
 
 _REPR_FIELD = re.compile(r"(\w+)=([^,()]+)")  # 'name=value' in a repr such as grain's IndexSampler's
 # the folders and files a source reads, in its repr (ShardSource's path; a dataset's root, MANO file
-# and YCB models folder): where the data is, not what it is
-_LOCATION_FIELD = re.compile(r"\b(path|root|mano_path|models_dir)="
+# or folder, YCB models folder and sphere cache): where the data is, not what it is
+_LOCATION_FIELD = re.compile(r"\b(path|root|mano_path|mano_dir|models_dir|cache_dir)="
                              r"('(?:[^'\\]|\\.)*'|\"(?:[^\"\\]|\\.)*\")")
 
 
@@ -341,7 +341,7 @@ class BatchIterator:
         else:
             grain_state, row = self._it.get_state(), 0
         out = {"grain": grain_state.decode(), "row": int(row), "stats": self.stats}
-        fingerprint = getattr(self.loader.source, "fingerprint", None)  # ShardSource's
+        fingerprint = getattr(self.loader.source, "fingerprint", None)  # shards' and datasets' frames
         if fingerprint is not None:
             out["source_fingerprint"] = fingerprint
         return json.dumps(out).encode()
@@ -373,7 +373,8 @@ class BatchIterator:
     def _other_source(self, state: dict, old: dict, new: dict) -> str | None:
         """Why the source of a saved state (``state``, its grain state ``old``) is not this one's
         (grain state ``new``): another repr but for the locations (`source_identity`), or other
-        records than the saved fingerprint's (ShardSource.fingerprint, where both have one)."""
+        records than the saved fingerprint's (where both have one: ShardSource's, of its records;
+        the HO-3D and DexYCB sources', of their frame lists: `sources.frames_fingerprint`)."""
         if source_identity(str(old.get("data_source"))) != source_identity(str(new.get("data_source"))):
             return f"source: saved {old.get('data_source')}, this run {new.get('data_source')}"
         theirs = state.get("source_fingerprint")

@@ -210,6 +210,18 @@ class ShardSource:
         return shards.deserialize(self._records[index])
 
 
+def frames_fingerprint(*parts) -> str:
+    """16 hex digits naming which frames a dataset source reads (its frame list, in order), the
+    same wherever the dataset lies: a saved data position is taken up only on the same frames
+    (`BatchIterator.state_mismatch`; ShardSource's holds its records' bytes)."""
+    digest = hashlib.sha1()
+    for part in parts:
+        digest.update(np.ascontiguousarray(part).tobytes() if isinstance(part, np.ndarray)
+                      else repr(part).encode())
+        digest.update(b"\0")
+    return digest.hexdigest()[:16]
+
+
 SOURCES: dict[str, Callable[..., object]] = {
     "spheres": SpheresSource,
     "synth": SynthSource,

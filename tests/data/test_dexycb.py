@@ -114,3 +114,18 @@ def test_bad_inputs_name_the_path(tree):
     os.remove(os.path.join(root, "calibration", "intrinsics", f"{fx.DEXYCB_SERIALS[0]}_640x480.yml"))
     with pytest.raises(FileNotFoundError, match="_640x480.yml"):
         source(tree, "val", root=root)
+
+
+def test_fingerprint_names_the_frames_not_their_folder(tree):
+    """DexYcbSource.fingerprint (what a saved data position is checked against): the same for a
+    copy of the dataset elsewhere, another for other sequences with as many frames."""
+    here = source(tree, "train").fingerprint
+    copy = str(tree["base"] / "copied" / "DexYCB")
+    shutil.copytree(tree["root"], copy)
+    assert source(tree, "train", root=copy).fingerprint == here
+    subject = os.path.join(copy, SUBJECTS[S1_SUBJECTS["train"][0]])
+    [seq] = os.listdir(subject)
+    os.rename(os.path.join(subject, seq), os.path.join(subject, seq + "b"))
+    renamed = source(tree, "train", root=copy)
+    assert len(renamed) == len(source(tree, "train")) and renamed.fingerprint != here
+    assert source(tree, "val").fingerprint != source(tree, "test").fingerprint

@@ -144,3 +144,43 @@ def test_unknown_object_name(tree):
         pickle.dump(meta, f, protocol=2)
     with pytest.raises(ValueError, match="unknown YCB object name '999_unicorn'"):
         source(tree, "train_all", root=root, models_dir=str(tree["base"] / "YCB_Video_Models" / "models"))
+
+
+def test_a_saved_position_is_taken_up_on_a_moved_copy_but_not_on_other_frames(tree):
+    """The data position of a run on HO-3D is taken up on a copy of the dataset in another folder
+    (a node's scratch) and refused where train.txt lists the same number of frames in another
+    order (Ho3dSource.fingerprint: the frame list, not its folder)."""
+    import json
+
+    from sgf_jax.data import pipeline
+    from sgf_jax.data.transforms import TransformConfig
+    moved, reordered = _copy(tree, "moved"), _copy(tree, "reordered")
+    listing = os.path.join(reordered, "train.txt")
+    with open(listing) as f:
+        lines = f.read().split()
+    with open(listing, "w") as f:
+        f.write("\n".join(lines[::-1]) + "\n")
+
+    def make(root):
+        return pipeline.make_iterator(pipeline.DataConfig(
+            source="ho3d_v3", split="train_all", batch_size=1, seed=3, shard_by_process=False,
+            source_kwargs={"root": root, "mano_dir": tree["mano"], "cache_dir": tree["cache"]}),
+            TransformConfig(pose_grid=16, cube_mm=200.0, min_points=16))
+
+    with make(tree["root"]) as it:
+        next(it)
+        state = it.get_state()
+        want = next(it)
+    assert json.loads(state)["source_fingerprint"] == source(tree, "train_all").fingerprint
+    assert source(tree, "train_all", root=moved).fingerprint == source(tree, "train_all").fingerprint
+    with make(moved) as it:
+        assert it.state_mismatch(state) == []
+        it.set_state(state)
+        got = next(it)
+    for k in want:
+        np.testing.assert_array_equal(want[k], got[k], err_msg=k)
+    with make(reordered) as it:
+        [problem] = it.state_mismatch(state)
+        assert "holds other records than the saved" in problem and "fingerprint" in problem
+        with pytest.raises(ValueError, match="cannot be taken up here: source"):
+            it.set_state(state)
