@@ -244,10 +244,15 @@ class Loader:
 
 
 _REPR_FIELD = re.compile(r"(\w+)=([^,()]+)")  # 'name=value' in a repr such as grain's IndexSampler's
-# the folders and files a source reads, in its repr (ShardSource's path; a dataset's root, MANO file
-# or folder, YCB models folder and sphere cache): where the data is, not what it is
-_LOCATION_FIELD = re.compile(r"\b(path|root|mano_path|mano_dir|models_dir|cache_dir)="
+# the folders and files a source reads (ShardSource's path; a dataset's root, MANO file or folder,
+# YCB models folder and sphere cache): where the data is, not what it is; in a repr (root='/data'),
+# a dict's repr ('root': '/data') and a config override (data.root=/data)
+_LOCATION_NAMES = "path|root|mano_path|mano_dir|models_dir|cache_dir"
+_LOCATION_FIELD = re.compile(rf"\b({_LOCATION_NAMES})="
                              r"('(?:[^'\\]|\\.)*'|\"(?:[^\"\\]|\\.)*\")")
+_LOCATION_ITEM = re.compile(rf"(['\"](?:{_LOCATION_NAMES})['\"]): "
+                            r"('(?:[^'\\]|\\.)*'|\"(?:[^\"\\]|\\.)*\")")
+_LOCATION_OVERRIDE = re.compile(rf"^((?:--)?(?:\w+\.)*(?:{_LOCATION_NAMES}))=.*$", re.S)
 
 
 def source_identity(source_repr: str) -> str:
@@ -255,6 +260,19 @@ def source_identity(source_repr: str) -> str:
     data copied elsewhere (a job's node-local scratch, a renamed folder), so a checkpoint's data
     position is taken up there; the split, its length and the settings still have to match."""
     return _LOCATION_FIELD.sub(r"\1=...", source_repr)
+
+
+def without_locations(value):
+    """``value`` (str, or lists / dicts of them) with the locations a source reads replaced by
+    '...': in reprs (`source_identity`), dict reprs ('root': '/data') and config overrides
+    (data.root=/data). What a description of a source says it is, not where it lies."""
+    if isinstance(value, str):
+        return _LOCATION_OVERRIDE.sub(r"\1=...", _LOCATION_ITEM.sub(r"\1: ...", source_identity(value)))
+    if isinstance(value, (list, tuple)):
+        return [without_locations(v) for v in value]
+    if isinstance(value, dict):
+        return {k: without_locations(v) for k, v in value.items()}
+    return value
 
 
 # BatchIterator.stats: examples delivered, frames skipped, frames with NaN depth and their NaN

@@ -22,7 +22,8 @@ by the loader). Frames whose crop holds fewer than --min-points points are skipp
 meta.json), raise, or are kept flagged (`--on-empty keep`, for evaluation shards: the loader then
 applies the reading config's data.on_empty to them, so training still skips them by default).
 A prepare that was killed or met a full disk goes on after its last complete shard when run again
-with the same settings (progress.json); meta.json, written last, marks the folder complete.
+with the same settings (progress.json; the dataset may have moved: its location is not a setting,
+its frame list is); meta.json, written last, marks the folder complete.
 """
 from __future__ import annotations
 
@@ -34,7 +35,8 @@ import numpy as np
 from tqdm import tqdm
 
 from sgf_jax.data import cli, shards, sources
-from sgf_jax.data.pipeline import EndsWithParent, close_grain_iterator, release_shared_memory
+from sgf_jax.data.pipeline import (EndsWithParent, close_grain_iterator, release_shared_memory,
+                                   without_locations)
 from sgf_jax.data.transforms import EmptyCropError, TransformConfig, crop_frame, skip_marker
 from sgf_jax.io.files import DataFileError
 
@@ -86,15 +88,16 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
     Resumable: each shard, once complete, is recorded in out_dir/progress.json (with the frames
     read so far and the counts), so a prepare that was killed or met a full disk goes on, called
     again with the same settings, after its last complete shard; with other settings it is
-    refused (shards.PrepareMismatchError), naming what differs. meta.json, written last, marks the
-    folder complete and progress.json goes.
+    refused (shards.PrepareMismatchError), naming what differs (`_resume_identity`: ``meta`` but
+    the locations, the crop settings, the frame count, the shard size, the source's fingerprint).
+    meta.json, written last, marks the folder complete and progress.json goes.
     """
     if getattr(source, "kind", "frame") != "frame":
         raise ValueError(f"prepare: source {source!r} does not yield frames (kind={source.kind!r})")
     n = len(source) if num is None else int(num)
     if not 0 < n <= len(source):
         raise ValueError(f"prepare: --num {num}: expected 1..{len(source)} (the source's length)")
-    settings = shards.prepare_settings(meta or {}, cfg, n, records_per_shard)
+    settings = shards.prepare_settings(_resume_identity(meta, source), cfg, n, records_per_shard)
     done = shards.read_progress(out_dir, settings)  # None: from the first frame
     start = done["frames_read"] if done else 0
     counts = dict(done["counts"]) if done else {"skipped": 0, "skip_reasons": [], "nan_frames": 0,
@@ -142,6 +145,27 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
     return shards.read_meta(out_dir)[0]
 
 
+def _resume_identity(meta: dict | None, source) -> dict:
+    """What of ``meta`` a part-written folder must match to be resumed (beside the crop settings):
+    all of it but the locations the source reads (`pipeline.without_locations`: the same dataset
+    under another or differently spelled root resumes), plus the source's fingerprint of the
+    frames it reads where it has one (HO-3D's and DexYCB's frame lists), so that other frames
+    under the same settings do not."""
+    key = without_locations(dict(meta or {}))
+    fingerprint = getattr(source, "fingerprint", None)
+    if fingerprint is not None:
+        key["source_fingerprint"] = fingerprint
+    return key
+
+
+def _source_repr(source, split: str) -> str:
+    """A source's own repr, or, for one without (object's, with a memory address: never the same
+    twice), its class, split and length (its settings are in the config or --arg values)."""
+    if type(source).__repr__ is not object.__repr__:
+        return repr(source)
+    return f"{type(source).__name__}(split={split!r}, len={len(source)})"
+
+
 def _parse_args(argv):
     p = argparse.ArgumentParser(prog="python -m sgf_jax.data.prepare",
                                 description=__doc__.split("\nWhat is stored")[0],
@@ -169,7 +193,7 @@ def main(argv=None) -> int:
         meta = prepare(chosen.source, args.out, args.num, cfg, num_workers=args.num_workers,
                        records_per_shard=args.records_per_shard,
                        meta={"source": chosen.name, "split": args.split, **chosen.described,
-                             "source_repr": repr(chosen.source)})
+                             "source_repr": _source_repr(chosen.source, args.split)})
     except shards.ShardWriteError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1

@@ -146,6 +146,19 @@ def test_unknown_object_name(tree):
         source(tree, "train_all", root=root, models_dir=str(tree["base"] / "YCB_Video_Models" / "models"))
 
 
+def _reordered(tree):
+    """A copy of the tree whose train.txt lists its frames in the reverse order."""
+    exists = (tree["base"] / "reordered").exists()
+    root = _copy(tree, "reordered")
+    if not exists:
+        listing = os.path.join(root, "train.txt")
+        with open(listing) as f:
+            lines = f.read().split()
+        with open(listing, "w") as f:
+            f.write("\n".join(lines[::-1]) + "\n")
+    return root
+
+
 def test_a_saved_position_is_taken_up_on_a_moved_copy_but_not_on_other_frames(tree):
     """The data position of a run on HO-3D is taken up on a copy of the dataset in another folder
     (a node's scratch) and refused where train.txt lists the same number of frames in another
@@ -154,12 +167,7 @@ def test_a_saved_position_is_taken_up_on_a_moved_copy_but_not_on_other_frames(tr
 
     from sgf_jax.data import pipeline
     from sgf_jax.data.transforms import TransformConfig
-    moved, reordered = _copy(tree, "moved"), _copy(tree, "reordered")
-    listing = os.path.join(reordered, "train.txt")
-    with open(listing) as f:
-        lines = f.read().split()
-    with open(listing, "w") as f:
-        f.write("\n".join(lines[::-1]) + "\n")
+    moved, reordered = _copy(tree, "moved"), _reordered(tree)
 
     def make(root):
         return pipeline.make_iterator(pipeline.DataConfig(
@@ -184,3 +192,49 @@ def test_a_saved_position_is_taken_up_on_a_moved_copy_but_not_on_other_frames(tr
         assert "holds other records than the saved" in problem and "fingerprint" in problem
         with pytest.raises(ValueError, match="cannot be taken up here: source"):
             it.set_state(state)
+
+
+def test_a_stopped_prepare_resumes_on_the_dataset_moved_but_not_on_other_frames(tree, tmp_path,
+                                                                                 monkeypatch, capsys):
+    """`python -m sgf_jax.data.prepare --source ho3d_v3` stopped after its first shard goes on
+    when run again with the dataset at another root (spelled with a trailing slash) and ends with
+    a straight run's records; the same command on a train.txt listing the frames in another order
+    is refused (its fingerprint), naming it. (Before, a dataset source's repr held its memory
+    address, so such a prepare never resumed.)"""
+    import json
+
+    from sgf_jax.data import prepare, shards
+    from sgf_jax.data.sources import ShardSource
+
+    def run(root, out):
+        return prepare.main(["--source", "ho3d_v3", "--arg", f"root={root}", "--arg", f"mano_dir={tree['mano']}",
+                             "--arg", f"cache_dir={tree['cache']}", "--split", "train_all",
+                             "--out", str(out), "--records-per-shard", "1"])
+
+    def records(folder):
+        src = ShardSource(path=str(folder))
+        return [shards.serialize(src[i]) for i in range(len(src))]
+
+    assert run(tree["root"], tmp_path / "straight") == 0
+    crop, calls = prepare.crop_frame, []
+
+    def stop_at_the_third(frame, cfg):
+        calls.append(frame["frame_id"])
+        if len(calls) == 3:
+            raise RuntimeError("stopped at the third frame")
+        return crop(frame, cfg)
+
+    out = tmp_path / "stopped"
+    monkeypatch.setattr(prepare, "crop_frame", stop_at_the_third)
+    with pytest.raises(Exception, match="stopped at the third frame"):
+        run(tree["root"], out)
+    monkeypatch.undo()
+    assert json.loads((out / shards.PROGRESS).read_text())["shards_done"] >= 1
+    capsys.readouterr()
+    assert run(_reordered(tree), out) == 2
+    err = capsys.readouterr().err
+    assert "other settings (meta.source_fingerprint differ)" in err, err
+    assert run(_copy(tree, "moved") + "/", out) == 0
+    assert "resuming after shard" in capsys.readouterr().err
+    assert records(out) == records(tmp_path / "straight")
+    assert json.loads((out / "meta.json").read_text())["source_repr"] == "Ho3dSource(split='train_all', len=4)"

@@ -313,3 +313,18 @@ def test_resume_inside_a_worker_batch_after_skips(workers):
         fresh.set_state(state)
         assert _equal(next(fresh), expect[0]) and _equal(next(fresh), expect[1])
         assert fresh.stats == stats
+
+
+def test_without_locations_keeps_what_a_source_is_not_where_it_lies():
+    """The folders and files a source reads leave its descriptions (prepare's resume key, a saved
+    position's source), in each form they take there; settings that merely contain such a word
+    stay."""
+    w = pipeline.without_locations
+    assert w("Ho3dSource(split='train', len=4, root='/a/b', mano_dir=\"/m'\", valid_every=2)") == \
+        "Ho3dSource(split='train', len=4, root=..., mano_dir=..., valid_every=2)"
+    assert w({"source_kwargs": "{'root': '/data/x/', 'width': 320, 'cache_dir': '/c'}", "n": 3}) == \
+        {"source_kwargs": "{'root': ..., 'width': 320, 'cache_dir': ...}", "n": 3}
+    assert w(["--config.data.root=/data/HO3D_v3/", "data.models_dir=/m", "--config.data.batch_size=4",
+              "--config.train.init_from=/runs/a", "data.roots=2"]) == \
+        ["--config.data.root=...", "data.models_dir=...", "--config.data.batch_size=4",
+         "--config.train.init_from=/runs/a", "data.roots=2"]
