@@ -60,6 +60,7 @@ def test_folder_of_frames_good_and_bad(model_dir, tmp_path):
     src.mkdir()
     depth = synthetic_depth()
     np.save(src / "a_npy.npy", depth)
+    images.write_uint16_depth(src / "a_npy.png", depth)  # the same name, another file: out/a_npy_2
     images.write_ho3d_depth(src / "b_ho3d.png", depth)
     images.write_uint16_depth(src / "c_mm16.png", depth)
     (src / "d_corrupt.png").write_bytes(b"\x89PNG\r\n\x1a\n not really")
@@ -67,12 +68,14 @@ def test_folder_of_frames_good_and_bad(model_dir, tmp_path):
     np.save(src / "f_empty.npy", np.zeros((H, W), np.float32))
     out = tmp_path / "out"
     summary = predict.run(model_dir, str(src), INTRINSICS, str(out), progress=False)
-    assert [os.path.basename(p) for p in summary["ok"]] == ["a_npy.npy", "b_ho3d.png", "c_mm16.png"]
+    assert [os.path.basename(p) for p in summary["ok"]] == ["a_npy.npy", "a_npy.png", "b_ho3d.png",
+                                                             "c_mm16.png"]
     failed = {os.path.basename(k): v for k, v in summary["failed"].items()}
     assert "corrupt or truncated" in failed["d_corrupt.png"]
     assert "expected 64x48" in failed["e_small.png"]
     assert "no valid depth" in failed["f_empty.npy"]
-    for name in ("a_npy", "b_ho3d", "c_mm16"):
+    assert json.load(open(out / "a_npy_2" / "joints.json"))["frame"] == str(src / "a_npy.png")
+    for name in ("a_npy", "a_npy_2", "b_ho3d", "c_mm16"):
         assert sorted(os.listdir(out / name)) == ["hand.ply", "joints.json", "object.ply", "preview.png"]
     rec = json.load(open(out / "a_npy" / "joints.json"))
     assert rec["center_source"].startswith("estimated from depth")
@@ -220,7 +223,7 @@ def test_each_frame_reads_its_own_intrinsics_from_ho3d_or_dexycb_files(model_dir
     (bad, why), = summary["failed"].items()
     assert bad.endswith("SEQB/depth/0001.png") and "meta/0001.pkl" in why
     recs = [json.load(open(tmp_path / "out_ho3d" / name / "joints.json"))
-            for name in ("0000", "0000_2")]
+            for name in ("SEQA/depth/0000", "SEQB/depth/0000")]  # below the frames' common folder
     assert [r["intrinsics_px"] for r in recs] == [[f, f, cx, H / 2] for f, cx in cams.values()]
     assert abs(recs[0]["center_mm"][2] - recs[1]["center_mm"][2]) < 1.0  # same depths ...
     assert recs[0]["center_mm"][0] != pytest.approx(recs[1]["center_mm"][0], abs=1.0)  # ... other rays
@@ -241,7 +244,7 @@ def test_each_frame_reads_its_own_intrinsics_from_ho3d_or_dexycb_files(model_dir
     assert len(summary["ok"]) == 2 and bad.endswith("333/aligned_depth_to_color_000000.png")
     assert "333_640x480.yml not found" in why
     fxs = sorted(json.load(open(tmp_path / "out_dex" / n / "joints.json"))["intrinsics_px"][0]
-                 for n in ("aligned_depth_to_color_000000", "aligned_depth_to_color_000000_2"))
+                 for n in ("111/aligned_depth_to_color_000000", "222/aligned_depth_to_color_000000"))
     assert fxs == [F, 2 * F]
 
 

@@ -55,8 +55,13 @@ def _pick(out: dict, keys: tuple[str, ...], what: str) -> np.ndarray:
     raise artifact_lib.ArtifactError(f"the artifact outputs {sorted(out)} hold no {what} ({' or '.join(keys)})")
 
 
-def _frame_dir(out_dir: str, path: str, used: set[str]) -> str:
-    stem = os.path.splitext(os.path.basename(path))[0] or "frame"
+def _frame_dir(out_dir: str, path: str, used: set[str], base: str) -> str:
+    """OUT/<the frame's path below ``base`` (the inputs' common folder), without its extension>:
+    OUT/0000 for FOLDER/0000.png, OUT/SEQ/depth/0000 for a glob over HO-3D's sequences (whose
+    frame numbers repeat in every sequence); a name taken already (0000.npy beside 0000.png)
+    gets _2, _3, ..."""
+    rel = os.path.relpath(os.path.abspath(path), base)
+    stem = os.path.splitext(rel)[0] or "frame"
     name, i = stem, 1
     while name in used:
         i += 1
@@ -146,7 +151,8 @@ def _write_ply(path: str, verts: np.ndarray, faces: np.ndarray) -> None:
 def run(model_dir: str, depth: str, intrinsics: str, out_dir: str, settings: InferSettings = InferSettings(),
         progress: bool = True) -> dict:
     """All frames of `depth` (file, folder or glob) -> OUT/<frame name>/{hand.ply, object.ply,
-    joints.json, preview.png}. Returns {'ok': [paths], 'failed': {path: reason}, 'out_dir',
+    joints.json, preview.png}, the frame name its path below the frames' common folder
+    (`_frame_dir`: SEQ/depth/0000 for a glob over sequences). Returns {'ok': [paths], 'failed': {path: reason}, 'out_dir',
     'center_source'}, and where a full disk stopped the run 'stopped' (the reason) and
     'not_attempted' [paths]; 'summary_not_written' (the reason) when OUT/summary.json could not be
     written."""
@@ -157,6 +163,7 @@ def run(model_dir: str, depth: str, intrinsics: str, out_dir: str, settings: Inf
     os.makedirs(out_dir, exist_ok=True)
     expected_hw = settings.size
     done, failed, used, how, stopped = {}, {}, set(), None, None
+    base = os.path.commonpath([os.path.dirname(os.path.abspath(p)) for p in paths])
 
     def fail(path, e):
         msg = str(e)
@@ -187,7 +194,7 @@ def run(model_dir: str, depth: str, intrinsics: str, out_dir: str, settings: Inf
     for path in tqdm(paths, desc="frames", unit="frame", disable=not progress or len(paths) < 2):
         try:
             frame = _prepare(art, path, intrinsics_of(path), settings, expected_hw,
-                             _frame_dir(out_dir, path, used))
+                             _frame_dir(out_dir, path, used, base))
         except (ValueError, OSError) as e:  # FrameInputError and friends: report, go on
             fail(path, e)
             continue
