@@ -57,6 +57,10 @@ class _Range:
         return f"_Range({self.source!r}, {self.start}, {self.stop})"
 
 
+class NoRecordsError(ValueError):
+    """Every frame was skipped: there is nothing to write."""
+
+
 class CropOp(EndsWithParent, grain.MapTransform):
     """frame -> crop record, or a skip marker for an empty crop (module level: picklable)."""
 
@@ -69,8 +73,8 @@ class CropOp(EndsWithParent, grain.MapTransform):
         try:
             return crop_frame(frame, self.cfg)
         except EmptyCropError as e:
-            if self.cfg.on_empty == "skip":
-                return skip_marker(frame.get("frame_id"), str(e))
+            if self.cfg.on_empty == "skip":  # marked, so prepare counts it apart from bad frames
+                return {**skip_marker(frame.get("frame_id"), str(e)), "_empty_crop": np.int32(1)}
             raise
 
 
@@ -100,8 +104,8 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
     settings = shards.prepare_settings(_resume_identity(meta, source), cfg, n, records_per_shard)
     done = shards.read_progress(out_dir, settings)  # None: from the first frame
     start = done["frames_read"] if done else 0
-    counts = dict(done["counts"]) if done else {"skipped": 0, "skip_reasons": [], "nan_frames": 0,
-                                                "few_point_frames": 0}
+    counts = {"skipped": 0, "empty_crops": 0, "skip_reasons": [], "nan_frames": 0, "few_point_frames": 0,
+              **(done["counts"] if done else {})}  # (empty_crops: not in a progress.json before it was)
     if done:
         print(f"prepare {out_dir}: resuming after shard {done['shards_done']} of "
               f"{-(-n // records_per_shard)}, at frame {start} of {n}", file=sys.stderr)
@@ -124,6 +128,7 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
                           else v for k, v in record.items()}
                 if "_skipped" in record:
                     counts["skipped"] += 1
+                    counts["empty_crops"] += int(record.get("_empty_crop", 0))
                     counts["skip_reasons"] = (counts["skip_reasons"] + [str(record.get("_reason"))])[-5:]
                     bar.set_postfix(skipped=counts["skipped"])
                     continue
@@ -132,6 +137,12 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
                 if writer.write(record):  # a shard complete: a resume starts after it
                     shards.write_progress(out_dir, settings, position, writer.count // records_per_shard,
                                           counts)
+            if writer.count == 0:  # shards of nothing: no meta.json (it would mark the folder done)
+                shards.remove_progress(out_dir)
+                raise NoRecordsError(f"prepare {out_dir}: none of the {n} frames gave a record: "
+                                     f"{skipped_summary(counts, cfg.min_points)}; nothing was "
+                                     f"written (a lower --min-points, another --center or "
+                                     f"data.cube_mm?)")
             info = dict(meta or {}, cube_mm=cfg.cube_mm, center=cfg.center, min_points=cfg.min_points,
                         on_empty=cfg.on_empty, **counts, num_frames_read=n,
                         hand_model_name=getattr(source, "hand_model_name", "unknown"))
@@ -143,6 +154,19 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
         if num_workers:
             release_shared_memory()  # the workers' last records, not left for the exit to report
     return shards.read_meta(out_dir)[0]
+
+
+def skipped_summary(meta: dict, min_points: int) -> str:
+    """The account of the frames not written (meta.json's counts): 'N frames skipped: E with fewer
+    than M points in the crop, B unreadable or incomplete (...)', and the crops kept with few
+    points."""
+    empty = meta.get("empty_crops", 0)
+    bad = meta["skipped"] - empty
+    why = ([f"{empty} with fewer than {min_points} points in the crop"] if empty else []) + (
+        [f"{bad} unreadable or incomplete (the dataset's bad frames, in the warnings above)"] if bad else [])
+    kept = (f", {meta['few_point_frames']} kept with fewer than {min_points} points"
+            if meta.get("few_point_frames") else "")
+    return f"{meta['skipped']} frames skipped" + (f": {', '.join(why)}" if why else "") + kept
 
 
 def _resume_identity(meta: dict | None, source) -> dict:
@@ -194,17 +218,15 @@ def main(argv=None) -> int:
                        records_per_shard=args.records_per_shard,
                        meta={"source": chosen.name, "split": args.split, **chosen.described,
                              "source_repr": _source_repr(chosen.source, args.split)})
-    except shards.ShardWriteError as err:
+    except (shards.ShardWriteError, NoRecordsError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
     except (shards.PrepareMismatchError, FileExistsError, DataFileError) as err:  # a folder of
         print(f"error: {err}", file=sys.stderr)  # other shards, an unreadable progress.json
         return 2
-    kept = (f", {meta['few_point_frames']} kept with fewer than {args.min_points} points"
-            if meta.get("few_point_frames") else "")
     print(f"wrote {meta['num_records']} records in {len(meta['shards'])} shards to {args.out}; "
-          f"{meta['skipped']} frames skipped (too few points in the crop){kept}, "
-          f"{meta['nan_frames']} frames had NaN depth (treated as missing)")
+          f"{skipped_summary(meta, args.min_points)}, {meta['nan_frames']} frames had NaN depth "
+          f"(treated as missing)")
     return 0
 
 

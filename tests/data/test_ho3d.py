@@ -216,6 +216,7 @@ def test_a_stopped_prepare_resumes_on_the_dataset_moved_but_not_on_other_frames(
         return [shards.serialize(src[i]) for i in range(len(src))]
 
     assert run(tree["root"], tmp_path / "straight") == 0
+    assert "1 frames skipped: 1 unreadable or incomplete" in capsys.readouterr().out  # frame 1: None fields
     crop, calls = prepare.crop_frame, []
 
     def stop_at_the_third(frame, cfg):

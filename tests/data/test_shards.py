@@ -157,6 +157,26 @@ def test_prepare_cli(tmp_path):
     assert ShardSource("val", path=str(out)).meta["num_records"] == 3
 
 
+def test_a_prepare_that_keeps_no_frame_says_why_and_writes_no_meta(tmp_path, capsys):
+    """Every crop under --min-points: one line naming the counts and what to change, exit 1, and
+    no meta.json (which would mark an empty folder complete; before, it was written and then
+    refused as 'lists no shards'); the same command with a sane --min-points then writes it."""
+    out = tmp_path / "none"
+    argv = ["--source", "spheres", "--split", "val", "--num", "3", "--out", str(out),
+            "--arg", "width=64", "--arg", "height=48"]
+    assert prepare.main(argv + ["--min-points", "1000000"]) == 1
+    err = capsys.readouterr().err.splitlines()[-1]  # after the progress bar
+    assert err.startswith(f"error: prepare {out}: none of the 3 frames gave a record: 3 frames "
+                          f"skipped: 3 with fewer than 1000000 points in the crop; nothing was written")
+    assert not (out / "meta.json").exists() and not (out / shards.PROGRESS).exists()
+    assert prepare.main(argv + ["--min-points", "8"]) == 0
+    assert "3 records in 1 shards" in capsys.readouterr().out
+    counts = {"skipped": 5, "empty_crops": 2, "few_point_frames": 1}
+    assert prepare.skipped_summary(counts, 64) == (
+        "5 frames skipped: 2 with fewer than 64 points in the crop, 3 unreadable or incomplete (the "
+        "dataset's bad frames, in the warnings above), 1 kept with fewer than 64 points")
+
+
 def test_prepare_from_a_config_writes_the_frames_that_config_trains_on(tmp_path):
     """`prepare --config C --split S` crops the frames `python -m sgf_jax.train --config C` would
     read (the task's source settings, data.cube_mm), records the config in meta.json, and refuses
