@@ -149,15 +149,27 @@ def _mesh_panel(fig, example, vd, G, hand_faces, obj_faces):
     ax.set_title("GT meshes + V_D points (cube frame)")
 
 
+def peak_agreement(example: dict, g: int) -> tuple[float | None, int, int]:
+    """(the largest distance, in cells of the g grid, between a joint inside the cube and its
+    heatmap's peak, None if none is inside; the joints inside; outside). A joint outside the cube
+    is left out: its heatmap can only peak at the cube's edge."""
+    inside = np.all(np.abs(example["joints"]) < 1.0, axis=1)
+    off = np.abs(voxels.to_grid(example["joints"], g) - heatmap_peaks(example["hm_hand_factors"], g))[inside]
+    return (float(off.max()) if len(off) else None), int(inside.sum()), int((~inside).sum())
+
+
 def _text_panel(fig, example, cfg, vd, vh, vo, G, g, title):
     ax = fig.add_subplot(2, 3, 6)
     ax.axis("off")
-    jm = np.abs(voxels.to_grid(example["joints"], g) - heatmap_peaks(example["hm_hand_factors"], g)).max()
+    worst, n_in, n_out = peak_agreement(example, g)
+    jm = "-" if worst is None else f"{worst:.2f}"
+    outside = f"; {n_out} outside the cube" if n_out else ""
     lines = [title, f"pose grid {G}, shape grid {g}, cube {float(example['cube']):g} mm, augment {cfg.augment}",
              f"center {np.round(example['center'], 1).tolist()} mm",
              f"V_D occupied: {int(vd.sum())} of {G ** 3} voxels",
              f"hand surface voxels {int(vh.sum())}, object {int(vo.sum())}",
-             f"max |joint - heatmap peak| = {jm:.2f} cells of {g} (<= 0.5 expected)",
+             f"max |joint - heatmap peak| = {jm} cells of {g} (<= 0.5 expected)",
+             f"  over the {n_in} joints inside the cube{outside}",
              f"NaN depth pixels treated as missing: {int(example.get('_nan_pixels', 0))}"]
     ax.text(0, 1, "\n".join(lines), va="top", family="monospace", fontsize=10)
 

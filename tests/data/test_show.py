@@ -17,6 +17,12 @@ def test_heatmap_peaks_within_half_a_cell_of_the_joints():
     peaks = show.heatmap_peaks(ex["hm_hand_factors"], cfg.g)
     inside = np.all(np.abs(ex["joints"]) < 1, axis=-1)
     assert np.abs(peaks - voxels.to_grid(ex["joints"], cfg.g))[inside].max() <= 0.5 + 1e-6
+    worst, n_in, n_out = show.peak_agreement(ex, cfg.g)  # the picture's figure: the same joints
+    assert worst <= 0.5 + 1e-6 and (n_in, n_out) == (inside.sum(), (~inside).sum())
+    moved = dict(ex, joints=ex["joints"].copy())
+    moved["joints"][np.argmax(inside)] = (1.5, 0.0, 0.0)  # outside the cube, its heatmap where it was
+    worst_moved, *counts = show.peak_agreement(moved, cfg.g)  # not 20+ cells off: left out
+    assert worst_moved <= worst and counts == [n_in - 1, n_out + 1]
 
 
 def test_show_cli_writes_png(tmp_path):
