@@ -123,7 +123,8 @@ def end_with_parent() -> None:
     """In a worker process (multiprocessing's spawn, as grain starts them): a daemon thread that
     ends this process when its parent has gone. grain's workers otherwise outlive a parent that
     was killed (SIGKILL, the OOM killer, a crash), waiting on their queues with a few hundred MB
-    each. A no-op in a process that no multiprocessing parent started, and once per process."""
+    each. Also sets the worker's log format to the main process's. A no-op in a process that no
+    multiprocessing parent started, and once per process."""
     import multiprocessing
     import os
     import threading
@@ -140,6 +141,10 @@ def end_with_parent() -> None:
         os._exit(1)
 
     threading.Thread(target=watch, name="sgf_jax-parent-watch", daemon=True).start()
+    # the worker's warnings (a dataset's bad frames) in the main process's format, not logging's
+    # default 'WARNING:sgf_jax.data.bad_frames:...'; the same level as before (warnings up)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(message)s", datefmt="%H:%M:%S",
+                        force=True)
 
 
 class EndsWithParent:
