@@ -6,8 +6,9 @@
 
 Writes OUTDIR/<frame>/hand.ply, object.ply, joints.json (mm, OpenCV camera frame) and preview.png,
 plus OUTDIR/summary.json; <frame> is the frame's path below the frames' common folder without
-its extension (0000 for DIR/0000.png; SM1/depth/0000 for 'HO3D_v3/evaluation/*/depth/*.png'). Without --center the crop center is estimated from the depth (the
-method is written to joints.json). Exit status: 0 all frames ok, 1 some failed (or a full disk
+its extension (0000 for DIR/0000.png; SM1/depth/0000 for 'HO3D_v3/evaluation/*/depth/*.png').
+Without --center the crop center is estimated from the depth (the method is written to
+joints.json). Exit status: 0 all frames ok, 1 some failed (or a full disk
 stopped the run: the frames written are kept, the others are listed), 2 nothing ran.
 The compiled model is kept in XLA's persistent cache (--compilation-cache, by default training's
 $SGF_JAX_CACHE/xla, ~/.cache/sgf_jax/xla when that is unset), so a later run on the same machine

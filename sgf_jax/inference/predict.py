@@ -152,8 +152,8 @@ def run(model_dir: str, depth: str, intrinsics: str, out_dir: str, settings: Inf
         progress: bool = True) -> dict:
     """All frames of `depth` (file, folder or glob) -> OUT/<frame name>/{hand.ply, object.ply,
     joints.json, preview.png}, the frame name its path below the frames' common folder
-    (`_frame_dir`: SEQ/depth/0000 for a glob over sequences). Returns {'ok': [paths], 'failed': {path: reason}, 'out_dir',
-    'center_source'}, and where a full disk stopped the run 'stopped' (the reason) and
+    (`_frame_dir`: SEQ/depth/0000 for a glob over sequences). Returns {'ok': [paths], 'failed':
+    {path: reason}, 'out_dir', 'center_source'}, and where a full disk stopped the run 'stopped' (the reason) and
     'not_attempted' [paths]; 'summary_not_written' (the reason) when OUT/summary.json could not be
     written."""
     intrinsics_of = frames.intrinsics_source(intrinsics)
