@@ -51,8 +51,9 @@ _EXPECTED_SHAPES = {
 _WHERE_TO_GET = (
     "MANO cannot ship with sgf_jax (its licence forbids redistribution). Register at "
     "https://mano.is.tue.mpg.de, download mano_v1_2.zip, and put models/MANO_RIGHT.pkl and "
-    f"models/MANO_LEFT.pkl into a folder; then set {ENV_VAR}=that folder or pass "
-    "mano_dir (config: hand.mano_dir).")
+    f"models/MANO_LEFT.pkl into a folder; then set {ENV_VAR}=that folder, or give it to the "
+    "command: --config.data.mano_path=FOLDER (or its MANO_RIGHT.pkl) for train / evaluate / "
+    "prepare / show with a config, --arg mano_dir=FOLDER with --source; in Python, mano_dir=.")
 
 
 class ManoFileError(FileNotFoundError):

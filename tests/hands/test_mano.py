@@ -157,8 +157,11 @@ def test_plain_numpy_pickle_with_modern_sparse_loads(tmp_path):
 
 def test_missing_file_says_where_to_get_mano(tmp_path, monkeypatch):
     monkeypatch.delenv(M.ENV_VAR, raising=False)
-    with pytest.raises(M.ManoFileError, match=r"mano\.is\.tue\.mpg\.de.*SGF_JAX_MANO_DIR"):
+    with pytest.raises(M.ManoFileError, match=r"mano\.is\.tue\.mpg\.de.*SGF_JAX_MANO_DIR") as err:
         M.ManoModel()
+    assert "--config.data.mano_path=FOLDER" in str(err.value)  # the config key that exists
+    from sgf_jax import config as config_lib
+    assert "mano_path" in config_lib.load_config("configs/ho3d_v3.py").data
     with pytest.raises(M.ManoFileError, match=r"MANO_LEFT\.pkl not found.*redistribution"):
         M.ManoModel(mano_dir=str(tmp_path), side="left")
 
