@@ -143,7 +143,7 @@ def set_by_path(config: ConfigDict, key: str, text: str) -> None:
 
 
 def apply_overrides(config: ConfigDict, overrides: Sequence[str]) -> ConfigDict:
-    """Apply ``['train.steps=100', ...]`` (the ``--config.`` prefix is optional) in place."""
+    """Apply ``['train.pose_steps=100', ...]`` (the ``--config.`` prefix is optional) in place."""
     for item in overrides:
         item = item.removeprefix("--").removeprefix("config.")
         key, sep, value = item.partition("=")
