@@ -19,12 +19,14 @@ from sgf_jax.data import sources
 
 class Chosen(NamedTuple):
     """The source a command line chose: ``config`` is None for --source; ``described`` the
-    choice for a record (meta.json)."""
+    choice for a record (meta.json); ``kwargs`` the source's constructor arguments (from --arg
+    or the config: what the source is, however the config was named)."""
     source: object
     name: str
     cube_mm: float
     config: object
     described: dict
+    kwargs: dict
 
 
 def add_source_arguments(p: argparse.ArgumentParser, what: str, frames_only: bool = False) -> None:
@@ -100,4 +102,4 @@ def open_source(args: argparse.Namespace, split: str, frames_only: bool = False)
             raise ValueError(_NOT_FRAMES.format(what=f"--source {name}"))
     except (ValueError, FileNotFoundError) as e:  # ConfigError is a ValueError
         raise SystemExit(f"error: {e}") from None
-    return Chosen(source, name, cube_mm, config, described)
+    return Chosen(source, name, cube_mm, config, described, kwargs)

@@ -80,7 +80,7 @@ class CropOp(EndsWithParent, grain.MapTransform):
 
 def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = TransformConfig(on_empty="skip"),
             num_workers: int = 0, records_per_shard: int = 1000, meta: dict | None = None,
-            progress: bool = True, read_threads: int = 0) -> dict:
+            progress: bool = True, read_threads: int = 0, identity: dict | None = None) -> dict:
     """Crop the first `num` frames of `source` into shards under `out_dir`; -> the written meta.json dict.
 
     Frames are written in index order; empty crops are skipped (counted in meta['skipped']), raise,
@@ -92,16 +92,18 @@ def prepare(source, out_dir, num: int | None = None, cfg: TransformConfig = Tran
     Resumable: each shard, once complete, is recorded in out_dir/progress.json (with the frames
     read so far and the counts), so a prepare that was killed or met a full disk goes on, called
     again with the same settings, after its last complete shard; with other settings it is
-    refused (shards.PrepareMismatchError), naming what differs (`_resume_identity`: ``meta`` but
-    the locations, the crop settings, the frame count, the shard size, the source's fingerprint).
-    meta.json, written last, marks the folder complete and progress.json goes.
+    refused (shards.PrepareMismatchError), naming what differs (`_resume_identity`: ``identity``,
+    default ``meta``, but the locations; the crop settings, the frame count, the shard size, the
+    source's fingerprint). meta.json, written last, marks the folder complete and progress.json
+    goes.
     """
     if getattr(source, "kind", "frame") != "frame":
         raise ValueError(f"prepare: source {source!r} does not yield frames (kind={source.kind!r})")
     n = len(source) if num is None else int(num)
     if not 0 < n <= len(source):
         raise ValueError(f"prepare: --num {num}: expected 1..{len(source)} (the source's length)")
-    settings = shards.prepare_settings(_resume_identity(meta, source), cfg, n, records_per_shard)
+    settings = shards.prepare_settings(_resume_identity(meta if identity is None else identity, source),
+                                       cfg, n, records_per_shard)
     done = shards.read_progress(out_dir, settings)  # None: from the first frame
     start = done["frames_read"] if done else 0
     counts = {"skipped": 0, "empty_crops": 0, "skip_reasons": [], "nan_frames": 0, "few_point_frames": 0,
@@ -169,13 +171,14 @@ def skipped_summary(meta: dict, min_points: int) -> str:
     return f"{meta['skipped']} frames skipped" + (f": {', '.join(why)}" if why else "") + kept
 
 
-def _resume_identity(meta: dict | None, source) -> dict:
-    """What of ``meta`` a part-written folder must match to be resumed (beside the crop settings):
-    all of it but the locations the source reads (`pipeline.without_locations`: the same dataset
-    under another or differently spelled root resumes), plus the source's fingerprint of the
-    frames it reads where it has one (HO-3D's and DexYCB's frame lists), so that other frames
-    under the same settings do not."""
-    key = without_locations(dict(meta or {}))
+def _resume_identity(identity: dict | None, source) -> dict:
+    """What a part-written folder must have been prepared with to be resumed (beside the crop
+    settings): ``identity`` (the command's: the source's name, split and constructor arguments)
+    but the locations the source reads (`pipeline.without_locations`: the same dataset under
+    another or differently spelled root resumes), plus the source's fingerprint of the frames it
+    reads where it has one (HO-3D's and DexYCB's frame lists), so that other frames under the
+    same settings do not."""
+    key = without_locations(dict(identity or {}))
     fingerprint = getattr(source, "fingerprint", None)
     if fingerprint is not None:
         key["source_fingerprint"] = fingerprint
@@ -217,7 +220,10 @@ def main(argv=None) -> int:
         meta = prepare(chosen.source, args.out, args.num, cfg, num_workers=args.num_workers,
                        records_per_shard=args.records_per_shard,
                        meta={"source": chosen.name, "split": args.split, **chosen.described,
-                             "source_repr": _source_repr(chosen.source, args.split)})
+                             "source_repr": _source_repr(chosen.source, args.split)},
+                       # the source's settings, not how the config was named or what else it set
+                       identity={"source": chosen.name, "split": args.split,
+                                 "source_kwargs": repr(chosen.kwargs)})
     except (shards.ShardWriteError, NoRecordsError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1

@@ -239,3 +239,39 @@ def test_a_stopped_prepare_resumes_on_the_dataset_moved_but_not_on_other_frames(
     assert "resuming after shard" in capsys.readouterr().err
     assert records(out) == records(tmp_path / "straight")
     assert json.loads((out / "meta.json").read_text())["source_repr"] == "Ho3dSource(split='train_all', len=4)"
+
+
+def test_a_stopped_prepare_from_a_config_resumes_however_the_config_is_named(tree, tmp_path,
+                                                                             monkeypatch, capsys):
+    """The resume key is the source's settings (`task.source_kwargs` of the config), not the
+    command's words: the same config named by another path, with an override that does not touch
+    the data, goes on; one that changes a setting of the source (data.valid_every) does not."""
+    from sgf_jax.data import prepare
+
+    monkeypatch.setenv("SGF_JAX_CACHE", tree["cache"])
+    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    out = tmp_path / "stopped"
+
+    def run(config, *overrides):
+        return prepare.main(["--config", config, f"--config.data.root={tree['root']}",
+                             f"--config.data.mano_path={tree['mano']}", "--split", "train_all",
+                             "--out", str(out), "--records-per-shard", "1", *overrides])
+
+    crop, calls = prepare.crop_frame, []
+
+    def stop_at_the_second(frame, cfg):
+        calls.append(frame["frame_id"])
+        if len(calls) == 2:
+            raise RuntimeError("stopped at the second frame")
+        return crop(frame, cfg)
+
+    with monkeypatch.context() as m:
+        m.setattr(prepare, "crop_frame", stop_at_the_second)
+        with pytest.raises(Exception, match="stopped at the second frame"):
+            run(os.path.join(repo, "configs", "ho3d_v3.py"))
+    capsys.readouterr()
+    assert run(os.path.join(repo, "configs", "ho3d_v3.py"), "--config.data.valid_every=3") == 2
+    assert "meta.source_kwargs differ" in capsys.readouterr().err
+    monkeypatch.chdir(repo)
+    assert run("./configs/ho3d_v3.py", "--config.train.pose_steps=7") == 0
+    assert "resuming after shard" in capsys.readouterr().err
