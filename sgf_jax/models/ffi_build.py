@@ -15,12 +15,16 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import logging
 import os
 import pathlib
 import shutil
 import subprocess
 import tempfile
+import time
 from typing import Mapping
+
+log = logging.getLogger(__name__)
 
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-fPIC", "-shared", "-fno-math-errno", "-pthread")
 
@@ -76,12 +80,16 @@ def build(source: str | os.PathLike, cache_dir: str | os.PathLike,
     fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=cache_dir)
     os.close(fd)
     cmd = [cxx, *flags, f"-I{include}", str(source), "-o", tmp]
+    log.info("compiling %s for this CPU with %s (once: kept in %s; a minute or so)", source.name,
+             cxx, cache_dir)  # else a silent pause before the first step
+    start = time.perf_counter()
     try:
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
         if r.returncode != 0:
             tail = "\n".join(r.stderr.strip().splitlines()[-15:])
             raise BuildError(f"compiling {source} failed ({' '.join(cmd)}):\n{tail}")
         os.replace(tmp, out)
+        log.info("compiled %s in %.0f s", out.name, time.perf_counter() - start)
     except subprocess.TimeoutExpired as e:
         raise BuildError(f"compiling {source} timed out") from e
     finally:
