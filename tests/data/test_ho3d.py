@@ -194,6 +194,18 @@ def test_a_saved_position_is_taken_up_on_a_moved_copy_but_not_on_other_frames(tr
             it.set_state(state)
 
 
+def _stopping_crop(crop, n):
+    """``crop`` (prepare's crop_frame) raising at its n-th call, as a kill of prepare there."""
+    calls = []
+
+    def stopping(frame, cfg):
+        calls.append(frame["frame_id"])
+        if len(calls) == n:
+            raise RuntimeError(f"stopped at crop {n}")
+        return crop(frame, cfg)
+    return stopping
+
+
 def test_a_stopped_prepare_resumes_on_the_dataset_moved_but_not_on_other_frames(tree, tmp_path,
                                                                                  monkeypatch, capsys):
     """`python -m sgf_jax.data.prepare --source ho3d_v3` stopped after its first shard goes on
@@ -217,17 +229,9 @@ def test_a_stopped_prepare_resumes_on_the_dataset_moved_but_not_on_other_frames(
 
     assert run(tree["root"], tmp_path / "straight") == 0
     assert "1 frames skipped: 1 unreadable or incomplete" in capsys.readouterr().out  # frame 1: None fields
-    crop, calls = prepare.crop_frame, []
-
-    def stop_at_the_third(frame, cfg):
-        calls.append(frame["frame_id"])
-        if len(calls) == 3:
-            raise RuntimeError("stopped at the third frame")
-        return crop(frame, cfg)
-
     out = tmp_path / "stopped"
-    monkeypatch.setattr(prepare, "crop_frame", stop_at_the_third)
-    with pytest.raises(Exception, match="stopped at the third frame"):
+    monkeypatch.setattr(prepare, "crop_frame", _stopping_crop(prepare.crop_frame, 3))
+    with pytest.raises(Exception, match="stopped at crop 3"):
         run(tree["root"], out)
     monkeypatch.undo()
     assert json.loads((out / shards.PROGRESS).read_text())["shards_done"] >= 1
@@ -257,17 +261,9 @@ def test_a_stopped_prepare_from_a_config_resumes_however_the_config_is_named(tre
                              f"--config.data.mano_path={tree['mano']}", "--split", "train_all",
                              "--out", str(out), "--records-per-shard", "1", *overrides])
 
-    crop, calls = prepare.crop_frame, []
-
-    def stop_at_the_second(frame, cfg):
-        calls.append(frame["frame_id"])
-        if len(calls) == 2:
-            raise RuntimeError("stopped at the second frame")
-        return crop(frame, cfg)
-
     with monkeypatch.context() as m:
-        m.setattr(prepare, "crop_frame", stop_at_the_second)
-        with pytest.raises(Exception, match="stopped at the second frame"):
+        m.setattr(prepare, "crop_frame", _stopping_crop(prepare.crop_frame, 2))
+        with pytest.raises(Exception, match="stopped at crop 2"):
             run(os.path.join(repo, "configs", "ho3d_v3.py"))
     capsys.readouterr()
     assert run(os.path.join(repo, "configs", "ho3d_v3.py"), "--config.data.valid_every=3") == 2
