@@ -22,8 +22,10 @@ padded to common sizes with zero-area faces (never sampled).
 import concurrent.futures
 import dataclasses
 import functools
+import logging
 import os
 import tempfile
+import time
 from typing import NamedTuple, Sequence
 
 import jax
@@ -35,6 +37,8 @@ from scipy.spatial import cKDTree
 from sgf_jax.geometry.graph import unique_edges
 from sgf_jax.geometry.icosphere import icosphere
 from sgf_jax.io.files import cache_lock
+
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -600,8 +604,12 @@ def approximate_cached_many(meshes: dict, level: int = 4, iters: int = 2000, cac
         with cache_lock(root / ".register.lock", f"registering {len(meshes)} object meshes"):
             todo = read_cached()
             if todo:
+                log.info("registering %d object mesh(es) to the level-%d sphere, %d iterations "
+                         "(once: kept in %s)", len(todo), level, iters, root)
+                start = time.perf_counter()
                 res = register([meshes[n] for n in todo], level, iters, s.seed, names=todo,
                                settings=s, progress=progress)
+                log.info("registered the %d in %.0f s", len(todo), time.perf_counter() - start)
                 for n, r in zip(todo, res):
                     out[n] = r
                     fd, tmp = tempfile.mkstemp(dir=root, prefix=f".{n}-", suffix=".npz")
