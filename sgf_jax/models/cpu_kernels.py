@@ -165,8 +165,9 @@ def _cache_dir() -> pathlib.Path:
 
 def vector_width_override() -> int | None:
     """$SGF_JAX_VECTOR_WIDTH (4, 8 or 16 floats), the SIMD width to build the kernels for, or None:
-    the widest the CPU has (16 with AVX-512, 8 with AVX2). An AVX-512 CPU that runs 512-bit
-    instructions as two 256-bit halves may do better at 8 (benchmarks/README, "Session 20")."""
+    the widest the CPU has (16 with AVX-512, 8 with AVX2). 16 was as fast or faster than 8 on
+    every AVX-512 CPU timed, Zen 4's, which runs 512-bit instructions as two 256-bit halves,
+    included (benchmarks/README, "Session 20", "Session 32")."""
     value = os.environ.get(WIDTH_ENV, "").strip()
     if not value:
         return None
