@@ -199,11 +199,19 @@ class _StableRepr:
         return self.name
 
 
+def stable_repr(source, split: str, source_kwargs) -> str:
+    """A source's own repr, or, for one without (object's holds a memory address: never the same
+    twice), its class, split, length and constructor arguments."""
+    if type(source).__repr__ is not object.__repr__:
+        return repr(source)
+    kwargs = ", ".join(f"{k}={v!r}" for k, v in sorted(dict(source_kwargs).items()))
+    return f"{type(source).__name__}(split={split!r}, len={len(source)}, {kwargs})"
+
+
 def _with_stable_repr(source, cfg: DataConfig):
     if type(source).__repr__ is not object.__repr__:
         return source
-    kwargs = ", ".join(f"{k}={v!r}" for k, v in sorted(dict(cfg.source_kwargs).items()))
-    return _StableRepr(source, f"{type(source).__name__}(split={cfg.split!r}, len={len(source)}, {kwargs})")
+    return _StableRepr(source, stable_repr(source, cfg.split, cfg.source_kwargs))
 
 
 class Loader:

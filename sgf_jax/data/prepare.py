@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from sgf_jax.data import cli, shards, sources
 from sgf_jax.data.pipeline import (EndsWithParent, close_grain_iterator, release_shared_memory,
-                                   without_locations)
+                                   stable_repr, without_locations)
 from sgf_jax.data.transforms import EmptyCropError, TransformConfig, crop_frame, skip_marker
 from sgf_jax.io.files import DataFileError
 
@@ -185,14 +185,6 @@ def _resume_identity(identity: dict | None, source) -> dict:
     return key
 
 
-def _source_repr(source, split: str) -> str:
-    """A source's own repr, or, for one without (object's, with a memory address: never the same
-    twice), its class, split and length (its settings are in the config or --arg values)."""
-    if type(source).__repr__ is not object.__repr__:
-        return repr(source)
-    return f"{type(source).__name__}(split={split!r}, len={len(source)})"
-
-
 def _parse_args(argv):
     p = argparse.ArgumentParser(prog="python -m sgf_jax.data.prepare",
                                 description=__doc__.split("\nWhat is stored")[0],
@@ -220,7 +212,7 @@ def main(argv=None) -> int:
         meta = prepare(chosen.source, args.out, args.num, cfg, num_workers=args.num_workers,
                        records_per_shard=args.records_per_shard,
                        meta={"source": chosen.name, "split": args.split, **chosen.described,
-                             "source_repr": _source_repr(chosen.source, args.split)},
+                             "source_repr": stable_repr(chosen.source, args.split, chosen.kwargs)},
                        # the source's settings, not how the config was named or what else it set
                        identity={"source": chosen.name, "split": args.split,
                                  "source_kwargs": repr(chosen.kwargs)})

@@ -242,7 +242,8 @@ def test_a_stopped_prepare_resumes_on_the_dataset_moved_but_not_on_other_frames(
     assert run(_copy(tree, "moved") + "/", out) == 0
     assert "resuming after shard" in capsys.readouterr().err
     assert records(out) == records(tmp_path / "straight")
-    assert json.loads((out / "meta.json").read_text())["source_repr"] == "Ho3dSource(split='train_all', len=4)"
+    assert json.loads((out / "meta.json").read_text())["source_repr"].startswith(
+        "Ho3dSource(split='train_all', len=4, cache_dir=")  # the same in every run (no address)
 
 
 def test_a_stopped_prepare_from_a_config_resumes_however_the_config_is_named(tree, tmp_path,
