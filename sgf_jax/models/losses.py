@@ -50,11 +50,21 @@ def vertex_mse(pred, target, mask=None):
     return _batch_mean(d2.mean(-1), mask)
 
 
-def pairwise_sq_distances(a, b):
-    """(B, N, 3), (B, M, 3) -> (B, N, M) squared distances, |a|^2 - 2 a.b + |b|^2 (one batched
-    matrix product; may dip a little below 0 by round-off)."""
-    return (jnp.sum(a * a, -1)[:, :, None] - 2.0 * jnp.einsum("bnc,bmc->bnm", a, b)
-            + jnp.sum(b * b, -1)[:, None, :])
+def nearest_indices(a, b):
+    """(B, N, C), (B, M, C) -> (B, N) int32: the index in b of each point of a's nearest (first
+    of ties), without a (B, N, M) array in memory: the squared distances are written per
+    coordinate, elementwise, so XLA fuses them into the argmin's reduction. Written as
+    |a|^2 - 2 a.b + |b|^2 they would be a matrix product's output, kept whole (850 MB at B 32 and
+    two level-4 icospheres; benchmarks/chamfer.py); and a plain min over them would be split by
+    XLA:CPU's tree-reduction rewrite, which materialises its input too. A nearest distance is
+    then |a - b[index]|, recomputed from the points."""
+    d2 = sum(jnp.square(a[:, :, None, c] - b[:, None, :, c]) for c in range(a.shape[-1]))
+    return jnp.argmin(d2, axis=-1).astype(jnp.int32)
+
+
+def nearest_points(a, b):
+    """(B, N, C), (B, M, C) -> (B, N, C): each point of a's nearest point of b (nearest_indices)."""
+    return jnp.take_along_axis(b, nearest_indices(a, b)[..., None], axis=1)
 
 
 def vertex_chamfer(pred, target, mask=None):
@@ -64,16 +74,16 @@ def vertex_chamfer(pred, target, mask=None):
 
     Not the paper's L_shape (per-vertex, vertex_mse): an optional extra term (loss.obj_chamfer)
     that a turned or symmetric object's shape can satisfy before its orientation is learnt. The
-    nearest neighbours come from the (B, N, M) squared distances under stop_gradient (only an
-    argmin is kept); the gradient is that of the squared distances to them, as PyTorch3D's.
+    nearest neighbours come from nearest_indices under stop_gradient (no (B, N, M) array is
+    kept); the gradient is that of the squared distances to them, as PyTorch3D's.
     """
     if pred.shape[0] != target.shape[0] or pred.shape[-1] != 3 or target.shape[-1] != 3:
         raise ValueError(f"vertex_chamfer: pred {pred.shape} and target {target.shape} must be "
                          f"(B, N, 3) and (B, M, 3)")
     p, t = pred.astype(jnp.float32), target.astype(jnp.float32)
-    d2 = pairwise_sq_distances(jax.lax.stop_gradient(p), jax.lax.stop_gradient(t))
-    to_t = jnp.take_along_axis(t, jnp.argmin(d2, 2)[..., None], 1)  # (B, N, 3): nearest of t
-    to_p = jnp.take_along_axis(p, jnp.argmin(d2, 1)[..., None], 1)  # (B, M, 3): nearest of p
+    ps, ts = jax.lax.stop_gradient(p), jax.lax.stop_gradient(t)
+    to_t = jnp.take_along_axis(t, nearest_indices(ps, ts)[..., None], 1)  # (B, N, 3): nearest of t
+    to_p = jnp.take_along_axis(p, nearest_indices(ts, ps)[..., None], 1)  # (B, M, 3): nearest of p
     per = (jnp.sum(jnp.square(p - to_t), -1).mean(-1) + jnp.sum(jnp.square(t - to_p), -1).mean(-1))
     return _batch_mean(per, mask)
 
@@ -116,8 +126,7 @@ def contact_loss(hand_verts, obj_verts, obj_faces, tip_ids, contact_thresh: floa
     """
     hand = hand_verts.astype(jnp.float32)
     obj = obj_verts.astype(jnp.float32)
-    d2 = jnp.sum(jnp.square(hand[:, :, None, :] - obj[:, None, :, :]), -1)  # (B, Vh, Vo)
-    nearest = jnp.argmin(d2, axis=-1)  # (B, Vh)
+    nearest = nearest_indices(hand, obj)  # (B, Vh)
     near = jnp.take_along_axis(obj, nearest[..., None], axis=1)  # (B, Vh, 3)
     normals = jnp.take_along_axis(vertex_normals(obj, obj_faces), nearest[..., None], axis=1)
     offset = hand - near

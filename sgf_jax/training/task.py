@@ -388,11 +388,11 @@ class HandObjectTask:
 def _chamfer(a, b):
     """(B, N, 3), (B, M, 3) -> (B,) order-blind surface distance in the inputs' units: the mean
     distance of each point to the other set's nearest, averaged over both directions (evaluate's
-    object Chamfer metric)."""
-    from sgf_jax.models.losses import pairwise_sq_distances
-    d2 = pairwise_sq_distances(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32))
-    near = lambda axis: jnp.sqrt(jnp.maximum(d2.min(axis), 0.0))  # sqrt after the min: no 2nd N x M array
-    return 0.5 * (near(2).mean(1) + near(1).mean(1))
+    object Chamfer metric). No (B, N, M) array in memory (losses.nearest_points)."""
+    from sgf_jax.models.losses import nearest_points
+    a, b = jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)
+    near = lambda x, y: jnp.linalg.norm(x - nearest_points(x, y), axis=-1).mean(1)
+    return 0.5 * (near(a, b) + near(b, a))
 
 
 def stage_losses(out: dict, b: dict, stage: str, w: ml_collections.ConfigDict, shape_cfg,

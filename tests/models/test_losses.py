@@ -77,6 +77,31 @@ def test_vertex_chamfer_gradient_is_that_of_the_nearest_pairs():
         np.testing.assert_allclose(grad[0, i, c], fd, rtol=1e-3, atol=1e-5)
 
 
+def test_nearest_indices_equal_brute_force():
+    a, b = rng.normal(size=(2, 40, 3)), rng.normal(size=(2, 30, 3))
+    want = np.sum((a[:, :, None] - b[:, None]) ** 2, -1).argmin(-1)
+    got = losses.nearest_indices(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32))
+    np.testing.assert_array_equal(np.asarray(got), want)
+    np.testing.assert_array_equal(np.asarray(losses.nearest_points(jnp.asarray(a), jnp.asarray(b))),
+                                  np.take_along_axis(b, want[..., None], 1).astype(np.float32))
+
+
+def test_nearest_neighbour_losses_keep_no_pairwise_array():
+    """vertex_chamfer's gradient and the contact loss's compile without a (B, N, M) array: at
+    batch 2 and level-4 icospheres (2562 points each, hand 778) XLA's temporary buffers stay under
+    a tenth of one such array (52 MB; the matrix-product form kept 2 of them at any batch)."""
+    v = jnp.asarray(icosphere(4)[0], jnp.float32)
+    faces = jnp.asarray(icosphere(4)[1])
+    obj = jnp.stack([v, 0.5 * v])
+    hand = obj[:, :778] * 1.1
+    pairwise = 2 * 2562 * 2562 * 4
+    chamfer = jax.jit(jax.grad(losses.vertex_chamfer)).lower(obj, obj[::-1]).compile()
+    assert chamfer.memory_analysis().temp_size_in_bytes < pairwise / 10
+    contact = jax.jit(jax.grad(lambda h, o: sum(losses.contact_loss(h, o, faces, jnp.arange(5))),
+                               argnums=(0, 1))).lower(hand, obj).compile()
+    assert contact.memory_analysis().temp_size_in_bytes < 2 * 778 * 2562 * 4 / 10
+
+
 def test_contact_loss_reference():
     v, f = icosphere(2)
     obj = jnp.asarray(v[None] * 0.5)  # sphere of radius 0.5

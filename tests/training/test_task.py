@@ -1,6 +1,8 @@
 """The real task (HandObjectNet + grain pipeline) behind the loop: typed views for every config
 variant, and a short run of both stages on the analytic 'spheres' source at grid 16 / 8."""
 
+import jax
+import jax.numpy as jnp
 import pytest
 
 from sgf_jax import config as config_lib
@@ -105,9 +107,10 @@ def test_the_object_chamfer_term_is_added_only_when_weighted():
                                losses.vertex_chamfer(out["obj_verts"], b["obj_verts"]), rtol=1e-6)
 
 
-def test_the_validation_chamfer_is_evaluates_object_chamfer():
-    """The train-time validation's obj_chamfer_mm (dense, on the device) and evaluate's
-    (exact nearest neighbours by k-d tree, on the host) are one metric."""
+def test_the_validation_chamfer_equals_evaluates_object_chamfer():
+    """The train-time validation's obj_chamfer_mm (on the device, brute force) and evaluate's
+    (exact nearest neighbours by k-d tree, on the host) are one metric; the device's keeps no
+    (B, N, M) array (at batch 4 and two level-4 icospheres one such array is 105 MB)."""
     import numpy as np
 
     from sgf_jax.evaluate import runner
@@ -118,6 +121,9 @@ def test_the_validation_chamfer_is_evaluates_object_chamfer():
              "obj_id": np.zeros(3, int)}, {"obj_verts": pred})
     np.testing.assert_allclose(np.asarray(task_lib._chamfer(pred, gt)).mean() * 100.0 / 10.0,
                                acc.summary()["obj_chamfer_cm"], rtol=1e-5)
+    points = jax.ShapeDtypeStruct((4, 2562, 3), jnp.float32)
+    compiled = jax.jit(task_lib._chamfer).lower(points, points).compile()
+    assert compiled.memory_analysis().temp_size_in_bytes < 4 * 2562 * 2562 * 4 / 10
 
 
 def test_a_run_trains_and_validates_on_prepared_shards(tmp_path, monkeypatch, caplog):
