@@ -115,9 +115,14 @@ def _parse_value(text: str, old: Any, key: str) -> Any:
                 return text
     except ValueError as err:
         raise ConfigError(
-            f"--config.{key}={text!r}: expected a {type(old).__name__} like the default {old!r} ({err})"
+            f"--config.{key}={text!r}: expected {_TYPE_WORDS.get(type(old), type(old).__name__)} like "
+            f"the default {old!r} ({err})"
         ) from None
     raise ConfigError(f"--config.{key}: cannot override a field of type {type(old).__name__}")
+
+
+_TYPE_WORDS = {int: "an integer", float: "a number", bool: "true or false", list: "a list",
+               tuple: "a list"}
 
 
 def set_by_path(config: ConfigDict, key: str, text: str) -> None:

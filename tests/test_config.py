@@ -28,7 +28,7 @@ def test_overrides_use_the_field_types():
     assert c.train.pose_steps == 7 and isinstance(c.train.pose_steps, int)
     assert c.optim.lr == 3e-4 and c.data.augment is False and c.train.stages == ("pose",)
     assert flags == {"workdir": "/tmp/w"}
-    with pytest.raises(config_lib.ConfigError, match="expected a int"):
+    with pytest.raises(config_lib.ConfigError, match="expected an integer like the default"):
         config_lib.apply_overrides(c, ["train.pose_steps=many"])
 
 

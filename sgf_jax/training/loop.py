@@ -25,7 +25,7 @@ import ml_collections
 import numpy as np
 
 from sgf_jax import config as config_lib, runtime
-from sgf_jax.io.files import write_text_atomic
+from sgf_jax.io.files import is_disk_full, write_text_atomic
 from sgf_jax.training import checkpointing, optim, sharding as sharding_lib, step as step_lib
 from sgf_jax.training.metrics import MetricsWriter
 from sgf_jax.training.state import TrainState, create_state, parameter_overview, split_params
@@ -82,6 +82,18 @@ class _TrainStream:
 
 class WorkdirInUseError(RuntimeError):
     """Another live training process holds the workdir (the same run launched twice)."""
+
+
+def check_workdir(workdir: Path) -> None:
+    """ConfigError naming the workdir when it could not be made or written: a file in its place or
+    above it, or a folder without write permission (checked without writing anything)."""
+    there = workdir
+    while not there.exists() and there != there.parent:
+        there = there.parent
+    if not there.is_dir():
+        raise config_lib.ConfigError(f"workdir {workdir}: {there} is a file, not a folder")
+    if not os.access(there, os.W_OK | os.X_OK):
+        raise config_lib.ConfigError(f"workdir {workdir}: no permission to write in {there}")
 
 
 @contextlib.contextmanager
@@ -212,7 +224,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
     """Train every stage of ``config.train.stages`` in ``workdir`` (resuming from its latest
     checkpoint if any), then validate. Returns the final metrics dict ('status' says how it ended:
     'done' or 'preempted'). Raises NonFiniteLossError on a NaN/inf loss, WorkdirInUseError when
-    another run holds the workdir, and ConfigError / FileNotFoundError before writing anything."""
+    another run holds the workdir, and ConfigError (a workdir that cannot be written included) /
+    FileNotFoundError before writing anything."""
     workdir = Path(workdir)
     runtime.enable_compilation_cache(config.train.compilation_cache)
     jax.config.update("jax_default_prng_impl", config.prng_impl)
@@ -231,6 +244,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
             f"(the step's micro-batches of data.batch_size / train.accumulate are split over them)")
     if config.eval.num_batches > 0:  # now, not after training
         sharding.check_batch_size(config.eval.batch_size, "eval.batch_size")
+    if is_main:
+        check_workdir(workdir)  # now, not after the data and models are built
     if task is None:
         from sgf_jax.training.task import build_task  # the real models, imported lazily
         task = build_task(config)
@@ -244,7 +259,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path, *
                                      f"expected 'stop' or 'restart'")
     optim_cfg = config_lib.view(optim.OptimConfig, config.optim)
     if is_main:
-        workdir.mkdir(parents=True, exist_ok=True)
+        try:
+            workdir.mkdir(parents=True, exist_ok=True)
+        except OSError as err:  # a full disk has its own message (train.py)
+            if is_disk_full(err):
+                raise
+            raise config_lib.ConfigError(f"workdir {workdir}: cannot make it ({err.strerror})") from None
     with _workdir_lock(workdir, is_main):  # before the Checkpointer clears unfinished saves
         result = _train(config, workdir, task, dur, sharding, local_bs, optim_cfg, is_main)
     sharding_lib.end_together("sgf_jax: train_and_evaluate done")  # after process 0's last writes

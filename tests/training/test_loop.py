@@ -250,6 +250,32 @@ def test_a_config_that_does_not_build_leaves_the_runs_config_json(reference, tmp
     assert (workdir / "config.json").read_bytes() == before
 
 
+def test_a_workdir_that_cannot_be_made_is_named_before_the_task_is_built(tmp_path, capsys,
+                                                                         monkeypatch):
+    """A file where the workdir or a folder above it would go (or, for a user other than root, a
+    folder without write permission): one line naming the workdir, exit 2, before the data and
+    models are built (they can take minutes on a real dataset) and with nothing written."""
+    from sgf_jax import train
+    from sgf_jax.training import task as task_lib
+
+    def built(*_):
+        raise AssertionError("the task was built before the workdir was checked")
+    monkeypatch.setattr(task_lib, "build_task", built)
+    a_file = tmp_path / "a_file"
+    a_file.write_text("not a folder")
+    for workdir in (a_file, a_file / "run"):
+        assert train.main([f"--workdir={workdir}", "--config.data.source=spheres"]) == 2
+        err = capsys.readouterr().err
+        assert f"error: workdir {workdir}: {a_file} is a file, not a folder" in err, err
+        assert "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+    if os.geteuid() != 0:  # root writes anywhere
+        locked = tmp_path / "locked"
+        locked.mkdir(mode=0o500)
+        assert train.main([f"--workdir={locked / 'run'}", "--config.data.source=spheres"]) == 2
+        assert f"no permission to write in {locked}" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("override, message", [
     ("optim.lr=-1", "OptimConfig: lr=-1.0 (must be > 0)"),
     ("optim.schedule=cos", "schedule='cos' (must be one of"),
