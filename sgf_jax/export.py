@@ -30,6 +30,12 @@ def main(argv=None) -> int:
     p.add_argument("--verify-batch", type=int, default=0,
                    help="compare the artifact with the in-process model on N validation examples")
     a, rest = p.parse_known_args(argv)
+    from sgf_jax.inference.exporter import PLATFORMS
+    platforms = tuple(x.strip() for x in a.platforms.split(","))
+    if not all(x in PLATFORMS for x in platforms):  # before the checkpoint is read
+        print(f"error: --platforms={a.platforms}: expected a comma-separated list of "
+              f"{', '.join(PLATFORMS)}", file=sys.stderr)
+        return 2
 
     import flax
 
@@ -40,7 +46,7 @@ def main(argv=None) -> int:
     runtime.setup_logging(stream=sys.stderr, force=False)  # stdout: the manifest summary (JSON)
     try:
         config = resolve_config(a.workdir, a.config, rest, a.step)
-        result = export_run.run(config, a.workdir, a.out, a.step, tuple(a.platforms.split(",")), a.verify_batch,
+        result = export_run.run(config, a.workdir, a.out, a.step, platforms, a.verify_batch,
                                 cpu_kernels=not a.portable_only)
     except (OSError, ValueError, RuntimeError) as e:  # a file or folder it cannot read or write
         print(f"error: {e}", file=sys.stderr)

@@ -357,6 +357,19 @@ def test_a_config_that_changes_the_model_is_refused_in_one_line(spheres_run, tmp
     assert not (tmp_path / "art").exists() and not list(run_dir.glob("eval_*"))
 
 
+def test_an_unknown_platform_is_refused_before_anything_is_read(tmp_path, capsys):
+    """jax.export lowers for a misspelt platform too ('tpu9' gave an artifact no machine runs):
+    the command refuses it in one line before it reads the workdir, and so does ArtifactSpec."""
+    from sgf_jax import export
+    assert export.main(["--workdir", str(tmp_path / "none"), "--out", str(tmp_path / "art"),
+                        "--platforms", "cpu,tpu9"]) == 2
+    err = capsys.readouterr().err
+    assert err.strip() == "error: --platforms=cpu,tpu9: expected a comma-separated list of cpu, cuda, rocm, tpu"
+    with pytest.raises(ValueError, match=r"platforms \['cuda', 'gpu'\]: expected some of .*; unknown: \['gpu'\]"):
+        exporter.ArtifactSpec(8, 4, 200.0, np.zeros((1, 3), int), np.zeros((1, 3), int), platforms=("cuda", "gpu"))
+    assert not (tmp_path / "art").exists()
+
+
 def test_evaluate_prints_its_metrics_when_an_output_cannot_be_written(spheres_run, tmp_path, capsys):
     """An output of `python -m sgf_jax.evaluate` that cannot be written (here a folder in the way
     of eval_val.png, a real OSError like a full disk's) is named in one line, exit status 1; the

@@ -40,6 +40,9 @@ class ArtifactWriteError(RuntimeError):
     out_dir is left as it was, an earlier artifact there included."""
 
 
+PLATFORMS = ("cpu", "cuda", "rocm", "tpu")  # what jax.export lowers for
+
+
 @dataclasses.dataclass(frozen=True)
 class ArtifactSpec:
     """What the artifact needs besides the function: grids, cube, faces, config, platforms."""
@@ -52,6 +55,13 @@ class ArtifactSpec:
     config: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     platforms: tuple[str, ...] = ("cpu", "cuda")
     extra: Mapping[str, Any] = dataclasses.field(default_factory=dict)  # e.g. joint order, hand model
+
+    def __post_init__(self):
+        unknown = [p for p in self.platforms if p not in PLATFORMS]
+        if unknown or not self.platforms:
+            # jax.export lowers for a misspelt name too: an artifact that no machine would run
+            raise ValueError(f"platforms {list(self.platforms)}: expected some of {list(PLATFORMS)}"
+                             + (f"; unknown: {unknown}" if unknown else ""))
 
 
 def flatten_variables(variables: Mapping) -> dict[str, np.ndarray]:
