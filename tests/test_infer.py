@@ -66,6 +66,7 @@ def test_folder_of_frames_good_and_bad(model_dir, tmp_path):
     (src / "d_corrupt.png").write_bytes(b"\x89PNG\r\n\x1a\n not really")
     images.write_uint16_depth(src / "e_small.png", depth[:20, :30])
     np.save(src / "f_empty.npy", np.zeros((H, W), np.float32))
+    np.save(src / "g_negative.npy", -depth)
     out = tmp_path / "out"
     summary = predict.run(model_dir, str(src), INTRINSICS, str(out), progress=False)
     assert [os.path.basename(p) for p in summary["ok"]] == ["a_npy.npy", "a_npy.png", "b_ho3d.png",
@@ -74,6 +75,7 @@ def test_folder_of_frames_good_and_bad(model_dir, tmp_path):
     assert "corrupt or truncated" in failed["d_corrupt.png"]
     assert "expected 64x48" in failed["e_small.png"]
     assert "no valid depth" in failed["f_empty.npy"]
+    assert "no valid depth (every pixel is 0, negative or not finite)" in failed["g_negative.npy"]
     assert json.load(open(out / "a_npy_2" / "joints.json"))["frame"] == str(src / "a_npy.png")
     for name in ("a_npy", "a_npy_2", "b_ho3d", "c_mm16"):
         assert sorted(os.listdir(out / name)) == ["hand.ply", "joints.json", "object.ply", "preview.png"]
@@ -96,6 +98,11 @@ def test_command_line_center_and_errors(model_dir, tmp_path, capsys):
     assert infer.main(["--model", model_dir, "--depth", str(frame), "--intrinsics", INTRINSICS,
                        "--center", "0,0,3000", "--out", str(out), "--no-preview"]) == 1
     assert "holds 0 depth points" in capsys.readouterr().err
+    # a misspelt flag value: one error before the model is loaded, not a failure of each frame
+    assert infer.main(["--model", str(tmp_path / "no_model"), "--depth", str(frame), "--intrinsics",
+                       INTRINSICS, "--depth-format", "jpg", "--out", str(out)]) == 2
+    assert capsys.readouterr().err.strip() == ("error: --depth-format: expected one of auto, ho3d, "
+                                               "mm16, npy, got 'jpg'")
     # missing intrinsics
     assert infer.main(["--model", model_dir, "--depth", str(frame), "--out", str(out)]) == 2
     assert "--intrinsics fx,fy,cx,cy (pixels) is required" in capsys.readouterr().err

@@ -123,7 +123,7 @@ def expand_inputs(spec: str) -> list[str]:
 def read_depth(path: str, fmt: str = "auto", expected_hw: tuple[int, int] | None = None) -> np.ndarray:
     """Read one depth frame -> (H, W) float32 mm. Raises FrameInputError naming the file."""
     if fmt not in FORMATS:
-        raise ValueError(f"--depth-format: expected one of {FORMATS}, got {fmt!r}")
+        raise ValueError(f"--depth-format: expected one of {', '.join(FORMATS)}, got {fmt!r}")
     if not os.path.isfile(path):
         raise FrameInputError(f"{path}: file not found")
     if fmt == "auto":
@@ -156,7 +156,7 @@ def read_depth(path: str, fmt: str = "auto", expected_hw: tuple[int, int] | None
     except images.ImageFormatError as e:
         raise FrameInputError(str(e)) from None
     if not np.any(np.isfinite(depth) & (depth > 0)):
-        raise FrameInputError(f"{path}: no valid depth (every pixel is 0 or not finite)")
+        raise FrameInputError(f"{path}: no valid depth (every pixel is 0, negative or not finite)")
     return depth
 
 

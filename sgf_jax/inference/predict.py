@@ -44,6 +44,9 @@ class InferSettings:
     batch_size: int = 4
 
     def __post_init__(self):
+        if self.depth_format not in frames.FORMATS:  # a flag's error, once, not a failure of each frame
+            raise ValueError(f"--depth-format: expected one of {', '.join(frames.FORMATS)}, got "
+                             f"{self.depth_format!r}")
         if not isinstance(self.batch_size, int) or self.batch_size < 1:
             raise ValueError(f"batch size must be a positive integer, got {self.batch_size!r}")
 
