@@ -208,6 +208,15 @@ class EvalSettings:
     ho3d_submission: str | None = None
     dexycb_results: str | None = None
 
+    def __post_init__(self):  # the command's flags, named as the user typed them
+        if self.batch_size < 1:
+            raise ValueError(f"--batch-size must be a positive integer, got {self.batch_size}")
+        if self.max_batches is not None and self.max_batches < 1:
+            raise ValueError(f"--max-batches must be a positive integer (leave it out for the whole "
+                             f"split), got {self.max_batches}")
+        if self.picture_rows < 0:
+            raise ValueError(f"--picture-rows must be >= 0, got {self.picture_rows}")
+
 
 def dexycb_image_joints(src, kept: dict) -> dict[int, np.ndarray]:
     """{toolkit image id: predicted joints (21,3) mm} for a DexYcbSource: its frame index is the

@@ -272,9 +272,13 @@ def restore_raw(workdir: str | Path, step: int | None = None
     finally:
         absl_log.removeFilter(_read_only_notice)
     with manager:
-        steps = sorted(manager.all_steps()) if step is None else [step]
-        if not steps:
+        finished = sorted(manager.all_steps())
+        if not finished:
             raise FileNotFoundError(f"{directory} holds no finished checkpoint")
+        if step is not None and step not in finished:
+            raise FileNotFoundError(f"{directory}: no finished checkpoint at step {step} (the "
+                                    f"finished ones: {', '.join(map(str, finished))})")
+        steps = finished if step is None else [step]
         errors = []
         for s in reversed(steps):
             try:

@@ -1,6 +1,7 @@
 """The evaluation accumulator (per-example errors in mm -> cm), its table, config resolution."""
 import json
 import os
+import re
 import types
 
 import numpy as np
@@ -80,6 +81,18 @@ def test_resolve_config_from_workdir_and_overrides(tmp_path):
         runner.resolve_config(str(tmp_path), None, ["--bogus"])
     with pytest.raises(Exception, match="unknown config key"):
         runner.resolve_config(str(tmp_path), None, ["--config.data.nope=1"])
+
+
+@pytest.mark.parametrize("flags, message", [
+    (dict(batch_size=0), "--batch-size must be a positive integer, got 0"),
+    (dict(max_batches=-1), "--max-batches must be a positive integer (leave it out for the whole "
+                           "split), got -1"),
+    (dict(picture_rows=-2), "--picture-rows must be >= 0, got -2"),
+])
+def test_evaluation_flags_out_of_range_are_named(flags, message):
+    """--max-batches -1 evaluated no frame and printed an empty table with exit status 0."""
+    with pytest.raises(ValueError, match=re.escape(message)):
+        runner.EvalSettings(**flags)
 
 
 def test_dexycb_image_ids_unmirror_left_hands():

@@ -39,6 +39,19 @@ def test_saved_state_restores_exactly(tmp_path, host_copy):
         assert isinstance(y, np.ndarray) and np.array_equal(y, np.asarray(x))
 
 
+def test_a_step_with_no_checkpoint_is_named_with_the_finished_ones(tmp_path):
+    """evaluate / export --step N where no checkpoint N was finished: the steps there are listed
+    (orbax's own error only said that N was not found)."""
+    ck = checkpointing.Checkpointer(tmp_path, keep=3)
+    for step in (2, 4):
+        ck.save(step, _state(), None, {"stage": "pose", "step": step, "config": {}})
+    ck.close()
+    with pytest.raises(FileNotFoundError, match=r"no finished checkpoint at step 3 \(the finished "
+                                                r"ones: 2, 4\)"):
+        checkpointing.restore_raw(tmp_path, 3)
+    assert checkpointing.restore_raw(tmp_path, 2)[0] == 2 and checkpointing.restore_raw(tmp_path)[0] == 4
+
+
 def test_host_copy_is_the_one_process_default(tmp_path):
     assert jax.process_count() == 1
     assert checkpointing.Checkpointer(tmp_path).host_copy is True
