@@ -38,7 +38,7 @@ from sgf_jax.data import cli, shards, sources
 from sgf_jax.data.pipeline import (EndsWithParent, close_grain_iterator, release_shared_memory,
                                    stable_repr, without_locations)
 from sgf_jax.data.transforms import EmptyCropError, TransformConfig, crop_frame, skip_marker
-from sgf_jax.io.files import DataFileError
+from sgf_jax.io.files import DataFileError, unwritable_folder
 
 
 class _Range:
@@ -191,23 +191,35 @@ def _parse_args(argv):
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     cli.add_source_arguments(p, "the shards of this training config's data", frames_only=True)
     p.add_argument("--split", default="train")
-    p.add_argument("--num", type=int, default=None, help="first N frames (default: all)")
+    p.add_argument("--num", type=cli.count(1), default=None, help="first N frames (default: all)")
     p.add_argument("--out", required=True, help="output directory (must not hold shards already)")
     p.add_argument("--center", default="auto", choices=["auto", "wrist_corners", "frame"])
-    p.add_argument("--min-points", type=int, default=TransformConfig.min_points)
+    p.add_argument("--min-points", type=cli.count(0), default=TransformConfig.min_points)
     p.add_argument("--on-empty", default="skip", choices=["skip", "raise", "keep"],
                    help="a crop with fewer than --min-points points: skipped, an error, or kept "
                         "flagged (evaluation shards: every frame; readers apply their data.on_empty)")
-    p.add_argument("--num-workers", type=int, default=0)
-    p.add_argument("--records-per-shard", type=int, default=1000)
+    p.add_argument("--num-workers", type=cli.count(0), default=0)
+    p.add_argument("--records-per-shard", type=cli.count(1), default=1000)
     return cli.parse(p, argv)
 
 
 def main(argv=None) -> int:
     args = _parse_args(sys.argv[1:] if argv is None else argv)
+    why = unwritable_folder(args.out)  # before the source is opened (a dataset's lists, objects)
+    if why:
+        print(f"error: --out {args.out}: {why}", file=sys.stderr)
+        return 2
     chosen = cli.open_source(args, args.split, frames_only=True)
-    cfg = TransformConfig(cube_mm=chosen.cube_mm, center=args.center, min_points=args.min_points,
-                          on_empty=args.on_empty)
+    if args.num is not None and args.num > len(chosen.source):
+        print(f"error: --num {args.num}: the source has {len(chosen.source)} frames in split "
+              f"{args.split!r}", file=sys.stderr)
+        return 2
+    try:
+        cfg = TransformConfig(cube_mm=chosen.cube_mm, center=args.center, min_points=args.min_points,
+                              on_empty=args.on_empty)
+    except ValueError as err:  # data.cube_mm of a config
+        print(f"error: {err} (the data settings: data.*)", file=sys.stderr)
+        return 2
     try:
         meta = prepare(chosen.source, args.out, args.num, cfg, num_workers=args.num_workers,
                        records_per_shard=args.records_per_shard,

@@ -145,7 +145,10 @@ class ShardWriter:
         from array_record.python.array_record_module import ArrayRecordWriter
         self._writer_cls = ArrayRecordWriter
         self.out = pathlib.Path(out_dir)
-        self.out.mkdir(parents=True, exist_ok=True)
+        try:
+            self.out.mkdir(parents=True, exist_ok=True)
+        except OSError as err:  # a full disk, a read-only or odd filesystem (/proc)
+            raise ShardWriteError(f"{self.out}: cannot make the folder ({err.strerror})") from err
         if (self.out / "meta.json").exists():
             raise FileExistsError(f"{self.out}/meta.json exists: refusing to overwrite a shard directory")
         self.num_shards = max(1, -(-int(num_records) // int(records_per_shard)))

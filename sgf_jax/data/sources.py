@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib
+import inspect
 import json
 import logging
 import pathlib
@@ -244,6 +245,12 @@ def make_source(name: str, split: str, **kwargs):
         importlib.import_module(PLUGINS[name])
     if name not in SOURCES:
         raise ValueError(f"data source {name!r}: unknown; known: {sorted(set(SOURCES) | set(PLUGINS))}")
+    params = inspect.signature(SOURCES[name]).parameters
+    if not any(p.kind == p.VAR_KEYWORD for p in params.values()):
+        unknown = sorted(set(kwargs) - set(params))
+        if unknown:  # the constructor's TypeError, as a setting's error naming the source
+            raise ValueError(f"data source {name!r}: no setting {', '.join(map(repr, unknown))}; its "
+                             f"settings: {', '.join(k for k in params if k != 'split')}")
     return SOURCES[name](split=split, **kwargs)
 
 

@@ -29,6 +29,20 @@ def is_disk_full(err: BaseException) -> bool:
     return isinstance(err, OSError) and err.errno in DISK_FULL_ERRNOS
 
 
+def unwritable_folder(path: str | os.PathLike) -> str | None:
+    """Why ``path`` could not be made or written as a folder, checked without writing anything
+    (a file in its place or above it, a folder without write permission), or None."""
+    path = Path(os.path.abspath(path))
+    there = path
+    while not there.exists() and there != there.parent:
+        there = there.parent
+    if not there.is_dir():
+        return f"{there} is a file, not a folder"
+    if not os.access(there, os.W_OK | os.X_OK):
+        return f"no permission to write in {there}"
+    return None
+
+
 def disk_full_reason(err: BaseException | str) -> str | None:
     """The OS's words for a write that found no room ('No space left on device', ...) when
     ``err`` is such an OSError or its message carries them (tensorstore's and array_record's

@@ -25,7 +25,7 @@ import ml_collections
 import numpy as np
 
 from sgf_jax import config as config_lib, runtime
-from sgf_jax.io.files import is_disk_full, write_text_atomic
+from sgf_jax.io.files import is_disk_full, unwritable_folder, write_text_atomic
 from sgf_jax.training import checkpointing, optim, sharding as sharding_lib, step as step_lib
 from sgf_jax.training.metrics import MetricsWriter
 from sgf_jax.training.state import TrainState, create_state, parameter_overview, split_params
@@ -85,15 +85,10 @@ class WorkdirInUseError(RuntimeError):
 
 
 def check_workdir(workdir: Path) -> None:
-    """ConfigError naming the workdir when it could not be made or written: a file in its place or
-    above it, or a folder without write permission (checked without writing anything)."""
-    there = workdir
-    while not there.exists() and there != there.parent:
-        there = there.parent
-    if not there.is_dir():
-        raise config_lib.ConfigError(f"workdir {workdir}: {there} is a file, not a folder")
-    if not os.access(there, os.W_OK | os.X_OK):
-        raise config_lib.ConfigError(f"workdir {workdir}: no permission to write in {there}")
+    """ConfigError naming the workdir when it could not be made or written (io.files.unwritable_folder)."""
+    why = unwritable_folder(workdir)
+    if why:
+        raise config_lib.ConfigError(f"workdir {workdir}: {why}")
 
 
 @contextlib.contextmanager

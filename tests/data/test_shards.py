@@ -157,6 +157,36 @@ def test_prepare_cli(tmp_path):
     assert ShardSource("val", path=str(out)).meta["num_records"] == 3
 
 
+def test_prepare_flags_out_of_range_are_named_before_any_file(tmp_path, capsys):
+    """Each ended in a traceback (a ZeroDivisionError for --records-per-shard 0, grain's worker
+    count, the constructor's TypeError for an unknown --arg) or ran (--min-points -1); now one
+    line naming the flag or setting, exit 2, and no folder."""
+    out = tmp_path / "out"
+    argv = ["--source", "spheres", "--split", "val", "--out", str(out), "--arg", "width=64",
+            "--arg", "height=48"]
+    for flags, message in [
+            (["--num", "0"], "argument --num: expected an integer >= 1, got 0"),
+            (["--records-per-shard", "0"], "argument --records-per-shard: expected an integer >= 1, got 0"),
+            (["--num-workers", "-1"], "argument --num-workers: expected an integer >= 0, got -1"),
+            (["--min-points", "-1"], "argument --min-points: expected an integer >= 0, got -1"),
+            (["--cube-mm", "-5"], "argument --cube-mm: expected a number > 0, got -5")]:
+        with pytest.raises(SystemExit) as exit_:
+            prepare.main(argv + flags)
+        assert exit_.value.code == 2 and message in capsys.readouterr().err, flags
+    with pytest.raises(SystemExit) as exit_:
+        prepare.main(argv + ["--arg", "hieght=48"])
+    assert exit_.value.code == ("error: data source 'spheres': no setting 'hieght'; its settings: "
+                                "num_frames, seed, width, height, hand_level")
+    assert prepare.main(argv + ["--num", "5000"]) == 2
+    assert capsys.readouterr().err.strip() == "error: --num 5000: the source has 1000 frames in split 'val'"
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    argv[argv.index("--out") + 1] = str(a_file / "val")
+    assert prepare.main(argv) == 2
+    assert capsys.readouterr().err.strip() == f"error: --out {a_file / 'val'}: {a_file} is a file, not a folder"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
 def test_a_prepare_that_keeps_no_frame_says_why_and_writes_no_meta(tmp_path, capsys):
     """Every crop under --min-points: one line naming the counts and what to change, exit 1, and
     no meta.json (which would mark an empty folder complete; before, it was written and then
