@@ -17,6 +17,7 @@ in 3-D.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 import matplotlib
@@ -28,7 +29,7 @@ import numpy as np  # noqa: E402
 from sgf_jax.data import cli  # noqa: E402
 from sgf_jax.data.transforms import QUANT, Transform, TransformConfig  # noqa: E402
 from sgf_jax.geometry import camera, voxels  # noqa: E402
-from sgf_jax.io.files import savefig_atomic  # noqa: E402
+from sgf_jax.io.files import savefig_atomic, unwritable_folder  # noqa: E402
 
 BONES = [(0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (0, 9), (9, 10), (10, 11),
          (11, 12), (0, 13), (13, 14), (14, 15), (15, 16), (0, 17), (17, 18), (18, 19), (19, 20)]
@@ -182,22 +183,28 @@ def main(argv=None) -> int:
     p.add_argument("--split", default="train")
     p.add_argument("--index", type=int, default=0)
     p.add_argument("--out", required=True, help="PNG path")
-    p.add_argument("--grid", type=int, default=None,
+    p.add_argument("--grid", type=cli.count(2), default=None,
                    help="PoseNet grid G, shape grid G / 2 (default: the config's, or 88 with --source)")
     p.add_argument("--augment", action="store_true", help="apply the training augmentation (rng from --seed)")
     p.add_argument("--seed", type=int, default=0)
     args = cli.parse(p, sys.argv[1:] if argv is None else argv)
+    why = unwritable_folder(os.path.dirname(os.path.abspath(args.out)))
+    if why:  # before the frame is read and drawn
+        raise SystemExit(f"error: --out {args.out}: {why}")
     chosen = cli.open_source(args, args.split)
     src = chosen.source
     if not 0 <= args.index < len(src):
-        raise SystemExit(f"--index {args.index}: expected 0..{len(src) - 1}")
+        raise SystemExit(f"error: --index {args.index}: expected 0..{len(src) - 1}")
     cube_mm = chosen.cube_mm
     if src.kind == "crop" and cube_mm != src.cube_mm:  # fixed when the shards were prepared
         if args.cube_mm is not None or chosen.config is not None:
             print(f"cube {cube_mm:g} mm: the shards were cropped at {src.cube_mm:g} mm; using that")
         cube_mm = src.cube_mm
     grid = args.grid or (chosen.config.data.pose_grid if chosen.config is not None else 88)
-    cfg = TransformConfig(pose_grid=grid, cube_mm=cube_mm, augment=args.augment)
+    try:
+        cfg = TransformConfig(pose_grid=grid, cube_mm=cube_mm, augment=args.augment)
+    except ValueError as err:
+        raise SystemExit(f"error: {err} (pose_grid: --grid or the config's data.pose_grid)") from None
     frame = src[args.index]
     if "_skipped" in frame:
         raise SystemExit(f"frame {args.index} was skipped by the source: {frame.get('_reason')}")

@@ -38,6 +38,17 @@ def test_show_cli_writes_png(tmp_path):
     rc = show.main(["--source", "spheres", "--index", "1", "--out", str(tmp_path / "taken.png"), "--grid", "16",
                     "--arg", "width=64", "--arg", "height=48", "--arg", "num_frames=4"])
     assert rc == 1 and sorted(os.listdir(tmp_path)) == ["frame.png", "taken.png"]
+    # named before the frame is read (was a traceback for --grid 7, and the temporary file's name
+    # for a file in --out's folder's place)
+    argv = ["--source", "spheres", "--arg", "width=64", "--arg", "height=48", "--arg", "num_frames=4"]
+    for flags, message in [
+            (["--index", "4", "--out", str(out)], "error: --index 4: expected 0..3"),
+            (["--grid", "7", "--out", str(out)], "error: TransformConfig.pose_grid: expected a positive "
+                                                 "even int, got 7 (pose_grid: --grid or the config's"),
+            (["--out", str(out / "x.png")], f"error: --out {out / 'x.png'}: {out} is a file, not a folder")]:
+        with pytest.raises(SystemExit) as exit_:
+            show.main(argv + flags)
+        assert str(exit_.value.code).startswith(message), exit_.value.code
 
 
 def test_show_draws_a_frame_of_a_config_at_its_grid_and_cube(tmp_path, monkeypatch):
