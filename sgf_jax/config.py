@@ -10,10 +10,12 @@ converts (epochs -> steps) and checks them.
 
 from __future__ import annotations
 
+import argparse
 import ast
 import dataclasses
 import importlib.util
 import logging
+import math
 import sys
 import typing
 from pathlib import Path
@@ -357,3 +359,27 @@ def durations(config: ConfigDict) -> Durations:
                           f"{eval_every}")
     eval_every = _steps(eval_every, steps_per_epoch, unit, "train.eval_every") if eval_every else 0
     return Durations(tuple(stages), int(t.log_every), int(t.checkpoint_every), eval_every)
+
+
+def count(least: int):
+    """argparse type of the commands' integer flags: an integer >= ``least`` (a usage error naming the flag otherwise)."""
+    def parse_count(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if n < least:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {least}, got {n}")
+        return n
+    return parse_count
+
+
+def positive_number(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (x > 0 and math.isfinite(x)):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text}")
+    return x

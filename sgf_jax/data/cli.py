@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import ast
-import math
 from typing import NamedTuple
 
 from sgf_jax import config as config_lib
@@ -42,32 +41,8 @@ def add_source_arguments(p: argparse.ArgumentParser, what: str, frames_only: boo
     p.add_argument("--arg", action="append", default=[], metavar="KEY=VALUE",
                    help="with --source: a source constructor argument (Python literal or string), "
                         "repeatable")
-    p.add_argument("--cube-mm", type=positive_number, default=None,
+    p.add_argument("--cube-mm", type=config_lib.positive_number, default=None,
                    help="with --source (default 200); a config gives data.cube_mm")
-
-
-def count(least: int):
-    """argparse type: an integer >= ``least`` (a usage error naming the flag otherwise)."""
-    def parse_count(text: str) -> int:
-        try:
-            n = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if n < least:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {least}, got {n}")
-        return n
-    return parse_count
-
-
-def positive_number(text: str) -> float:
-    """argparse type: a finite number > 0."""
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (x > 0 and math.isfinite(x)):
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text}")
-    return x
 
 
 def parse(p: argparse.ArgumentParser, argv) -> argparse.Namespace:

@@ -34,6 +34,7 @@ import grain.python as grain
 import numpy as np
 from tqdm import tqdm
 
+from sgf_jax import config as config_lib
 from sgf_jax.data import cli, shards, sources
 from sgf_jax.data.pipeline import (EndsWithParent, close_grain_iterator, release_shared_memory,
                                    stable_repr, without_locations)
@@ -191,15 +192,15 @@ def _parse_args(argv):
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     cli.add_source_arguments(p, "the shards of this training config's data", frames_only=True)
     p.add_argument("--split", default="train")
-    p.add_argument("--num", type=cli.count(1), default=None, help="first N frames (default: all)")
+    p.add_argument("--num", type=config_lib.count(1), default=None, help="first N frames (default: all)")
     p.add_argument("--out", required=True, help="output directory (must not hold shards already)")
     p.add_argument("--center", default="auto", choices=["auto", "wrist_corners", "frame"])
-    p.add_argument("--min-points", type=cli.count(0), default=TransformConfig.min_points)
+    p.add_argument("--min-points", type=config_lib.count(0), default=TransformConfig.min_points)
     p.add_argument("--on-empty", default="skip", choices=["skip", "raise", "keep"],
                    help="a crop with fewer than --min-points points: skipped, an error, or kept "
                         "flagged (evaluation shards: every frame; readers apply their data.on_empty)")
-    p.add_argument("--num-workers", type=cli.count(0), default=0)
-    p.add_argument("--records-per-shard", type=cli.count(1), default=1000)
+    p.add_argument("--num-workers", type=config_lib.count(0), default=0)
+    p.add_argument("--records-per-shard", type=config_lib.count(1), default=1000)
     return cli.parse(p, argv)
 
 

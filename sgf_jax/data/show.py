@@ -26,6 +26,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from sgf_jax import config as config_lib  # noqa: E402
 from sgf_jax.data import cli  # noqa: E402
 from sgf_jax.data.transforms import QUANT, Transform, TransformConfig  # noqa: E402
 from sgf_jax.geometry import camera, voxels  # noqa: E402
@@ -183,7 +184,7 @@ def main(argv=None) -> int:
     p.add_argument("--split", default="train")
     p.add_argument("--index", type=int, default=0)
     p.add_argument("--out", required=True, help="PNG path")
-    p.add_argument("--grid", type=cli.count(2), default=None,
+    p.add_argument("--grid", type=config_lib.count(2), default=None,
                    help="PoseNet grid G, shape grid G / 2 (default: the config's, or 88 with --source)")
     p.add_argument("--augment", action="store_true", help="apply the training augmentation (rng from --seed)")
     p.add_argument("--seed", type=int, default=0)

@@ -13,6 +13,9 @@ import sys
 
 import numpy as np
 
+from sgf_jax.config import count
+from sgf_jax.io.files import atomic_write, unwritable_folder
+
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 UNITS_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 
@@ -89,13 +92,17 @@ def main(argv=None) -> int:
     parser.add_argument("--meshes", nargs="+", required=True, help="mesh files or folders")
     parser.add_argument("--out", required=True, help="output .npz")
     parser.add_argument("--level", type=int, default=4, help="icosphere level (4 = 2562 verts)")
-    parser.add_argument("--iters", type=int, default=2000)
-    parser.add_argument("--samples", type=int, default=5000, help="Chamfer samples per surface")
+    parser.add_argument("--iters", type=count(1), default=2000)
+    parser.add_argument("--samples", type=count(1), default=5000, help="Chamfer samples per surface")
     parser.add_argument("--units", choices=sorted(UNITS_TO_MM), default="mm",
                         help="units of the input meshes (YCB models are in m)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-png", action="store_true")
     args = parser.parse_args(argv)
+    why = unwritable_folder(pathlib.Path(args.out).absolute().parent)
+    if why:  # now, not after minutes of registration
+        print(f"error: --out {args.out}: {why}", file=sys.stderr)
+        return 2
 
     from sgf_jax.objects import approximation as ap
 
@@ -113,10 +120,9 @@ def main(argv=None) -> int:
         return 2
 
     out = pathlib.Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     _, faces = ap.icosphere(args.level)
-    from sgf_jax.io.files import atomic_write
     try:
+        out.parent.mkdir(parents=True, exist_ok=True)
         with atomic_write(out, "wb") as f:  # whole or not at all
             np.savez(f, names=np.array(names), verts=np.stack([r.verts for r in results]), faces=faces,
                      scale=np.array([r.scale for r in results], np.float32),
