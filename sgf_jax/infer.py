@@ -46,8 +46,13 @@ def main(argv=None) -> int:
 
     from sgf_jax import runtime
     from sgf_jax.inference import artifact, frames, predict  # after parsing: --help stays fast
+    from sgf_jax.io.files import unwritable_folder
 
     runtime.enable_compilation_cache(a.compilation_cache)
+    why = unwritable_folder(a.out)
+    if why:  # before the model is loaded and compiled
+        print(f"error: --out {a.out}: {why}", file=sys.stderr)
+        return 2
 
     try:
         center = tuple(frames.parse_floats(a.center, 3, "--center x,y,z")) if a.center else None

@@ -98,6 +98,10 @@ def test_command_line_center_and_errors(model_dir, tmp_path, capsys):
     assert infer.main(["--model", model_dir, "--depth", str(frame), "--intrinsics", INTRINSICS,
                        "--center", "0,0,3000", "--out", str(out), "--no-preview"]) == 1
     assert "holds 0 depth points" in capsys.readouterr().err
+    # an --out under a file: named before the model is loaded
+    assert infer.main(["--model", model_dir, "--depth", str(frame), "--intrinsics", INTRINSICS,
+                       "--out", str(frame / "out")]) == 2
+    assert capsys.readouterr().err.strip() == f"error: --out {frame / 'out'}: {frame} is a file, not a folder"
     # a misspelt flag value: one error before the model is loaded, not a failure of each frame
     assert infer.main(["--model", str(tmp_path / "no_model"), "--depth", str(frame), "--intrinsics",
                        INTRINSICS, "--depth-format", "jpg", "--out", str(out)]) == 2

@@ -18,6 +18,7 @@ from PIL import Image
 from sgf_jax.geometry.camera import OPENGL_TO_OPENCV
 from sgf_jax.geometry.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from sgf_jax.hands import joints as J
+from sgf_jax.io.files import unwritable_folder
 from sgf_jax.io.images import write_ho3d_depth, write_uint16_depth
 
 HW = (480, 640)
@@ -414,6 +415,9 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True, help="directory to write mano/, HO3D_v3/, DexYCB/ into")
     a = p.parse_args(argv)
+    why = unwritable_folder(a.out)
+    if why:
+        raise SystemExit(f"error: --out {a.out}: {why}")
     mano = os.path.join(a.out, "mano")
     write_fake_mano(mano)
     write_ho3d_tree(os.path.join(a.out, "HO3D_v3"), mano)
