@@ -219,6 +219,9 @@ def test_entry_point_restarts_with_transparent_huge_pages_first(tmp_path, monkey
     calls = []
     monkeypatch.setattr(runtime, "reexec_with_thp", lambda: calls.append("thp"))
     monkeypatch.setattr(sys, "argv", ["sgf_jax.evaluate", "--workdir", str(tmp_path / "missing")])
+    # as `python -m` meets it: not imported yet (another test of this worker may have imported it,
+    # and runpy warns that a module run as __main__ is in sys.modules already)
+    monkeypatch.delitem(sys.modules, "sgf_jax.evaluate.__main__", raising=False)
     with pytest.raises(SystemExit) as exit_:
         runpy.run_module("sgf_jax.evaluate", run_name="__main__")
     assert len(calls) == 1 and exit_.value.code == 2
