@@ -131,7 +131,8 @@ def test_cpu_kernel_program_is_built_and_run_by_the_standalone_loader(tmp_path):
     infer, variables, hf, of = tiny_model.make(G, sgf_conv=True)
     m = exporter.export_artifact(out, infer, variables, exporter.ArtifactSpec(G, G // 2, 200.0, hf, of))
     assert m["cpu_kernels"] == {"vector_width": cpu_kernels.load().vector_width,
-                                "targets": {cpu_kernels.CONV_TARGET: "SgfConv3d"}}
+                                "targets": {cpu_kernels.CONV_TARGET: "SgfConv3d"},
+                                "build_parts": cpu_kernels.BUILD_PARTS}
     assert {"cpu_function", "cpu_kernels_source", "cpu_kernels_builder"} <= set(m["files"])
     script = _WITHOUT_SGF_JAX + _LOAD_STANDALONE.format(out=out, G=G, g=G // 2)
 

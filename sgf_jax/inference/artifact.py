@@ -224,7 +224,10 @@ def _with_cpu_kernels(m: dict, paths: dict, portable):
         builder = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(builder)
         try:
-            lib = str(builder.build(paths["cpu_kernels_source"], cache_dir(), {"SGF_JAX_VECTOR_WIDTH": width}))
+            # the source's parts compiled at once, one per core (artifacts since session 33)
+            parts = {"parts": min(int(k["build_parts"]), builder.usable_cpus())} if "build_parts" in k else {}
+            lib = str(builder.build(paths["cpu_kernels_source"], cache_dir(), {"SGF_JAX_VECTOR_WIDTH": width},
+                                    **parts))
         except (builder.BuildError, OSError) as e:
             raise _KernelsUnavailable(str(e)) from None
         # the same refusal (it would fail every later compile): one set of kernels per process

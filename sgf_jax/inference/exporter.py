@@ -249,7 +249,8 @@ def _write_files(stage: str, exp, fast, flat, spec: ArtifactSpec, fn, param_spec
         files += [("cpu_function", artifact.CPU_FUNCTION_FILE), ("cpu_kernels_source", artifact.CPU_KERNELS_SOURCE),
                   ("cpu_kernels_builder", artifact.CPU_KERNELS_BUILDER)]
         kernels = {"vector_width": kernels_lib.load().vector_width,
-                   "targets": {t: kernels_lib.TARGETS[t] for t in used}}
+                   "targets": {t: kernels_lib.TARGETS[t] for t in used},
+                   "build_parts": kernels_lib.BUILD_PARTS}
     names_in = sorted(input_specs(spec.pose_grid, spec.shape_grid))
     n = len(flat)
     out_shapes = jax.eval_shape(fn, param_specs, input_specs(spec.pose_grid, spec.shape_grid))

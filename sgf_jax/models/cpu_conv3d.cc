@@ -2016,25 +2016,43 @@ ffi::Error AttnBwdImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buffe
 
 }  // namespace
 
-// (attributes in name order)
+// The handlers in five groups (attributes in name order). A parallel build
+// (ffi_build.build(..., parts=n)) compiles this file n times with FFI_BUILD_PART=i and
+// FFI_BUILD_PARTS=n, part i holding the groups g with g % n == i, and links the objects: what
+// the compiler spends its time on (the kernels' templates, instantiated from the handlers) is
+// split between them, as everything else is in the anonymous namespace above (each part keeps
+// the helpers it uses). A plain build holds every group.
+#if defined(FFI_BUILD_PARTS)
+#define SGF_BUILD_GROUP(g) ((g) % FFI_BUILD_PARTS == FFI_BUILD_PART)
+#else
+#define SGF_BUILD_GROUP(g) 1
+#endif
+
+#if SGF_BUILD_GROUP(0)
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfConv3d, ConvImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
                                   .Attr<int64_t>("x_hi").Attr<int64_t>("x_lo").Attr<int64_t>("y_hi").Attr<int64_t>("y_lo"));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfConv3dWgrad, WgradImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
                                   .Attr<int64_t>("x_hi").Attr<int64_t>("x_lo").Attr<int64_t>("y_hi").Attr<int64_t>("y_lo"));
+#endif
 
+#if SGF_BUILD_GROUP(1)
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfConv3dWinograd, WinoImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfConv3dWinogradWgrad, WinoWgradImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
+#endif
 
+#if SGF_BUILD_GROUP(2)
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChannelMoments, MomentsImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChannelDots, DotsImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
+#endif
 
+#if SGF_BUILD_GROUP(3)
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChebBasis, ChebBasisImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChebSum, ChebSumImpl,
@@ -2046,12 +2064,17 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChebLayer, ChebLayerImpl,
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfChebWgrad, ChebWgradImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
+#endif
 
+#if SGF_BUILD_GROUP(4)
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfAttention, AttnImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::U32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
                                   .Attr<float>("keep_scale").Attr<float>("scale").Attr<int64_t>("threshold"));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SgfAttentionBwd, AttnBwdImpl,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::U32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
                                   .Attr<float>("keep_scale").Attr<float>("scale").Attr<int64_t>("threshold"));
+#endif
 
+#if SGF_BUILD_GROUP(0)
 extern "C" int sgf_conv3d_vector_width() { return VW; }
+#endif

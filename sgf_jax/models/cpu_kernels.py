@@ -39,6 +39,9 @@ from sgf_jax.models import ffi_build
 SOURCE = pathlib.Path(__file__).with_name("cpu_conv3d.cc")
 ENV = "SGF_JAX_CPU_KERNELS"
 WIDTH_ENV = "SGF_JAX_VECTOR_WIDTH"
+# cpu_conv3d.cc's handler groups (SGF_BUILD_GROUP): a first build compiles up to this many parts
+# of it at once, one per core (33.6 s as one compile, 20.6 s as two on 2 cores: benchmarks/kernel_build.py)
+BUILD_PARTS = 5
 CONV_TARGET = "sgf_conv3d"
 WGRAD_TARGET = "sgf_conv3d_wgrad"
 WINOGRAD_TARGET = "sgf_conv3d_winograd"
@@ -181,7 +184,12 @@ def build(cache_dir: pathlib.Path | None = None) -> pathlib.Path:
     """Compile cpu_conv3d.cc for this machine (or reuse the cached build) -> the library's path."""
     width = vector_width_override()
     defines = {"SGF_JAX_VECTOR_WIDTH": width} if width else None
-    return ffi_build.build(SOURCE, cache_dir or _cache_dir(), defines)
+    return ffi_build.build(SOURCE, cache_dir or _cache_dir(), defines, parts=build_parts())
+
+
+def build_parts() -> int:
+    """Compiles of cpu_conv3d.cc at once in a first build: one per usable core, <= BUILD_PARTS."""
+    return max(1, min(BUILD_PARTS, ffi_build.usable_cpus()))
 
 
 _UNSET = object()

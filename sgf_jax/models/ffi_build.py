@@ -53,9 +53,21 @@ def cpu_flags() -> str:
     return platform.processor() or platform.machine()
 
 
+def usable_cpus() -> int:
+    """The cores this process may run on (its affinity mask: a SLURM task's share), else all."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def build(source: str | os.PathLike, cache_dir: str | os.PathLike,
-          defines: Mapping[str, int | str] | None = None) -> pathlib.Path:
-    """Compile `source` for this machine (or reuse the cached build) -> the library's path."""
+          defines: Mapping[str, int | str] | None = None, parts: int = 1) -> pathlib.Path:
+    """Compile `source` for this machine (or reuse the cached build) -> the library's path.
+
+    ``parts`` > 1, for a source that splits itself by FFI_BUILD_PART / FFI_BUILD_PARTS (see
+    cpu_conv3d.cc): that many compiles of it at once, each to an object file, then one link; the
+    same library (and cache key) as one compile, in a fraction of the time on several cores."""
     import jax
     import jaxlib
 
@@ -79,23 +91,49 @@ def build(source: str | os.PathLike, cache_dir: str | os.PathLike,
     cache_dir.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=cache_dir)
     os.close(fd)
-    cmd = [cxx, *flags, f"-I{include}", str(source), "-o", tmp]
-    log.info("compiling %s for this CPU with %s (once: kept in %s; a minute or so)", source.name,
-             cxx, cache_dir)  # else a silent pause before the first step
+    log.info("compiling %s for this CPU with %s%s (once: kept in %s; a minute or so)", source.name,
+             cxx, f" in {parts} parts at once" if parts > 1 else "", cache_dir)  # not a silent pause
     start = time.perf_counter()
+    objects = [f"{tmp}.{i}.o" for i in range(parts)] if parts > 1 else []
     try:
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-        if r.returncode != 0:
-            tail = "\n".join(r.stderr.strip().splitlines()[-15:])
-            raise BuildError(f"compiling {source} failed ({' '.join(cmd)}):\n{tail}")
+        if parts > 1:  # the parts' objects at once, then one link
+            compile_flags = [f for f in flags if f != "-shared"] + ["-c"]
+            _run_all([[cxx, *compile_flags, f"-DFFI_BUILD_PART={i}", f"-DFFI_BUILD_PARTS={parts}",
+                       f"-I{include}", str(source), "-o", obj] for i, obj in enumerate(objects)], source)
+            _run_all([[cxx, "-shared", "-fPIC", "-pthread", *objects, "-o", tmp]], source)
+        else:
+            _run_all([[cxx, *flags, f"-I{include}", str(source), "-o", tmp]], source)
         os.replace(tmp, out)
         log.info("compiled %s in %.0f s", out.name, time.perf_counter() - start)
-    except subprocess.TimeoutExpired as e:
-        raise BuildError(f"compiling {source} timed out") from e
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        for path in [tmp, *objects]:
+            if os.path.exists(path):
+                os.unlink(path)
     return out
+
+
+def _run_all(cmds: list[list[str]], source: pathlib.Path, timeout: float = 600) -> None:
+    """Run the compiler commands side by side; BuildError with the first failure's last lines."""
+    procs = [subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+             for cmd in cmds]
+    deadline = time.monotonic() + timeout
+    failed = None
+    try:
+        for cmd, proc in zip(cmds, procs):
+            try:
+                _, err = proc.communicate(timeout=max(deadline - time.monotonic(), 0.1))
+            except subprocess.TimeoutExpired as e:
+                raise BuildError(f"compiling {source} timed out") from e
+            if proc.returncode != 0 and failed is None:
+                failed = (cmd, err)
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    if failed is not None:
+        tail = "\n".join(failed[1].strip().splitlines()[-15:])
+        raise BuildError(f"compiling {source} failed ({' '.join(failed[0])}):\n{tail}")
 
 
 def register(path: str | os.PathLike, targets: Mapping[str, str]) -> ctypes.CDLL:

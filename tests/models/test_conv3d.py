@@ -368,7 +368,8 @@ def test_kernels_built_for_another_vector_width_compute_the_same(tmp_path):
     import sys
     _kernels_or_skip()
     width = 8 if cpu_kernels.load().vector_width == 16 else 16
-    path = ffi_build.build(cpu_kernels.SOURCE, tmp_path, {"SGF_JAX_VECTOR_WIDTH": width})
+    path = ffi_build.build(cpu_kernels.SOURCE, tmp_path, {"SGF_JAX_VECTOR_WIDTH": width},
+                           parts=cpu_kernels.build_parts())
     res = subprocess.run([sys.executable, "-c", _OTHER_WIDTH, str(path), str(width)], capture_output=True,
                          text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert res.returncode == 0, res.stderr
@@ -380,7 +381,7 @@ def test_vector_width_override_is_passed_to_the_build_and_checked(tmp_path, monk
     """$SGF_JAX_VECTOR_WIDTH picks the width the kernels are built for (a define of the build, so
     its own cache entry); a value the source can't build is refused, naming the variable."""
     seen = []
-    monkeypatch.setattr(ffi_build, "build", lambda source, cache, defines=None: seen.append(defines) or tmp_path)
+    monkeypatch.setattr(ffi_build, "build", lambda source, cache, defines=None, parts=1: seen.append(defines) or tmp_path)
     monkeypatch.delenv(cpu_kernels.WIDTH_ENV, raising=False)
     cpu_kernels.build(tmp_path)
     monkeypatch.setenv(cpu_kernels.WIDTH_ENV, "8")
