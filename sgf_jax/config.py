@@ -362,7 +362,8 @@ def durations(config: ConfigDict) -> Durations:
 
 
 def count(least: int):
-    """argparse type of the commands' integer flags: an integer >= ``least`` (a usage error naming the flag otherwise)."""
+    """argparse type of the commands' integer flags: an integer >= ``least`` (otherwise a usage
+    error naming the flag)."""
     def parse_count(text: str) -> int:
         try:
             n = int(text)

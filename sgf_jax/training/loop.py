@@ -85,7 +85,8 @@ class WorkdirInUseError(RuntimeError):
 
 
 def check_workdir(workdir: Path) -> None:
-    """ConfigError naming the workdir when it could not be made or written (io.files.unwritable_folder)."""
+    """ConfigError naming the workdir when it could not be made or written
+    (io.files.unwritable_folder)."""
     why = unwritable_folder(workdir)
     if why:
         raise config_lib.ConfigError(f"workdir {workdir}: {why}")

@@ -381,7 +381,8 @@ def test_vector_width_override_is_passed_to_the_build_and_checked(tmp_path, monk
     """$SGF_JAX_VECTOR_WIDTH picks the width the kernels are built for (a define of the build, so
     its own cache entry); a value the source can't build is refused, naming the variable."""
     seen = []
-    monkeypatch.setattr(ffi_build, "build", lambda source, cache, defines=None, parts=1: seen.append(defines) or tmp_path)
+    monkeypatch.setattr(ffi_build, "build",
+                        lambda source, cache, defines=None, parts=1: seen.append(defines) or tmp_path)
     monkeypatch.delenv(cpu_kernels.WIDTH_ENV, raising=False)
     cpu_kernels.build(tmp_path)
     monkeypatch.setenv(cpu_kernels.WIDTH_ENV, "8")

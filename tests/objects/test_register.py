@@ -28,10 +28,12 @@ def test_bad_meshes_flags_and_outputs_are_named_before_registering(tmp_path, cap
     a_file = tmp_path / "a_file"
     a_file.write_text("")
     box, out = str(tmp_path / "box.obj"), str(tmp_path / "r.npz")
+    none, broken, under_a_file = tmp_path / "none.obj", tmp_path / "broken.obj", a_file / "r.npz"
     for argv, message in [
-            (["--meshes", str(tmp_path / "none.obj"), "--out", out], f"--meshes: {tmp_path / 'none.obj'} does not exist"),
-            (["--meshes", str(tmp_path / "broken.obj"), "--out", out], f"mesh {tmp_path / 'broken.obj'}: cannot be read"),
-            (["--meshes", box, "--out", str(a_file / "r.npz")], f"--out {a_file / 'r.npz'}: {a_file} is a file, not a folder")]:
+            (["--meshes", str(none), "--out", out], f"--meshes: {none} does not exist"),
+            (["--meshes", str(broken), "--out", out], f"mesh {broken}: cannot be read"),
+            (["--meshes", box, "--out", str(under_a_file)],
+             f"--out {under_a_file}: {a_file} is a file, not a folder")]:
         assert register.main(argv) == 2
         err = capsys.readouterr().err
         assert err.startswith(f"error: {message}") and len(err.strip().splitlines()) == 1, err
