@@ -32,10 +32,10 @@ class BadFrameError(DataFileError):
 _READ_ERRORS = (BadFrameError, ImageFormatError, PickleFormatError, OSError, EOFError)
 
 
-def skip_marker(frame_id: int, message: str) -> dict:
+def skip_marker(frame_id: int, message: str, announced: bool = False) -> dict:
     """The transform chain's skip record (counted and dropped by the pipeline)."""
     from sgf_jax.data import transforms
-    return transforms.skip_marker(frame_id, message)
+    return transforms.skip_marker(frame_id, message, announced)
 
 
 class BadFrames:
@@ -62,4 +62,5 @@ class BadFrames:
                 self._logged.add(frame_id)
                 log.warning("%s: skipping frame %d (%s; %d skipped so far in this process): %s",
                             self.source_name, frame_id, reason, sum(self.counts.values()), e)
-            return skip_marker(np.int64(frame_id), f"{self.source_name}: {reason}: {e}")
+            return skip_marker(np.int64(frame_id), f"{self.source_name}: {reason}: {e}",
+                               announced=self.log_skips)

@@ -161,7 +161,7 @@ class TransformOp(EndsWithParent, grain.RandomMapTransform):
 
     Every output has one structure, so that grain can batch examples inside the worker processes
     (one shared-memory transfer per batch instead of one pickled dict per example: with 2 workers
-    the 2-core machine went from ~500 to ~1,230 examples/s at 88/44, benchmarks/data.py (d)): a skipped frame becomes `blank` with `_skipped` = 1 and its reason
+    the 2-core machine went from ~500 to ~1,230 examples/s at 88/44, benchmarks/data.py (d)): a skipped frame becomes `blank` with `_skipped` = 1 (2: its source has warned about it) and its reason
     (utf-8 bytes); the consumer (BatchIterator) drops and counts those rows.
     """
 
@@ -171,7 +171,8 @@ class TransformOp(EndsWithParent, grain.RandomMapTransform):
     def random_map(self, element, rng: np.random.Generator):
         ex = self.transform(element, rng)
         if "_skipped" in ex:
-            out = dict(self.blank, frame_id=np.int64(ex.get("frame_id", -1)), _skipped=np.int32(1))
+            out = dict(self.blank, frame_id=np.int64(ex.get("frame_id", -1)),
+                       _skipped=np.int32(ex["_skipped"]))  # 2: its source has logged it
             out["_reason"] = _reason_bytes(str(ex.get("_reason", "skipped")))
             return out
         for key in ("hand_verts", "obj_verts"):
@@ -346,7 +347,7 @@ class BatchIterator:
             use = valid[:need]
             for r in rows[:end - start]:
                 if chunk["_skipped"][r]:
-                    self._count_skip(_reason_str(chunk["_reason"][r]))
+                    self._count_skip(_reason_str(chunk["_reason"][r]), announced=chunk["_skipped"][r] == 2)
             nan = chunk["_nan_pixels"][use]
             self.stats["nan_frames"] += int((nan > 0).sum())
             self.stats["nan_pixels"] += int(nan.sum())
@@ -358,11 +359,13 @@ class BatchIterator:
         self.stats["examples"] += len(batch["frame_id"])
         return batch
 
-    def _count_skip(self, reason: str):
+    def _count_skip(self, reason: str, announced: bool = False):
+        """Count a dropped frame; warn for the first 10 and every 100th, except the first 10 that
+        their source has warned about already (a dataset's bad frames: bad_frames.BadFrames)."""
         self.stats["skipped"] += 1
         self.last_skip_reasons = (self.last_skip_reasons + [reason])[-10:]
         n = self.stats["skipped"]
-        if n <= 10 or n % 100 == 0:
+        if (n <= 10 and not announced) or n % 100 == 0:
             log.warning("skipped frame (%d so far): %s", n, reason)
 
     def get_state(self) -> bytes:

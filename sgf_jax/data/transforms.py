@@ -252,9 +252,12 @@ def make_example(crop: dict, cfg: TransformConfig, hand_sampler: MeshSampler,
     }
 
 
-def skip_marker(frame_id, reason: str) -> dict:
-    """What a skipped frame becomes under on_empty='skip' (dropped and counted by the pipeline)."""
-    return {"_skipped": np.int32(1), "_reason": reason, "frame_id": np.int64(frame_id if frame_id is not None else -1)}
+def skip_marker(frame_id, reason: str, announced: bool = False) -> dict:
+    """What a skipped frame becomes under on_empty='skip' (dropped and counted by the pipeline).
+    ``announced``: its maker has logged it (a dataset's bad frame: bad_frames.BadFrames), so the
+    pipeline counts it without a warning of its own (``_skipped`` 2, else 1)."""
+    return {"_skipped": np.int32(2 if announced else 1), "_reason": reason,
+            "frame_id": np.int64(frame_id if frame_id is not None else -1)}
 
 
 class Transform:

@@ -58,7 +58,7 @@ def test_frames_match_ground_truth_and_depth(tree):
 def test_invalid_frames_are_skipped_and_counted(tree):
     src = source(tree, "train")
     rec = src[1]  # subject 01, frame 1: joint_3d == -1
-    assert rec["_skipped"] == 1 and "invalid_joints" in rec["_reason"]
+    assert rec["_skipped"] == 2 and "invalid_joints" in rec["_reason"]
     assert src.skipped == {"invalid_joints": 1}
     with pytest.raises(ValueError, match="joint_3d is -1"):
         source(tree, "train", on_bad_frame="raise")[1]

@@ -66,7 +66,7 @@ def test_train_frames_match_ground_truth_and_depth(tree):
 def test_none_fields_are_skipped_and_counted(tree, caplog):
     src = source(tree, "train_all")
     rec = src[1]  # ABF10/0001 has None fields
-    assert rec["_skipped"] == 1 and "none_fields" in rec["_reason"] and rec["frame_id"] == 1
+    assert rec["_skipped"] == 2 and "none_fields" in rec["_reason"] and rec["frame_id"] == 1
     assert src.skipped["none_fields"] == 1 and "ABF10/meta/0001.pkl" in caplog.text
     assert src.scan() == {"frames": 4, "ok": 3, "skipped": {"none_fields": 2}}
     with pytest.raises(ValueError, match="'handPose' is None"):

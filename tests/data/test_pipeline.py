@@ -296,6 +296,44 @@ def test_orbax_checkpoint_manager_round_trip(tmp_path):
         assert _equal(next(fresh), expect) and fresh.stats["examples"] == 8
 
 
+class _SomeUnreadable(_SomeEmpty):
+    """Besides _SomeEmpty's empty crops, every fourth frame is unreadable, through the datasets'
+    bad-frame policy (bad_frames.BadFrames, which warns about each)."""
+
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        from sgf_jax.data.bad_frames import BadFrames
+        self.bad = BadFrames("unreadable")
+
+    def __getitem__(self, index):
+        from sgf_jax.data.bad_frames import BadFrameError
+
+        def read():
+            if index % 4 == 1:
+                raise BadFrameError(f"frame {index}: truncated file", "truncated")
+            return super(_SomeUnreadable, self).__getitem__(index)
+        return self.bad.guard(read, index)
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_each_skipped_frame_is_warned_about_once(caplog, workers):
+    """A dataset's bad frame is warned about by its source (naming the frame and the file), an
+    empty crop by the loader: one warning each, not the source's and then the loader's too (with
+    workers, the sources' warnings are the workers' own, not in this process's log)."""
+    import logging
+    src = _SomeUnreadable("train", num_frames=12, width=64, height=48)
+    cfg = _cfg(num_epochs=1, shuffle=False, drop_remainder=False, num_workers=workers)
+    skip = TransformConfig(pose_grid=16, on_empty="skip", min_points=8)
+    with caplog.at_level(logging.WARNING), pipeline.make_iterator(cfg, skip, source=src) as it:
+        list(it)
+        assert it.stats["skipped"] == 6  # frames 1, 5, 9 unreadable; 0, 3, 6 empty (9 is both: read first)
+    bad = [r.getMessage() for r in caplog.records if "truncated" in r.getMessage()]
+    empty = [r.getMessage() for r in caplog.records if "points in the" in r.getMessage()]
+    assert len(bad) == (0 if workers else 3), bad
+    assert all(m.startswith("unreadable: skipping frame") for m in bad), bad
+    assert len(empty) == 3 and all(m.startswith("skipped frame (") for m in empty), empty
+
+
 @pytest.mark.parametrize("workers", [0, 2])
 def test_resume_inside_a_worker_batch_after_skips(workers):
     """Skipped rows make a batch end inside the workers' next batch: the state records how many
