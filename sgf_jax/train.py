@@ -54,9 +54,13 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError:
             print(f"error: --{name} must be an integer, got {flags[name]!r}", file=sys.stderr)
             return 2
-    sharding.initialize_distributed(flags.get("coordinator", ""), numbers["num_processes"],
-                                    numbers["process_id"], flags.get("cpu_collectives", ""),
-                                    numbers["shutdown_timeout"])
+    try:
+        sharding.initialize_distributed(flags.get("coordinator", ""), numbers["num_processes"],
+                                        numbers["process_id"], flags.get("cpu_collectives", ""),
+                                        numbers["shutdown_timeout"])
+    except ValueError as err:  # a multi-host flag out of range or misspelt: named, nothing started
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     workdir = flags.get("workdir") or default_workdir(config.config_spec or config_lib.DEFAULT_CONFIG)
     try:
         result = loop.train_and_evaluate(config, workdir)

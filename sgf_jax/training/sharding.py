@@ -38,14 +38,26 @@ def initialize_distributed(coordinator: str = "", num_processes: int = 0, proces
     ``shutdown_timeout``: seconds, SHUTDOWN_TIMEOUT_S (where jax.distributed.initialize takes
     shutdown_timeout_seconds: not jax 0.6, which keeps its own 5 minutes).
     """
+    if coordinator:  # the flags' errors name them, before anything starts
+        host, colon, port = coordinator.rpartition(":")
+        if not (colon and host and port.isdigit()):
+            raise ValueError(f"--coordinator {coordinator!r}: expected HOST:PORT (e.g. 10.0.0.1:1234)")
+        if num_processes <= 0 or process_id < 0:
+            raise ValueError("--coordinator needs --num_processes > 0 and --process_id >= 0")
+        if process_id >= num_processes:
+            raise ValueError(f"--process_id {process_id}: expected 0..{num_processes - 1} (--num_processes "
+                             f"{num_processes})")
+    if shutdown_timeout < 0:
+        raise ValueError(f"--shutdown_timeout must be >= 0 seconds, got {shutdown_timeout}")
     if cpu_collectives:
-        jax.config.update("jax_cpu_collectives_implementation", cpu_collectives)
+        try:
+            jax.config.update("jax_cpu_collectives_implementation", cpu_collectives)
+        except ValueError as err:  # jax's list of the implementations it has
+            raise ValueError(f"--cpu_collectives {cpu_collectives!r}: {err}") from None
     kwargs = {}
     if "shutdown_timeout_seconds" in inspect.signature(jax.distributed.initialize).parameters:
         kwargs["shutdown_timeout_seconds"] = int(shutdown_timeout)
     if coordinator:
-        if num_processes <= 0 or process_id < 0:
-            raise ValueError("--coordinator needs --num_processes > 0 and --process_id >= 0")
         jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
                                    process_id=process_id, **kwargs)
     elif int(os.environ.get("SLURM_NTASKS", "1")) > 1 and "SLURM_JOB_ID" in os.environ:

@@ -476,6 +476,25 @@ def test_an_error_in_one_process_ends_the_others_soon(tmp_path):
     assert "RESULT" not in outs[1] and not (tmp_path / "config.json").exists()
 
 
+@pytest.mark.parametrize("flags, message", [
+    (["--coordinator", "127.0.0.1:12355", "--num_processes", "2", "--process_id", "5"],
+     "--process_id 5: expected 0..1 (--num_processes 2)"),
+    (["--coordinator", "node0", "--num_processes", "2", "--process_id", "0"],
+     "--coordinator 'node0': expected HOST:PORT"),
+    (["--coordinator", "127.0.0.1:12355"], "--coordinator needs --num_processes > 0 and --process_id >= 0"),
+    (["--shutdown_timeout", "-5"], "--shutdown_timeout must be >= 0 seconds, got -5"),
+    (["--cpu_collectives", "glo"], "--cpu_collectives 'glo': "),
+])
+def test_multi_host_flags_out_of_range_are_named_before_anything_starts(tmp_path, capsys, flags, message):
+    """Each was jax's traceback (an IndexError for a coordinator without a port); now one line,
+    exit 2, before jax.distributed starts or the workdir is made."""
+    from sgf_jax import train
+    assert train.main([f"--workdir={tmp_path / 'run'}", *flags]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {message}") and "Traceback" not in err, err
+    assert not (tmp_path / "run").exists() and jax.process_count() == 1
+
+
 def test_a_slurm_job_needs_no_address_flags(tmp_path):
     """Two tasks of a (stand-in) SLURM job: jax.distributed finds the coordinator, process count
     and ids in SLURM_* (what launch/*.sbatch rely on); only the CPU collectives are a flag."""
