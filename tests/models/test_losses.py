@@ -90,8 +90,8 @@ def test_nearest_neighbour_losses_keep_no_pairwise_array():
     """vertex_chamfer's gradient and the contact loss's compile without a (B, N, M) array: at
     batch 2 and level-4 icospheres (2562 points each, hand 778) XLA's temporary buffers stay under
     a tenth of one such array (52 MB; the matrix-product form kept 2 of them at any batch)."""
-    v = jnp.asarray(icosphere(4)[0], jnp.float32)
-    faces = jnp.asarray(icosphere(4)[1])
+    verts, faces = icosphere(4)
+    v, faces = jnp.asarray(verts, jnp.float32), jnp.asarray(faces)
     obj = jnp.stack([v, 0.5 * v])
     hand = obj[:, :778] * 1.1
     pairwise = 2 * 2562 * 2562 * 4
