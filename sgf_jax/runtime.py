@@ -17,7 +17,8 @@ at 44^3 1.56x (benchmarks/xla_cpu_flags.py, figures in benchmarks/README.md). `c
 (an empty list of op kinds for YNNPACK) to XLA_FLAGS. The flags are experimental, and XLA aborts the process on a flag it does not know,
 so they are used only after a one-off probe (a subprocess starting JAX's CPU backend with them)
 succeeded for the installed jaxlib; the answer is cached under $SGF_JAX_CACHE (default
-~/.cache/sgf_jax). GPU backends ignore these CPU flags.
+~/.cache/sgf_jax). A probe that could not finish (over 2 minutes on a busy machine) decides
+nothing: that process goes without the flags and the next one probes again. GPU backends ignore these CPU flags.
 
 SGF_JAX_XLA_CPU_FLAGS=0 turns this off, =1 skips the probe. Flags the user already set in
 XLA_FLAGS (the same names) are left alone; if JAX's backends are already running, nothing changes.
@@ -198,8 +199,10 @@ def _cache_file() -> pathlib.Path:
     return cache_root() / "xla_cpu_flags.json"
 
 
-def probe(flags=CPU_FLAGS, timeout: float = 120.0) -> bool:
-    """True if a fresh process starts JAX's CPU backend and runs a convolution with `flags`."""
+def probe(flags=CPU_FLAGS, timeout: float = 120.0) -> bool | None:
+    """True if a fresh process starts JAX's CPU backend and runs a convolution with `flags`, False
+    if it fails, None if that could not be found out: the process did not finish within `timeout`
+    seconds (a busy machine) or could not be started."""
     env = dict(os.environ, XLA_FLAGS=" ".join(flags), JAX_PLATFORMS="cpu", **{ENV: "0"})
     code = ("import jax, jax.numpy as jnp; x = jnp.ones((1, 4, 4, 1)); k = jnp.ones((3, 3, 1, 1));"
             "jax.lax.conv_general_dilated(x, k, (1, 1), 'SAME', dimension_numbers=('NHWC', 'HWIO', 'NHWC'))"
@@ -207,7 +210,7 @@ def probe(flags=CPU_FLAGS, timeout: float = 120.0) -> bool:
     try:
         r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, timeout=timeout)
     except (OSError, subprocess.TimeoutExpired):
-        return False
+        return None
     return r.returncode == 0
 
 
@@ -221,7 +224,10 @@ def _supported() -> bool:
     except (OSError, ValueError):
         cache = {}
     if key not in cache:
-        cache[key] = probe()
+        answer = probe()
+        if answer is None:  # undecided (a probe slower than its timeout): not cached, asked again next time
+            return False
+        cache[key] = answer
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_suffix(f".tmp{os.getpid()}")

@@ -42,7 +42,25 @@ def test_off_switch_and_user_flags_left_alone(tmp_path):
 
 
 def test_probe_rejects_an_unknown_flag():
-    assert not runtime.probe(("--xla_this_flag_does_not_exist=1",), timeout=120)
+    assert runtime.probe(("--xla_this_flag_does_not_exist=1",), timeout=120) is False
+
+
+def test_a_probe_that_did_not_finish_decides_nothing(tmp_path, monkeypatch):
+    """A probe over its timeout (a busy machine) is no answer: this process goes without the
+    flags, nothing is cached, and the next process probes again (it used to cache 'unsupported'
+    for good: the CPU flags off for that jaxlib on that home ever after)."""
+    monkeypatch.setenv("SGF_JAX_CACHE", str(tmp_path))
+
+    def slow(*args, **kwargs):
+        raise subprocess.TimeoutExpired(args[0], kwargs.get("timeout"))
+
+    monkeypatch.setattr(runtime.subprocess, "run", slow)
+    assert runtime.probe() is None
+    assert runtime._supported() is False
+    assert not (tmp_path / "xla_cpu_flags.json").exists()
+    monkeypatch.setattr(runtime, "probe", lambda: True)  # the next try finishes
+    assert runtime._supported() is True
+    assert json.loads((tmp_path / "xla_cpu_flags.json").read_text()) == {runtime._jaxlib_key(): True}
 
 
 # the fewest minor page faults of one call making a 64 MiB output -> `faults`
