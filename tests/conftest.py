@@ -28,6 +28,19 @@ def spheres_config(*overrides: str):
         "eval.baseline_batches=1", "train.compilation_cache=", *overrides])
 
 
+# pytest-timeout's limit (pyproject: 600 s) counts a test's fixture setup, and the first test to
+# ask for spheres_run trains it (~100-130 s, far more in a busy hour: it timed out in a suite run
+# whose machine lost ~40% of its CPU time to steal, and with a session fixture's error cached, all
+# four of its tests failed). They get this longer limit; every other test keeps the 600 s.
+SPHERES_RUN_TIMEOUT_S = 1800
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if "spheres_run" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.timeout(SPHERES_RUN_TIMEOUT_S))
+
+
 @pytest.fixture(scope="session")
 def spheres_run(tmp_path_factory):
     """One short real run of spheres_config, both stages: -> (config, workdir, result of
