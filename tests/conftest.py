@@ -45,7 +45,7 @@ def pytest_collection_modifyitems(config, items):
 def spheres_run(tmp_path_factory):
     """One short real run of spheres_config, both stages: -> (config, workdir, result of
     train_and_evaluate). Shared by the tests that need a trained workdir (training one costs
-    ~50 s here); treat the workdir as read-only (copy it to change it)."""
+    ~90-130 s on 2 cores, mostly compiles); treat the workdir as read-only (copy it to change it)."""
     from sgf_jax.training import loop
 
     config = spheres_config()
