@@ -10,6 +10,8 @@ Two measurements per form, each fwd and fwd+bwd (gradient w.r.t. the input), jit
            (two propagations; graph_ops.chebyshev_basis);
   'layer': the whole ChebConv layer F -> F (basis + the (K+1) F x F projections + bias); its
            fwd+bwd also with the gradients w.r.t. the kernel and bias (as in training).
+Also timed: the layer's projection alone as XLA's dot ((B N, 3F) @ (3F, F)), the floor of a layer whose
+propagations cost little next to it; each layer's forward is printed as a multiple of it.
 Ratios are against segment_sum and dense measured in the same run; the forms are timed in turns
 (each round runs every form --burst times in a row and times all but the first call, which takes
 the previous form's buffer release: _round_robin) so a shared machine's changing load hits all of
@@ -125,6 +127,12 @@ def main():
         train = jax.jit(jax.grad(lambda p, x, conv=conv: jnp.sum(jnp.square(conv.apply(p, x))), argnums=(0, 1)))
         fns[impl, "layer", "train"] = lambda x, train=train, params=params: train(params, x)
         outs[impl, "train"] = jax.tree.leaves(fns[impl, "layer", "train"](x))
+    # the layer's projection alone, [X, T1 X, T2 X] (B N, 3F) @ W (3F, F), as XLA's own dot: the
+    # floor of any layer form whose propagations are cheap next to it (timed in the same rounds)
+    u = jnp.concatenate([x] * 3, -1).reshape(b * n, 3 * f)
+    wk = jax.random.normal(jax.random.PRNGKey(2), (3 * f, f), jnp.float32)
+    gemm = jax.jit(lambda u, wk: u @ wk)
+    fns["projection", "gemm", "fwd"] = lambda x: gemm(u, wk)
     med, first, faults = _round_robin(fns, x, args.reps, max(args.burst, 1))
     results = {(i, k): (med[i, k, "fwd"], med[i, k, "bwd"]) for i in forms for k in ("basis", "layer")}
     for (impl, kind), (tf, tb) in results.items():
@@ -136,6 +144,11 @@ def main():
         for impl in forms:
             print(f"  {impl:15s} layer: fwd {first[impl, 'layer', 'fwd']:8.1f} ms   fwd+bwd "
                   f"{first[impl, 'layer', 'bwd']:8.1f} ms   with the param grads {first[impl, 'layer', 'train']:8.1f} ms")
+
+    tg = med["projection", "gemm", "fwd"]
+    print(f"the layer's projection alone, XLA's dot ({b * n} x {3 * f}) @ ({3 * f} x {f}): {tg:8.1f} ms "
+          f"({2 * b * n * 3 * f * f / tg / 1e6:.0f} GFLOP/s); each layer's fwd as a multiple of it: "
+          + ", ".join(f"{impl} {results[impl, 'layer'][0] / tg:.2f}x" for impl in forms))
 
     ref = forms[0]
     print(f"\nagreement with {ref} (max abs diff, fwd / grad):")
