@@ -18,7 +18,8 @@ at 44^3 1.56x (benchmarks/xla_cpu_flags.py, figures in benchmarks/README.md). `c
 so they are used only after a one-off probe (a subprocess starting JAX's CPU backend with them)
 succeeded for the installed jaxlib; the answer is cached under $SGF_JAX_CACHE (default
 ~/.cache/sgf_jax). A probe that could not finish (over 2 minutes on a busy machine) decides
-nothing: that process goes without the flags and the next one probes again. GPU backends ignore these CPU flags.
+nothing: that process goes without the flags and the next one probes again. GPU backends ignore
+these CPU flags.
 
 SGF_JAX_XLA_CPU_FLAGS=0 turns this off, =1 skips the probe. Flags the user already set in
 XLA_FLAGS (the same names) are left alone; if JAX's backends are already running, nothing changes.

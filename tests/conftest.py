@@ -29,9 +29,10 @@ def spheres_config(*overrides: str):
 
 
 # pytest-timeout's limit (pyproject: 600 s) counts a test's fixture setup, and the first test to
-# ask for spheres_run trains it (~100-130 s, far more in a busy hour: it timed out in a suite run
-# whose machine lost ~40% of its CPU time to steal, and with a session fixture's error cached, all
-# four of its tests failed). They get this longer limit; every other test keeps the 600 s.
+# ask for spheres_run trains it (far longer in a busy hour: a suite run on a machine losing ~40% of
+# its CPU time to steal had four errors, as many as spheres_run has tests; a session fixture's
+# error is cached, so one timeout fails them all). They get this longer limit; every other test
+# keeps the 600 s.
 SPHERES_RUN_TIMEOUT_S = 1800
 
 
