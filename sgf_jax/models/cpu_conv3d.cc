@@ -303,25 +303,53 @@ void conv_forward(ffi::ThreadPool* pool, const ConvShape& s, const float* xp, co
   });
 }
 
-// One register block of out (RZ rows x O, row-major) = a (RZ rows x K, row-major) @ w (K x OP,
-// pack_plane's panels), the channel vectors [o0, o0 + NV * VW): project_rows' micro-kernel, for
-// the GEMMs of the Winograd convolution, the ChebConv layer and the attention. The direct
-// convolution's register blocks (conv_block's sums in conv_block's order) without its
+// The rows of a matrix whose columns are held in up to three pieces: row r is the
+// concatenation of piece k's row r, len[k] floats at p[k] + r * stride[k] (k < n). The ChebConv
+// layer's basis rows [v | T_1 .. T_{K-1} | T_K] where each term already lies (the input, one
+// item's buffer of the middle terms, a block buffer), read in place instead of copied together.
+struct RowPieces {
+  const float* p[3];
+  int64_t stride[3], len[3];
+  int n;
+  int64_t width() const { return n == 0 ? 0 : len[0] + (n > 1 ? len[1] : 0) + (n > 2 ? len[2] : 0); }
+  RowPieces from(int64_t r0) const {  // the rows from r0 on
+    RowPieces out = *this;
+    for (int k = 0; k < n; ++k) out.p[k] += r0 * stride[k];
+    return out;
+  }
+  RowPieces& add(const float* q, int64_t qs, int64_t l) {
+    p[n] = q, stride[n] = qs, len[n] = l, ++n;
+    return *this;
+  }
+};
+
+inline RowPieces contiguous_rows(const float* a, int64_t C) { return RowPieces{}.add(a, C, C); }
+
+// One register block of out (RZ rows x O, row-major) = a (RZ rows x K, K = a.width(), in pieces)
+// @ w (K x OP, pack_plane's panels), the channel vectors [o0, o0 + NV * VW): project_rows'
+// micro-kernel, for the GEMMs of the Winograd convolution, the ChebConv layer and the attention.
+// The direct convolution's register blocks (conv_block's sums in conv_block's order) without its
 // bookkeeping (an output row's position, three integer divisions per block, which at K = 16 taps
-// cost as much as the block's multiply-adds).
+// cost as much as the block's multiply-adds). Each sum runs over t = 0 .. K - 1 in order, piece
+// after piece: the same sums whether the rows come in one piece or several.
 template <int RZ, int NV>
-void gemm_block(const float* a, int64_t K, const float* panel, float* out, int64_t O, int64_t o0) {
+void gemm_block(const RowPieces& a, const float* panel, float* out, int64_t O, int64_t o0) {
   vf acc[RZ][NV];
   _Pragma("GCC unroll 32") for (int r = 0; r < RZ; ++r)
     _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] = vf{};
   constexpr int64_t PW = NV * VW;
-  for (int64_t t = 0; t < K; ++t) {
-    vf wv[NV];
-    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) wv[v] = *reinterpret_cast<const vf*>(panel + t * PW + v * VW);
-    _Pragma("GCC unroll 32") for (int r = 0; r < RZ; ++r) {
-      const float x = a[r * K + t];
-      _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] += x * wv[v];
+  for (int k = 0; k < a.n; ++k) {
+    const float* ak = a.p[k];
+    const int64_t lda = a.stride[k], K = a.len[k];
+    for (int64_t t = 0; t < K; ++t) {
+      vf wv[NV];
+      _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) wv[v] = *reinterpret_cast<const vf*>(panel + t * PW + v * VW);
+      _Pragma("GCC unroll 32") for (int r = 0; r < RZ; ++r) {
+        const float x = ak[r * lda + t];
+        _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] += x * wv[v];
+      }
     }
+    panel += K * PW;
   }
   _Pragma("GCC unroll 32") for (int r = 0; r < RZ; ++r) {
     _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) {
@@ -336,22 +364,29 @@ void gemm_block(const float* a, int64_t K, const float* panel, float* out, int64
   }
 }
 
-using GemmBlockFn = void (*)(const float*, int64_t, const float*, float*, int64_t, int64_t);
+using GemmBlockFn = void (*)(const RowPieces&, const float*, float*, int64_t, int64_t);
 template <int NV> struct GemmBlocks {
   template <int R> struct Make { static constexpr GemmBlockFn value = &gemm_block<R, NV>; };
   static constexpr int kMost = block_rows<NV>();
   static constexpr auto table = table_of<GemmBlockFn, Make>(std::make_integer_sequence<int, kMost>{});
 };
 
-// out rows (n, O) = rows (n, C) @ w (C, OP), w packed (pack_panels), both row-major.
+// out rows (n, O) = rows (n, C) @ w (C, OP), w packed (pack_panels), both row-major; rows in
+// pieces (C = rows.width()).
 // Block of rows outer, channel groups inner: the block's rows (at most kMost x C floats) stay in
 // L1 while w's panels stream past.
-void project_rows(const float* rows, int64_t n, int64_t C, const float* w, int64_t O, int64_t OP, float* out) {
+void project_rows(const RowPieces& rows, int64_t n, const float* w, int64_t O, int64_t OP, float* out) {
+  const int64_t C = rows.width();
   balanced_blocks(n, GemmBlocks<kMaxGroup>::kMost, [&](int64_t r0, int64_t m) {
+    const RowPieces block = rows.from(r0);
     vector_groups(OP / VW, [&](auto nv, int64_t v0) {
-      GemmBlocks<nv()>::table[m - 1](rows + r0 * C, C, w + C * v0 * VW, out + r0 * O, O, v0 * VW);
+      GemmBlocks<nv()>::table[m - 1](block, w + C * v0 * VW, out + r0 * O, O, v0 * VW);
     });
   });
+}
+
+void project_rows(const float* rows, int64_t n, int64_t C, const float* w, int64_t O, int64_t OP, float* out) {
+  project_rows(contiguous_rows(rows, C), n, w, O, OP, out);
 }
 
 // ---- kernel gradient -----------------------------------------------------------------------
@@ -1493,9 +1528,12 @@ inline float* block_buffer(int64_t floats) { return thread_buffer<kBlockBuf>(flo
 inline float* item_buffer(int64_t floats) { return thread_buffer<kItemBuf>(floats); }
 
 // For every item m of v (M, N, F) and every block of at most `rows` node rows [r0, r0 + n):
-// on_block(m, r0, n, block, slot) (slot: run_steps') with block the rows of the basis [v | T_1 v | .. | T_K v]
-// (n x (K + 1) F, in this thread's buffer; T_K computed there, T_1 .. T_{K-1} first, over all
-// rows, in this thread's item buffer when it runs the whole item, else in scratch (M, N, (K - 1) F)).
+// on_block(m, r0, n, basis, slot) (slot: run_steps') with basis the block's rows of
+// [v | T_1 v | .. | T_K v] (n x (K + 1) F) in place, in up to three pieces: v's rows; T_1 ..
+// T_{K-1}, computed first over all rows, in this thread's item buffer when it runs the whole item,
+// else in scratch (M, N, (K - 1) F); T_K, computed for the block in this thread's block buffer.
+// Read where they lie: copying them into one block cost the layer's forward 10-20% (the GEMM
+// reads its rows at any stride).
 StepPlan plan_basis_blocks(const Csr& a, int64_t M, int64_t F, int64_t K, int64_t block_work_per_row) {
   const int64_t N = a.n, nnz = 1 + a.ptr[N] / std::max<int64_t>(N, 1);
   return plan_steps(M, N, std::max<int64_t>(K, 1), F * nnz + block_work_per_row);
@@ -1503,9 +1541,9 @@ StepPlan plan_basis_blocks(const Csr& a, int64_t M, int64_t F, int64_t K, int64_
 
 template <typename OnBlock>
 void basis_blocks(ffi::ThreadPool* pool, const StepPlan& plan, const Csr& a, const float* v, float* scratch,
-                  int64_t M, int64_t F, int64_t K, int64_t rows, int64_t bs, OnBlock on_block) {
+                  int64_t M, int64_t F, int64_t K, int64_t rows, OnBlock on_block) {
   const int64_t N = a.n;
-  const int64_t W = (K + 1) * F, SW = std::max<int64_t>(K - 1, 0) * F;  // basis row, scratch row
+  const int64_t SW = std::max<int64_t>(K - 1, 0) * F;  // scratch row
   run_steps(pool, plan, M, N, std::max<int64_t>(K, 1),
             [&](int64_t step, int64_t m, int64_t i0, int64_t i1, bool whole, int64_t slot) {
     float* tm = whole ? item_buffer(N * SW) : scratch + m * N * SW;
@@ -1522,23 +1560,21 @@ void basis_blocks(ffi::ThreadPool* pool, const StepPlan& plan, const Csr& a, con
       lap_rows(a, s, ss, p, ps, -1.f, nullptr, 0, j == 1 ? 1.f : 2.f, tm + i0 * SW + (j - 1) * F, SW, F, i0, i1);
       return;
     }
-    float* block = K ? block_buffer(rows * bs) : nullptr;
+    float* block = K ? block_buffer(rows * F) : nullptr;  // T_K of the block's rows
     for (int64_t r0 = i0; r0 < i1; r0 += rows) {
       const int64_t r1 = std::min(i1, r0 + rows), n = r1 - r0;
+      RowPieces basis = contiguous_rows(v + (m * N + r0) * F, F);
       if (K == 0) {  // the basis is v itself
-        on_block(m, r0, n, v + (m * N + r0) * F, F, slot);
+        on_block(m, r0, n, basis, slot);
         continue;
       }
-      for (int64_t jj = 0; jj < K; ++jj) {
-        auto [s, ss] = t(jj);
-        for (int64_t i = r0; i < r1; ++i) std::memcpy(block + (i - r0) * bs + jj * F, s + i * ss, F * sizeof(float));
-      }
+      if (K >= 2) basis.add(tm + r0 * SW, SW, SW);  // T_1 .. T_{K-1}
       auto [s, ss] = t(K - 1);
       const float* p = nullptr;
       int64_t ps = 0;
       if (K >= 2) std::tie(p, ps) = t(K - 2);
-      lap_rows(a, s, ss, p, ps, -1.f, nullptr, 0, K == 1 ? 1.f : 2.f, block + K * F, bs, F, r0, r1);
-      on_block(m, r0, n, block, bs, slot);
+      lap_rows(a, s, ss, p, ps, -1.f, nullptr, 0, K == 1 ? 1.f : 2.f, block, F, F, r0, r1);
+      on_block(m, r0, n, basis.add(block, F, F), slot);
     }
   });
 }
@@ -1549,10 +1585,10 @@ void cheb_layer(ffi::ThreadPool* pool, const Csr& a, const float* v, const float
   const int64_t N = a.n, nnz = 1 + a.ptr[N] / std::max<int64_t>(N, 1);
   if (!project_first && K >= 1) {
     const int64_t W = (K + 1) * F;
-    basis_blocks(pool, plan_basis_blocks(a, M, F, K, W * OP / 8), a, v, scratch, M, F, K, kLayerRows, W,
-                 [&](int64_t m, int64_t r0, int64_t n, const float* block, int64_t, int64_t) {
+    basis_blocks(pool, plan_basis_blocks(a, M, F, K, W * OP / 8), a, v, scratch, M, F, K, kLayerRows,
+                 [&](int64_t m, int64_t r0, int64_t n, const RowPieces& basis, int64_t) {
       float* o = out + (m * N + r0) * O;
-      project_rows(block, n, W, w, O, OP, o);
+      project_rows(basis, n, w, O, OP, o);
       add_bias(o, n, O, bias);
     });
     return;
@@ -1600,12 +1636,21 @@ void cheb_wgrad(ffi::ThreadPool* pool, const Csr& a, const float* u, const float
   // the basis block's rows an odd number of cache lines apart: at a multiple of 8 lines (C = 384)
   // the 64 rows' lines all fell into 8 of the L1 cache's 64 sets
   const int64_t bs = ((C + 15) / 16 + ((C + 15) / 16 + 1) % 2) * 16;
-  basis_blocks(pool, plan, a, u, scratch, M, F, K, kWgradBlockRows, bs,
-               [&](int64_t m, int64_t r0, int64_t n, const float* block, int64_t us, int64_t slot) {
+  basis_blocks(pool, plan, a, u, scratch, M, F, K, kWgradBlockRows,
+               [&](int64_t m, int64_t r0, int64_t n, const RowPieces& basis, int64_t slot) {
     static thread_local std::vector<float> gp;  // the block's g rows, padded to OP, in panels
+    static thread_local std::vector<float> block;  // the basis rows, together (tn_rows reads them so)
     gp.resize(static_cast<size_t>(n * OP));
+    block.resize(static_cast<size_t>(n * bs));
     pack_plane(g + (m * a.n + r0) * O, n, O, O, OP, gp.data());
-    tn_rows(block, us, C, gp.data(), n, acc.data() + slot * C * OP, OP, true);
+    for (int64_t i = 0; i < n; ++i) {
+      float* row = block.data() + i * bs;
+      for (int k = 0; k < basis.n; ++k) {
+        std::memcpy(row, basis.p[k] + i * basis.stride[k], basis.len[k] * sizeof(float));
+        row += basis.len[k];
+      }
+    }
+    tn_rows(block.data(), bs, C, gp.data(), n, acc.data() + slot * C * OP, OP, true);
   });
   for (int64_t c = 0; c < C; ++c) std::memcpy(dw + c * O, acc.data() + c * OP, O * sizeof(float));
   for (int64_t w = 1; w < plan.slots; ++w)  // in slot order: the same sum in every run
