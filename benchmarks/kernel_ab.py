@@ -6,7 +6,8 @@ For a change to sgf_jax/models/cpu_conv3d.cc whose effect is a few percent: on a
 VM the same jitted layer runs 20-30% apart from one process to the next (benchmarks/README,
 session 35), so two processes, one per version, cannot show it. Here both versions are compiled
 into one program (each inside its own C++ namespace, no FFI handlers built), and each round calls
-the old then the new kernel on the same inputs; the medians of the rounds and their ratio are
+the old and the new kernel on the same inputs (the old first in even rounds, the new first in
+odd ones); the medians of the rounds and their ratio are
 printed, and whether the two outputs are the same bits.
 
 --base: the git revision of the old source (`git show REV:sgf_jax/models/cpu_conv3d.cc`);
@@ -91,18 +92,17 @@ int main(int argc, char** argv) {
   using clock = std::chrono::steady_clock;
   auto secs = [](clock::time_point a, clock::time_point b) { return std::chrono::duration<double>(b - a).count(); };
   std::vector<double> lo, ln, go, gn;
-  for (int64_t rep = 0; rep <= reps; ++rep) {  // round 0 warms up, untimed
-    auto t0 = clock::now();
-    oldv::cheb_layer(nullptr, a1, v.data(), w1.get(), bias.data(), y1.data(), scratch.data(), M, F, O, OP, K, false);
-    auto t1 = clock::now();
-    newv::cheb_layer(nullptr, a2, v.data(), w2.get(), bias.data(), y2.data(), scratch.data(), M, F, O, OP, K, false);
-    auto t2 = clock::now();
-    oldv::cheb_wgrad(nullptr, a1, v.data(), g.data(), d1.data(), scratch.data(), M, F, O, K);
-    auto t3 = clock::now();
-    newv::cheb_wgrad(nullptr, a2, v.data(), g.data(), d2.data(), scratch.data(), M, F, O, K);
-    auto t4 = clock::now();
+  auto layer_old = [&] { oldv::cheb_layer(nullptr, a1, v.data(), w1.get(), bias.data(), y1.data(), scratch.data(), M, F, O, OP, K, false); };
+  auto layer_new = [&] { newv::cheb_layer(nullptr, a2, v.data(), w2.get(), bias.data(), y2.data(), scratch.data(), M, F, O, OP, K, false); };
+  auto wgrad_old = [&] { oldv::cheb_wgrad(nullptr, a1, v.data(), g.data(), d1.data(), scratch.data(), M, F, O, K); };
+  auto wgrad_new = [&] { newv::cheb_wgrad(nullptr, a2, v.data(), g.data(), d2.data(), scratch.data(), M, F, O, K); };
+  auto timed = [&](auto fn) { auto t0 = clock::now(); fn(); return secs(t0, clock::now()); };
+  for (int64_t rep = 0; rep <= reps; ++rep) {  // round 0 warms up, untimed; odd rounds run new first
+    double a, b, c, d;
+    if (rep % 2 == 0) a = timed(layer_old), b = timed(layer_new), c = timed(wgrad_old), d = timed(wgrad_new);
+    else b = timed(layer_new), a = timed(layer_old), d = timed(wgrad_new), c = timed(wgrad_old);
     if (rep == 0) continue;
-    lo.push_back(secs(t0, t1)), ln.push_back(secs(t1, t2)), go.push_back(secs(t2, t3)), gn.push_back(secs(t3, t4));
+    lo.push_back(a), ln.push_back(b), go.push_back(c), gn.push_back(d);
   }
   const bool ly = std::memcmp(y1.data(), y2.data(), y1.size() * 4) == 0;
   const bool gd = std::memcmp(d1.data(), d2.data(), d1.size() * 4) == 0;
@@ -158,7 +158,7 @@ def main(argv=None) -> None:
                         "ab.cc", "-o", "ab"], cwd=folder, check=True)
         print(f"old: {args.base}:{SOURCE}; new: {args.new}; graph: {what}; batch {args.batch}, "
               f"F = O = {args.features}, K = 2; one thread per program, {args.procs} program(s) at once; "
-              f"medians of {args.reps} rounds, old then new in each")
+              f"medians of {args.reps} rounds, each version first in every other")
         procs = [subprocess.Popen(["./ab", str(args.batch), str(args.features), str(args.reps)], cwd=folder,
                                   stdout=subprocess.PIPE, text=True) for _ in range(args.procs)]
         for i, p in enumerate(procs):
