@@ -71,7 +71,9 @@ typedef float vfu __attribute__((vector_size(VW * 4), aligned(4)));
 // (16 registers): R * NV + NV + 1 <= 16, groups of up to 2 vectors (the 6 x 2-vector block of AVX2
 // GEMM kernels). With 4-vector groups there GCC kept the 12 accumulators but read the tap vectors
 // from memory at every position (15 loads per 12 FMAs: load-bound), and the Chebyshev kernel
-// gradient's 7 x 4 block spilled accumulators to the stack (both seen in objdump).
+// gradient's 7 x 4 block spilled accumulators to the stack (both seen in objdump). On AVX-512 the
+// 7 x 4 GEMM block needs 28 + 4 + 1 = 33 of the 32 registers: GCC keeps one accumulator on the
+// stack (a load and a store per step); 6 x 4 ran no faster (benchmarks/kernel_ab.py, session 35).
 constexpr int kMaxGroup = (VW == 16) ? 4 : 2;
 template <int NV>
 constexpr int block_rows() {
