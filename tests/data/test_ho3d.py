@@ -252,8 +252,8 @@ def test_a_stopped_prepare_from_a_config_resumes_however_the_config_is_named(tre
     command's words: the same config named by another path, with an override that does not touch
     the data, goes on; one that changes a setting of the source (data.valid_every) does not."""
     from sgf_jax.data import prepare
-
     from sgf_jax.data.ycb import default_cache_dir
+
     monkeypatch.setenv("SGF_JAX_CACHE", tree["cache"])
     # the config's sources read the object approximations from $SGF_JAX_CACHE/ycb: the fixture's
     # box stored there too (else the first run registers it, ~35 s, which this test is not about)
