@@ -11,7 +11,9 @@ odd ones); the medians of the rounds and their ratio are
 printed, and whether the two outputs are the same bits.
 
 --base: the git revision of the old source (`git show REV:sgf_jax/models/cpu_conv3d.cc`);
---new: the new source's file (default: the working tree's). The graph is benchmarks/chebconv.py's
+--new: the new source's file (default: the working tree's). Both must have the FFI_BUILD_PARTS
+switch and the signatures of cheb_layer, cheb_wgrad and pack_panels called here (revisions from
+52d8b24, session 33, on). The graph is benchmarks/chebconv.py's
 (procedural hand + level-4 icosphere, N = 3342), batch --batch, K = 2, F = O = --features.
 Timed, one thread each (the kernels' thread pool is XLA's; here none):
   layer : the whole layer forward (basis first: the basis rows then the (K + 1) F x O projection),
@@ -153,9 +155,14 @@ def main(argv=None) -> None:
         (folder / "ab.cc").write_text(HARNESS)
         what = _write_graph(folder)
         # FFI_BUILD_PARTS / _PART chosen so that no handler group is built: no symbol clashes
-        subprocess.run([cxx, *[f for f in ffi_build.FLAGS if f not in ("-shared", "-fPIC")], "-w",
-                        "-DFFI_BUILD_PARTS=1000", "-DFFI_BUILD_PART=999", f"-I{jax.ffi.include_dir()}",
-                        "ab.cc", "-o", "ab"], cwd=folder, check=True)
+        built = subprocess.run([cxx, *[f for f in ffi_build.FLAGS if f not in ("-shared", "-fPIC")], "-w",
+                                "-DFFI_BUILD_PARTS=1000", "-DFFI_BUILD_PART=999", f"-I{jax.ffi.include_dir()}",
+                                "ab.cc", "-o", "ab"], cwd=folder, capture_output=True, text=True)
+        if built.returncode:
+            tail = "\n".join(built.stderr.strip().splitlines()[-15:])
+            raise SystemExit(f"the two sources did not compile into one program:\n{tail}\n(both need the "
+                             f"FFI_BUILD_PARTS switch and today's cheb_layer / cheb_wgrad / pack_panels: "
+                             f"revisions from 52d8b24 on)")
         print(f"old: {args.base}:{SOURCE}; new: {args.new}; graph: {what}; batch {args.batch}, "
               f"F = O = {args.features}, K = 2; one thread per program, {args.procs} program(s) at once; "
               f"medians of {args.reps} rounds, each version first in every other")
