@@ -120,15 +120,13 @@ def build(folder: Path) -> Path:
 
 def build_kernel_gemm(folder: Path) -> Path:
     """A program timing cpu_conv3d.cc's project_rows (the package's source and build flags)."""
-    import jax
+    from kernel_ab import compile_beside_kernels
 
-    from sgf_jax.models import cpu_kernels, ffi_build
+    from sgf_jax.models import cpu_kernels
 
     (folder / "cpu_conv3d.cc").write_text(Path(cpu_kernels.SOURCE).read_text())
     (folder / "gemm.cc").write_text(KERNEL_GEMM)
-    flags = [f for f in ffi_build.FLAGS if f not in ("-shared", "-fPIC")]
-    subprocess.run([ffi_build.compiler(), *flags, "-w", "-DFFI_BUILD_PARTS=1000", "-DFFI_BUILD_PART=999",
-                    f"-I{jax.ffi.include_dir()}", "gemm.cc", "-o", "gemm"], cwd=folder, check=True)
+    compile_beside_kernels(folder, "gemm.cc", "gemm")
     return folder / "gemm"
 
 

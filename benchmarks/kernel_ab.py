@@ -7,8 +7,8 @@ VM the same jitted layer runs 20-30% apart from one process to the next (benchma
 session 35), so two processes, one per version, cannot show it. Here both versions are compiled
 into one program (each inside its own C++ namespace, no FFI handlers built), and each round calls
 the old and the new kernel on the same inputs (the old first in even rounds, the new first in
-odd ones); the medians of the rounds and their ratio are
-printed, and whether the two outputs are the same bits.
+odd ones); the medians of the rounds and their ratio are printed, and whether the two outputs are
+the same bits.
 
 --base: the git revision of the old source (`git show REV:sgf_jax/models/cpu_conv3d.cc`);
 --new: the new source's file (default: the working tree's). Both must have the FFI_BUILD_PARTS
@@ -114,6 +114,27 @@ int main(int argc, char** argv) {
 """
 
 
+def compile_beside_kernels(folder: Path, main: str, exe: str) -> None:
+    """Compile folder/main, a program that #includes cpu_conv3d.cc sources, with the kernels' own
+    compiler and flags (ffi_build) but none of their FFI handlers (FFI_BUILD_PARTS = 1000 and
+    FFI_BUILD_PART = 999 select no handler group), into folder/exe; SystemExit with the compiler's
+    last lines if it fails."""
+    import jax
+
+    from sgf_jax.models import ffi_build
+
+    cxx = ffi_build.compiler()
+    if cxx is None:
+        raise SystemExit("no C++ compiler (set $CXX, or install g++)")
+    flags = [f for f in ffi_build.FLAGS if f not in ("-shared", "-fPIC")]
+    built = subprocess.run([cxx, *flags, "-w", "-DFFI_BUILD_PARTS=1000", "-DFFI_BUILD_PART=999",
+                            f"-I{jax.ffi.include_dir()}", main, "-o", exe], cwd=folder, capture_output=True,
+                           text=True)
+    if built.returncode:
+        tail = "\n".join(built.stderr.strip().splitlines()[-15:])
+        raise SystemExit(f"{main} did not compile:\n{tail}")
+
+
 def _write_graph(folder: Path) -> str:
     sys.path.insert(0, str(REPO / "benchmarks"))
     from chebconv import _graph
@@ -138,12 +159,6 @@ def main(argv=None) -> None:
     ap.add_argument("--reps", type=int, default=41)
     ap.add_argument("--procs", type=int, default=1)
     args = ap.parse_args(argv)
-    from sgf_jax.models import ffi_build
-    import jax
-
-    cxx = ffi_build.compiler()
-    if cxx is None:
-        raise SystemExit("no C++ compiler (set $CXX, or install g++)")
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         old = subprocess.run(["git", "-C", str(REPO), "show", f"{args.base}:{SOURCE}"], capture_output=True,
@@ -154,15 +169,12 @@ def main(argv=None) -> None:
         (folder / "new.cc").write_text(Path(args.new).read_text())
         (folder / "ab.cc").write_text(HARNESS)
         what = _write_graph(folder)
-        # FFI_BUILD_PARTS / _PART chosen so that no handler group is built: no symbol clashes
-        built = subprocess.run([cxx, *[f for f in ffi_build.FLAGS if f not in ("-shared", "-fPIC")], "-w",
-                                "-DFFI_BUILD_PARTS=1000", "-DFFI_BUILD_PART=999", f"-I{jax.ffi.include_dir()}",
-                                "ab.cc", "-o", "ab"], cwd=folder, capture_output=True, text=True)
-        if built.returncode:
-            tail = "\n".join(built.stderr.strip().splitlines()[-15:])
-            raise SystemExit(f"the two sources did not compile into one program:\n{tail}\n(both need the "
+        try:
+            compile_beside_kernels(folder, "ab.cc", "ab")
+        except SystemExit as err:
+            raise SystemExit(f"{err}\n(the old and the new source in one program: both need the "
                              f"FFI_BUILD_PARTS switch and today's cheb_layer / cheb_wgrad / pack_panels: "
-                             f"revisions from 52d8b24 on)")
+                             f"revisions from 52d8b24 on)") from None
         print(f"old: {args.base}:{SOURCE}; new: {args.new}; graph: {what}; batch {args.batch}, "
               f"F = O = {args.features}, K = 2; one thread per program, {args.procs} program(s) at once; "
               f"medians of {args.reps} rounds, each version first in every other")
