@@ -1535,7 +1535,7 @@ inline float* item_buffer(int64_t floats) { return thread_buffer<kItemBuf>(float
 // T_{K-1}, computed first over all rows, in this thread's item buffer when it runs the whole item,
 // else in scratch (M, N, (K - 1) F); T_K, computed for the block in this thread's block buffer.
 // Read where they lie (the GEMM reads each piece at its own stride): copying them into one block
-// made the layer's forward 3-5% slower (benchmarks/kernel_ab.py, session 35).
+// made the layer's forward 2-5% slower (benchmarks/kernel_ab.py, session 35).
 StepPlan plan_basis_blocks(const Csr& a, int64_t M, int64_t F, int64_t K, int64_t block_work_per_row) {
   const int64_t N = a.n, nnz = 1 + a.ptr[N] / std::max<int64_t>(N, 1);
   return plan_steps(M, N, std::max<int64_t>(K, 1), F * nnz + block_work_per_row);
