@@ -1643,8 +1643,12 @@ void cheb_wgrad(ffi::ThreadPool* pool, const Csr& a, const float* u, const float
     static thread_local std::vector<float> gp;  // the block's g rows, padded to OP, in panels
     static thread_local std::vector<float> block;  // the basis rows, together (tn_rows reads them so)
     gp.resize(static_cast<size_t>(n * OP));
-    block.resize(static_cast<size_t>(n * bs));
     pack_plane(g + (m * a.n + r0) * O, n, O, O, OP, gp.data());
+    if (basis.n == 1) {  // K = 0: the basis is v's rows, read in place
+      tn_rows(basis.p[0], basis.stride[0], C, gp.data(), n, acc.data() + slot * C * OP, OP, true);
+      return;
+    }
+    block.resize(static_cast<size_t>(n * bs));
     for (int64_t i = 0; i < n; ++i) {
       float* row = block.data() + i * bs;
       for (int k = 0; k < basis.n; ++k) {
