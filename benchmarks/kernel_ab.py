@@ -3,8 +3,8 @@
     python benchmarks/kernel_ab.py [--base HEAD] [--new PATH] [--batch 8] [--reps 41] [--procs 1]
 
 For a change to sgf_jax/models/cpu_conv3d.cc whose effect is a few percent: on a shared 2-vCPU
-VM the same jitted layer runs 20-30% apart from one process to the next (benchmarks/README,
-session 35), so two processes, one per version, cannot show it. Here both versions are compiled
+VM the same jitted layer ran 20-33 ms forward from one process to the next within minutes
+(benchmarks/README, session 35), so two processes, one per version, cannot show it. Here both versions are compiled
 into one program (each inside its own C++ namespace, no FFI handlers built), and each round calls
 the old and the new kernel on the same inputs (the old first in even rounds, the new first in
 odd ones); the medians of the rounds and their ratio are printed, and whether the two outputs are
