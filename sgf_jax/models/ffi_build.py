@@ -7,12 +7,15 @@ from sgf_jax, can build the same kernels from the source the artifact carries.
 `build(source, cache_dir, defines)` compiles `source` with the system C++ compiler (``$CXX``, else
 ``c++`` / ``g++`` / ``clang++``) for the host CPU (-march=native) against jaxlib's FFI headers,
 caches the library in cache_dir (keyed by the source, the defines, the compiler, the jaxlib
-headers and the CPU's flags; written to a temporary name and renamed, so concurrent first uses
-are safe) and returns its path; it raises BuildError naming the reason where it can't.
+headers and the CPU's flags; written to a temporary name and renamed, so no process loads a
+half-written library; one process builds while the others that need the same library, the ranks
+of a node or pytest's workers, wait for it under a lock file beside it) and returns its path; it
+raises BuildError naming the reason where it can't.
 `register(path, targets)` loads it and registers {target name: exported symbol} for XLA:CPU.
 """
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import logging
@@ -89,6 +92,39 @@ def build(source: str | os.PathLike, cache_dir: str | os.PathLike,
     if out.exists():
         return out
     cache_dir.mkdir(parents=True, exist_ok=True)
+    with _lock(cache_dir / f"{out.name}.lock", out.name):
+        if out.exists():  # built by the process this one waited for
+            return out
+        return _compile(cxx, flags, include, source, out, parts)
+
+
+@contextlib.contextmanager
+def _lock(path: pathlib.Path, name: str):
+    """Hold the lock file `path` while `name` is built: other threads and processes building the
+    same library wait (a few compiler runs each otherwise, on the same cores, for one result).
+    Released by the kernel if the holder dies. Where the folder or filesystem has no locks, the
+    build goes on unlocked (the rename keeps it safe; the cost is repeated work)."""
+    fd = None
+    try:
+        import fcntl
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log.info("waiting for another process compiling %s (lock %s)", name, path)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+    except (ImportError, OSError) as e:  # no fcntl (not POSIX), a read-only folder, ENOLCK
+        log.info("building %s without a lock (%s: %s)", name, path, e)
+    try:
+        yield
+    finally:
+        if fd is not None:
+            os.close(fd)  # releases the lock
+
+
+def _compile(cxx: str, flags: list[str], include: str, source: pathlib.Path, out: pathlib.Path,
+             parts: int) -> pathlib.Path:
+    cache_dir = out.parent
     fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=cache_dir)
     os.close(fd)
     log.info("compiling %s for this CPU with %s%s (once: kept in %s; a minute or so)", source.name,

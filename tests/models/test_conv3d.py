@@ -286,6 +286,43 @@ def test_kernel_build_errors_say_why(tmp_path, monkeypatch):
     assert cpu_kernels._load() is None
 
 
+_BUILD_AFTER_BARRIER = """
+import os, sys, time
+from sgf_jax.models import ffi_build
+source, cache, barrier = sys.argv[1:]
+open(os.path.join(barrier, str(os.getpid())), "w").close()
+while len(os.listdir(barrier)) < 2:  # both processes here: their builds start together
+    time.sleep(0.01)
+print("BUILT", ffi_build.build(source, cache))
+"""
+
+
+def test_processes_building_the_same_library_at_once_compile_it_once(tmp_path):
+    """The ranks of a node (or pytest's workers on a fresh machine) that need the kernels at the
+    same moment: one process compiles them, the other waits for it and loads the same file
+    (a fake compiler that logs its runs, so no real build)."""
+    import subprocess
+    import sys
+    calls, barrier, cache = tmp_path / "calls", tmp_path / "barrier", tmp_path / "cache"
+    barrier.mkdir()
+    cxx = tmp_path / "cxx"
+    cxx.write_text("#!/bin/sh\n[ \"$1\" = --version ] && echo 'fake 1.0' && exit 0\n"
+                   f"echo $$ >> {calls}\nsleep 1\n"
+                   "for a in \"$@\"; do [ \"$prev\" = -o ] && : > \"$a\"; prev=$a; done\nexit 0\n")
+    cxx.chmod(0o755)
+    source = tmp_path / "k.cc"
+    source.write_text("// never compiled: the fake compiler only writes its output file\n")
+    env = {**os.environ, "CXX": str(cxx), "JAX_PLATFORMS": "cpu"}
+    procs = [subprocess.Popen([sys.executable, "-c", _BUILD_AFTER_BARRIER, str(source), str(cache), str(barrier)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env) for _ in range(2)]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [err for _, err in outs]
+    built = {out.split("BUILT ")[1].strip() for out, _ in outs}
+    assert len(built) == 1 and os.path.exists(built.pop())
+    assert len(calls.read_text().split()) == 1  # one compiler run: the other process waited for it
+    assert [p.name for p in cache.iterdir() if not p.name.endswith((".so", ".lock"))] == []
+
+
 def test_load_waits_for_a_build_in_progress(monkeypatch, tmp_path):
     """A load() that comes while another thread builds the kernels waits for that build instead of
     starting another (and registering the targets twice), and both see the same kernels. (A fake
