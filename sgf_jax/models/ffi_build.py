@@ -106,20 +106,20 @@ def _lock(path: pathlib.Path, name: str):
     build goes on unlocked (the rename keeps it safe; the cost is repeated work)."""
     fd = None
     try:
-        import fcntl
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            log.info("waiting for another process compiling %s (lock %s)", name, path)
-            fcntl.flock(fd, fcntl.LOCK_EX)
-    except (ImportError, OSError) as e:  # no fcntl (not POSIX), a read-only folder, ENOLCK
-        log.info("building %s without a lock (%s: %s)", name, path, e)
-    try:
+            import fcntl
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                log.info("waiting for another process compiling %s (lock %s)", name, path)
+                fcntl.flock(fd, fcntl.LOCK_EX)
+        except (ImportError, OSError) as e:  # no fcntl (not POSIX), a read-only folder, ENOLCK
+            log.info("building %s without a lock (%s: %s)", name, path, e)
         yield
     finally:
         if fd is not None:
-            os.close(fd)  # releases the lock
+            os.close(fd)  # releases the lock (also when the wait was interrupted)
 
 
 def _compile(cxx: str, flags: list[str], include: str, source: pathlib.Path, out: pathlib.Path,

@@ -323,6 +323,27 @@ def test_processes_building_the_same_library_at_once_compile_it_once(tmp_path):
     assert [p.name for p in cache.iterdir() if not p.name.endswith((".so", ".lock"))] == []
 
 
+def test_a_filesystem_without_locks_still_builds(tmp_path, monkeypatch, caplog):
+    """flock failing (ENOLCK: an NFS mount without its lock service) builds unlocked, saying so."""
+    import errno
+    import fcntl
+    cxx = tmp_path / "cxx"
+    cxx.write_text("#!/bin/sh\n[ \"$1\" = --version ] && echo 'fake 1.0' && exit 0\n"
+                   "for a in \"$@\"; do [ \"$prev\" = -o ] && : > \"$a\"; prev=$a; done\nexit 0\n")
+    cxx.chmod(0o755)
+    source = tmp_path / "k.cc"
+    source.write_text("// never compiled\n")
+    monkeypatch.setenv("CXX", str(cxx))
+
+    def no_locks(fd, op):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    with caplog.at_level("INFO", logger=ffi_build.log.name):
+        path = ffi_build.build(source, tmp_path / "cache")
+    assert path.exists() and "without a lock" in caplog.text and "No locks available" in caplog.text
+
+
 def test_load_waits_for_a_build_in_progress(monkeypatch, tmp_path):
     """A load() that comes while another thread builds the kernels waits for that build instead of
     starting another (and registering the targets twice), and both see the same kernels. (A fake
