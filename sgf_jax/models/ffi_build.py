@@ -103,7 +103,9 @@ def _lock(path: pathlib.Path, name: str):
     """Hold the lock file `path` while `name` is built: other threads and processes building the
     same library wait (a few compiler runs each otherwise, on the same cores, for one result).
     Released by the kernel if the holder dies. Where the folder or filesystem has no locks, the
-    build goes on unlocked (the rename keeps it safe; the cost is repeated work)."""
+    build goes on unlocked (the rename keeps it safe; the cost is repeated work). The same flock
+    as sgf_jax.io.files.cache_lock, written again here: this module is copied into artifacts,
+    whose loader imports nothing from sgf_jax."""
     fd = None
     try:
         try:
