@@ -291,10 +291,26 @@ import os, sys, time
 from sgf_jax.models import ffi_build
 source, cache, barrier = sys.argv[1:]
 open(os.path.join(barrier, str(os.getpid())), "w").close()
+deadline = time.monotonic() + 60
 while len(os.listdir(barrier)) < 2:  # both processes here: their builds start together
+    if time.monotonic() > deadline:
+        sys.exit("the other process never came")
     time.sleep(0.01)
 print("BUILT", ffi_build.build(source, cache))
 """
+
+
+def _fake_compiler(folder, calls=None):
+    """A compiler stand-in that answers --version, logs each run's pid to `calls` (then takes a
+    second) and writes an empty file where -o points -> (its path, a source file to build)."""
+    cxx = folder / "cxx"
+    log = f"echo $$ >> {calls}\nsleep 1\n" if calls else ""
+    cxx.write_text("#!/bin/sh\n[ \"$1\" = --version ] && echo 'fake 1.0' && exit 0\n" + log +
+                   "for a in \"$@\"; do [ \"$prev\" = -o ] && : > \"$a\"; prev=$a; done\nexit 0\n")
+    cxx.chmod(0o755)
+    source = folder / "k.cc"
+    source.write_text("// never compiled: the fake compiler only writes its output file\n")
+    return cxx, source
 
 
 def test_processes_building_the_same_library_at_once_compile_it_once(tmp_path):
@@ -305,13 +321,7 @@ def test_processes_building_the_same_library_at_once_compile_it_once(tmp_path):
     import sys
     calls, barrier, cache = tmp_path / "calls", tmp_path / "barrier", tmp_path / "cache"
     barrier.mkdir()
-    cxx = tmp_path / "cxx"
-    cxx.write_text("#!/bin/sh\n[ \"$1\" = --version ] && echo 'fake 1.0' && exit 0\n"
-                   f"echo $$ >> {calls}\nsleep 1\n"
-                   "for a in \"$@\"; do [ \"$prev\" = -o ] && : > \"$a\"; prev=$a; done\nexit 0\n")
-    cxx.chmod(0o755)
-    source = tmp_path / "k.cc"
-    source.write_text("// never compiled: the fake compiler only writes its output file\n")
+    cxx, source = _fake_compiler(tmp_path, calls)
     env = {**os.environ, "CXX": str(cxx), "JAX_PLATFORMS": "cpu"}
     procs = [subprocess.Popen([sys.executable, "-c", _BUILD_AFTER_BARRIER, str(source), str(cache), str(barrier)],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env) for _ in range(2)]
@@ -327,12 +337,7 @@ def test_a_filesystem_without_locks_still_builds(tmp_path, monkeypatch, caplog):
     """flock failing (ENOLCK: an NFS mount without its lock service) builds unlocked, saying so."""
     import errno
     import fcntl
-    cxx = tmp_path / "cxx"
-    cxx.write_text("#!/bin/sh\n[ \"$1\" = --version ] && echo 'fake 1.0' && exit 0\n"
-                   "for a in \"$@\"; do [ \"$prev\" = -o ] && : > \"$a\"; prev=$a; done\nexit 0\n")
-    cxx.chmod(0o755)
-    source = tmp_path / "k.cc"
-    source.write_text("// never compiled\n")
+    cxx, source = _fake_compiler(tmp_path)
     monkeypatch.setenv("CXX", str(cxx))
 
     def no_locks(fd, op):
